@@ -1,0 +1,97 @@
+//! Dataset folders in the reference layout: episodes `N.json` or `N.h5` beside frame folders
+//! `N/`, either flat or split into `train/` and `valid/`.
+
+use std::path::{Path, PathBuf};
+
+use crate::data::episode;
+use crate::error::{Error, Result};
+
+/// One episode of a dataset folder.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EpisodeEntry {
+    /// The `N` of `N.json`.
+    pub index: usize,
+    /// The ground-truth file (`N.json` preferred over `N.h5` when both exist).
+    pub path: PathBuf,
+    /// The frame folder `N/` (may be absent for ground-truth-only datasets).
+    pub frames: PathBuf,
+}
+
+/// A dataset: its training and validation episodes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Dataset {
+    pub root: PathBuf,
+    pub train: Vec<EpisodeEntry>,
+    pub valid: Vec<EpisodeEntry>,
+}
+
+impl Dataset {
+    /// Opens `root`: with `train/` (and optionally `valid/`) subfolders, those; otherwise every
+    /// episode in `root` counts as training data.
+    pub fn open(root: &Path) -> Result<Self> {
+        if !root.is_dir() {
+            return Err(Error::format(
+                root,
+                "dataset folder does not exist or is not a folder",
+            ));
+        }
+        let (train, valid) = if root.join("train").is_dir() {
+            let valid_dir = root.join("valid");
+            let valid = if valid_dir.is_dir() {
+                list_episodes(&valid_dir)?
+            } else {
+                Vec::new()
+            };
+            (list_episodes(&root.join("train"))?, valid)
+        } else {
+            (list_episodes(root)?, Vec::new())
+        };
+        if train.is_empty() && valid.is_empty() {
+            return Err(Error::format(
+                root,
+                "dataset folder holds no episodes (N.json or N.h5)",
+            ));
+        }
+        Ok(Dataset {
+            root: root.into(),
+            train,
+            valid,
+        })
+    }
+
+    /// Every episode, training first.
+    pub fn all(&self) -> impl Iterator<Item = &EpisodeEntry> {
+        self.train.iter().chain(&self.valid)
+    }
+}
+
+/// The episodes directly inside `dir`, by index.
+pub fn list_episodes(dir: &Path) -> Result<Vec<EpisodeEntry>> {
+    let mut found: std::collections::BTreeMap<usize, PathBuf> = Default::default();
+    for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let path = entry.map_err(|e| Error::io(dir, e))?.path();
+        let ext = path.extension().and_then(|e| e.to_str());
+        if !matches!(ext, Some("json" | "h5")) || !path.is_file() {
+            continue;
+        }
+        let Some(index) = path
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .and_then(|s| s.parse::<usize>().ok())
+        else {
+            continue;
+        };
+        let slot = found.entry(index).or_insert_with(|| path.clone());
+        if ext == Some("json") {
+            *slot = path;
+        }
+    }
+    Ok(found
+        .into_iter()
+        .map(|(index, path)| EpisodeEntry {
+            index,
+            frames: episode::frames_dir(&path),
+            path,
+        })
+        .collect())
+}

@@ -1,0 +1,7 @@
+//! The data layer: episodes (ground truth), relation graphs, dataset folders and video
+//! sources. Knows nothing of the layers above it.
+
+pub mod dataset;
+pub mod episode;
+pub mod relation;
+pub mod video;

@@ -1,0 +1,51 @@
+//! The library's error type: every variant names the thing that was wrong, so that the
+//! binary can print it as one line and exit non-zero.
+
+use std::path::{Path, PathBuf};
+
+/// Everything that can go wrong in vcdn's library layers.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A file or folder could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A file exists but its contents are not what its format requires.
+    #[error("{}: {message}", path.display())]
+    Format { path: PathBuf, message: String },
+    /// An argument or configuration value is out of its valid range.
+    #[error("{0}")]
+    Invalid(String),
+    /// A required external program is not installed.
+    #[error("{0}")]
+    MissingTool(String),
+}
+
+/// Shorthand used across the library.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    /// An I/O error on `path`.
+    pub fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.as_ref().to_path_buf(),
+            source,
+        }
+    }
+
+    /// A format error in `path`.
+    pub fn format(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
+        Error::Format {
+            path: path.as_ref().to_path_buf(),
+            message: message.into(),
+        }
+    }
+
+    /// An invalid argument or configuration.
+    pub fn invalid(message: impl Into<String>) -> Self {
+        Error::Invalid(message.into())
+    }
+}

@@ -1,0 +1,16 @@
+//! vcdn: the Visual Causal Discovery Network (V-CDN, NeurIPS 2020) rebuilt end to end.
+//!
+//! Layers, imports pointing down only (see `ARCHITECTURE.md`):
+//! - [`cli`]: one file per subcommand, wiring the layers below;
+//! - [`viz`]: Rerun entity tree, recordings and blueprints (reads what lower layers produce);
+//! - [`sim`]: the Multi-Body world, forces, renderer, dataset generation;
+//! - [`data`]: episodes, relations, dataset folders, video sources.
+
+pub mod cli;
+pub mod data;
+pub mod error;
+pub mod interrupt;
+pub mod sim;
+pub mod viz;
+
+pub use error::{Error, Result};
