@@ -1,0 +1,254 @@
+//! Dataset generation: simulate, render and write many episodes in parallel, in the
+//! reference's dataset layout (`OUT/N/fig_T.png`, `OUT/N.json`), plus `OUT/manifest.json`.
+//!
+//! Every episode has its own random stream, derived from the dataset seed and the episode
+//! index, so the output is byte-identical whatever the number of threads. The folder is
+//! assembled under a temporary name beside `OUT` and renamed into place at the end, so a
+//! failure (or Ctrl-C) never leaves a half-written dataset under the requested name.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::{ImageEncoder, RgbImage};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::multibody::{self, MultiBodyConfig};
+use super::render::{self, View};
+use crate::data::episode::Episode;
+use crate::error::{Error, Result};
+
+/// What to generate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GenerateOptions {
+    pub config: MultiBodyConfig,
+    pub episodes: usize,
+    pub seed: u64,
+    /// Frame size in pixels (square).
+    pub size: u32,
+    /// Fraction of episodes written to `valid/` (the rest to `train/`); 0 writes a flat folder.
+    pub valid_fraction: f64,
+}
+
+/// What was generated, written as `manifest.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub generator: String,
+    pub env: String,
+    pub options: GenerateOptions,
+    /// Episode indices per split folder (`"."` for a flat dataset).
+    pub splits: Vec<(String, Vec<usize>)>,
+    pub num_frames_total: usize,
+}
+
+/// The random seed of episode `index` of a dataset with seed `seed` (SplitMix64 mixing, so
+/// neighbouring seeds and indices give unrelated streams).
+pub fn episode_seed(seed: u64, index: usize) -> u64 {
+    let mut z = seed
+        ^ (index as u64)
+            .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .wrapping_add(0x632B_E59B_D9B4_E019);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Encodes a frame as PNG (fast deflate; deterministic).
+pub fn encode_png(img: &RgbImage) -> Vec<u8> {
+    let mut bytes = Vec::with_capacity(img.len() / 2);
+    PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, FilterType::Sub)
+        .write_image(
+            img.as_raw(),
+            img.width(),
+            img.height(),
+            image::ExtendedColorType::Rgb8,
+        )
+        .expect("PNG encoding into memory cannot fail");
+    bytes
+}
+
+/// Writes `bytes` to `path`, naming the path in the error.
+pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
+    f.write_all(bytes).map_err(|e| Error::io(path, e))
+}
+
+/// Renders every frame of `episode` into `dir` as `fig_T.png` (the folder must exist).
+pub fn write_frames(episode: &Episode, dir: &Path, view: View) -> Result<()> {
+    for t in 0..episode.num_frames() {
+        let img = render::render_frame(&episode.positions(t), episode.radius, view);
+        write_file(&dir.join(format!("fig_{t}.png")), &encode_png(&img))?;
+    }
+    Ok(())
+}
+
+/// Writes episode `index` (JSON and frames) into `dir`.
+pub fn write_episode(episode: &Episode, dir: &Path, index: usize, view: View) -> Result<()> {
+    let frames = dir.join(index.to_string());
+    std::fs::create_dir_all(&frames).map_err(|e| Error::io(&frames, e))?;
+    write_frames(episode, &frames, view)?;
+    write_file(&dir.join(format!("{index}.json")), &episode.to_json())
+}
+
+impl GenerateOptions {
+    /// Checks the options.
+    pub fn validate(&self) -> Result<()> {
+        self.config.validate()?;
+        if self.episodes == 0 {
+            return Err(Error::invalid("at least 1 episode is needed, got 0"));
+        }
+        if self.size < 8 {
+            return Err(Error::invalid(format!(
+                "frame size must be at least 8 pixels, got {}",
+                self.size
+            )));
+        }
+        if !(0.0..1.0).contains(&self.valid_fraction) {
+            return Err(Error::invalid(format!(
+                "validation fraction must be in [0, 1), got {}",
+                self.valid_fraction
+            )));
+        }
+        Ok(())
+    }
+
+    /// Split folder and index of every episode: the last `valid_fraction` go to `valid/`.
+    pub fn splits(&self) -> Vec<(String, Vec<usize>)> {
+        if self.valid_fraction == 0.0 {
+            return vec![(".".into(), (0..self.episodes).collect())];
+        }
+        let num_valid =
+            ((self.episodes as f64 * self.valid_fraction).round() as usize).clamp(1, self.episodes);
+        let num_train = self.episodes - num_valid;
+        vec![
+            ("train".into(), (0..num_train).collect()),
+            ("valid".into(), (num_train..self.episodes).collect()),
+        ]
+    }
+}
+
+/// Generates the dataset into `out`. `on_episode` is called after each finished episode
+/// (from worker threads), e.g. to advance a progress bar. With `overwrite`, an existing
+/// `out` is replaced once the new one is complete; otherwise it must be absent or empty.
+pub fn generate(
+    out: &Path,
+    opts: &GenerateOptions,
+    overwrite: bool,
+    on_episode: &(dyn Fn() + Sync),
+) -> Result<Manifest> {
+    opts.validate()?;
+    let staging = StagingDir::new(out, overwrite)?;
+    let view = View::new(opts.size);
+    let splits = opts.splits();
+    let root = staging.path();
+    let jobs: Vec<(PathBuf, usize)> = splits
+        .iter()
+        .flat_map(|(name, ids)| ids.iter().map(move |&i| (root.join(name), i)))
+        .collect();
+    for (name, _) in &splits {
+        let dir = staging.path().join(name);
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    }
+    jobs.par_iter().try_for_each(|(dir, index)| -> Result<()> {
+        crate::interrupt::check()?;
+        let episode = multibody::simulate(&opts.config, episode_seed(opts.seed, *index))?;
+        write_episode(&episode, dir, *index, view)?;
+        on_episode();
+        Ok(())
+    })?;
+    let manifest = Manifest {
+        generator: format!("vcdn {}", env!("CARGO_PKG_VERSION")),
+        env: "ball".into(),
+        options: opts.clone(),
+        splits,
+        num_frames_total: opts.episodes * opts.config.num_frames,
+    };
+    let json = serde_json::to_vec_pretty(&manifest).expect("manifest serialisation");
+    write_file(&staging.path().join("manifest.json"), &json)?;
+    staging.commit()?;
+    Ok(manifest)
+}
+
+/// A folder built under a temporary name beside its destination and renamed into place by
+/// [`StagingDir::commit`]; dropped uncommitted, it is removed.
+pub struct StagingDir {
+    tmp: PathBuf,
+    dest: PathBuf,
+    overwrite: bool,
+    committed: bool,
+}
+
+impl StagingDir {
+    /// Prepares a staging folder for `dest`.
+    pub fn new(dest: &Path, overwrite: bool) -> Result<Self> {
+        if dest.exists() && !overwrite {
+            let empty = dest.is_dir()
+                && std::fs::read_dir(dest)
+                    .map_err(|e| Error::io(dest, e))?
+                    .next()
+                    .is_none();
+            if !empty {
+                return Err(Error::invalid(format!(
+                    "output folder {} exists and is not empty (pass --overwrite to replace it)",
+                    dest.display()
+                )));
+            }
+        }
+        let name = dest.file_name().ok_or_else(|| {
+            Error::invalid(format!("output path {} has no folder name", dest.display()))
+        })?;
+        let parent = match dest.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        std::fs::create_dir_all(&parent).map_err(|e| Error::io(&parent, e))?;
+        let tmp = parent.join(format!(
+            ".{}.partial-{}",
+            name.to_string_lossy(),
+            std::process::id()
+        ));
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        }
+        std::fs::create_dir(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        Ok(StagingDir {
+            tmp,
+            dest: dest.to_path_buf(),
+            overwrite,
+            committed: false,
+        })
+    }
+
+    /// The folder to write into.
+    pub fn path(&self) -> &Path {
+        &self.tmp
+    }
+
+    /// Moves the finished folder to its destination.
+    pub fn commit(mut self) -> Result<()> {
+        if self.dest.exists() {
+            if self.dest.is_dir() {
+                // Either empty, or `overwrite` was asked for.
+                debug_assert!(
+                    self.overwrite
+                        || std::fs::read_dir(&self.dest).map_or(true, |mut d| d.next().is_none())
+                );
+                std::fs::remove_dir_all(&self.dest).map_err(|e| Error::io(&self.dest, e))?;
+            } else {
+                std::fs::remove_file(&self.dest).map_err(|e| Error::io(&self.dest, e))?;
+            }
+        }
+        std::fs::rename(&self.tmp, &self.dest).map_err(|e| Error::io(&self.dest, e))?;
+        self.committed = true;
+        Ok(())
+    }
+}
+
+impl Drop for StagingDir {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_dir_all(&self.tmp);
+        }
+    }
+}
