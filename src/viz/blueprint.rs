@@ -1,0 +1,33 @@
+//! Default layouts shipped with recordings, so the viewer opens on something useful.
+
+use rerun::blueprint::{
+    Blueprint, GraphView, Horizontal, Spatial2DView, TextDocumentView, TimeSeriesView, Vertical,
+};
+
+use super::paths;
+
+/// Ground truth of an episode: frame with overlay | graph over speeds and the relation table.
+pub fn ground_truth() -> Blueprint {
+    Blueprint::new(
+        Horizontal::new([
+            Spatial2DView::new("Frame and true graph")
+                .with_origin(paths::WORLD)
+                .into(),
+            Vertical::new([
+                GraphView::new("True graph")
+                    .with_origin(paths::GRAPH_TRUE)
+                    .into(),
+                TimeSeriesView::new("Speed")
+                    .with_origin(paths::SPEED)
+                    .into(),
+                TextDocumentView::new("Relations")
+                    .with_origin(paths::INFO_RELATIONS)
+                    .into(),
+            ])
+            .with_row_shares([2.0, 2.0, 1.5])
+            .into(),
+        ])
+        .with_column_shares([3.0, 2.0]),
+    )
+    .with_auto_views(false)
+}

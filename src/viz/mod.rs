@@ -1,0 +1,9 @@
+//! Visualisation: the Rerun entity tree ([`paths`]), shared colours ([`style`]),
+//! recording sinks ([`recording`]), default layouts ([`blueprint`]) and loggers. Reads what
+//! the lower layers produced; nothing below imports it.
+
+pub mod blueprint;
+pub mod episode;
+pub mod paths;
+pub mod recording;
+pub mod style;

@@ -1,0 +1,60 @@
+//! Colours and line styles shared by every recording and figure, so that a keypoint or a
+//! relation kind looks the same everywhere.
+
+use crate::data::relation::RelationKind;
+use crate::sim::render;
+
+/// RGBA colour of ball (or matched keypoint) `b`: the renderer's palette, opaque.
+pub fn ball_rgba(b: usize) -> [u8; 4] {
+    let [r, g, b_] = render::ball_color(b);
+    [r, g, b_, 255]
+}
+
+/// RGBA colour of a relation kind.
+pub fn relation_rgba(kind: RelationKind) -> [u8; 4] {
+    match kind {
+        RelationKind::None => [160, 160, 160, 255],
+        RelationKind::Spring => [0, 150, 136, 255],
+        RelationKind::Rod => [60, 60, 60, 255],
+    }
+}
+
+/// Line width (image pixels) of a relation kind's overlay.
+pub fn relation_width(kind: RelationKind) -> f32 {
+    match kind {
+        RelationKind::None => 0.5,
+        RelationKind::Spring => 0.6,
+        RelationKind::Rod => 1.6,
+    }
+}
+
+/// Number of coil turns drawn for a spring.
+const SPRING_TURNS: usize = 8;
+
+/// The polyline that draws a relation between image points `a` and `b`: a zigzag coil for
+/// springs (`amplitude` pixels wide), a straight bar otherwise.
+pub fn relation_polyline(
+    kind: RelationKind,
+    a: [f32; 2],
+    b: [f32; 2],
+    amplitude: f32,
+) -> Vec<[f32; 2]> {
+    if kind != RelationKind::Spring {
+        return vec![a, b];
+    }
+    let d = [b[0] - a[0], b[1] - a[1]];
+    let len = (d[0] * d[0] + d[1] * d[1]).sqrt().max(1e-6);
+    let n = [-d[1] / len, d[0] / len];
+    // Straight lead-ins of 15% at both ends, a coil in between.
+    let (lead, zigs) = (0.15f32, 2 * SPRING_TURNS);
+    let mut pts = vec![a];
+    pts.push([a[0] + lead * d[0], a[1] + lead * d[1]]);
+    for k in 0..zigs {
+        let s = lead + (1.0 - 2.0 * lead) * (k as f32 + 0.5) / zigs as f32;
+        let side = if k % 2 == 0 { amplitude } else { -amplitude };
+        pts.push([a[0] + s * d[0] + side * n[0], a[1] + s * d[1] + side * n[1]]);
+    }
+    pts.push([a[0] + (1.0 - lead) * d[0], a[1] + (1.0 - lead) * d[1]]);
+    pts.push(b);
+    pts
+}
