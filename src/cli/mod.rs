@@ -1,0 +1,44 @@
+//! The command line: one file per subcommand. Each parses its arguments, wires the layers
+//! below and reports; none holds domain logic.
+
+use clap::{Parser, Subcommand};
+
+pub mod bench;
+pub mod common;
+pub mod render;
+pub mod simulate;
+pub mod view;
+
+/// vcdn: discover the causal structure of physical systems from video (V-CDN), and inspect
+/// every stage of it in Rerun.
+#[derive(Debug, Parser)]
+#[command(name = "vcdn", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Simulate Multi-Body episodes (rapier2d) and render their frames, in the reference's
+    /// dataset layout (OUT/N/fig_T.png, OUT/N.json, OUT/manifest.json).
+    Simulate(simulate::SimulateArgs),
+    /// Render the ground truth of an episode (vcdn or reference N.json, reference N.h5) to frames.
+    Render(render::RenderArgs),
+    /// Show the ground truth of an episode in Rerun (frames, balls, true graph, trails, speeds).
+    View(view::ViewArgs),
+    /// Measure throughput (frames per second of simulate + render + write).
+    Bench(bench::BenchArgs),
+}
+
+/// Runs the parsed command line.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    crate::interrupt::install();
+    match cli.command {
+        Command::Simulate(args) => simulate::run(args),
+        Command::Render(args) => render::run(args),
+        Command::View(args) => view::run(args),
+        Command::Bench(args) => bench::run(args),
+    }
+}
