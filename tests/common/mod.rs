@@ -1,0 +1,101 @@
+//! Shared test harness: the real binary in a fresh temporary directory, and the reference data.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::Output;
+
+/// The `vcdn` binary under test.
+pub fn vcdn() -> assert_cmd::Command {
+    assert_cmd::Command::cargo_bin("vcdn").expect("vcdn binary is built")
+}
+
+/// Runs `vcdn args...` in `dir` and returns its output.
+pub fn run_in(dir: &Path, args: &[&str]) -> Output {
+    vcdn()
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("vcdn runs")
+}
+
+/// Asserts a failed run printed exactly one `error:` line and no panic.
+pub fn assert_clean_failure(out: &Output, needle: &str) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "expected failure, got success; stderr: {stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "panicked: {stderr}");
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "expected one error line, got: {stderr}");
+    assert!(lines[0].starts_with("error:"), "{stderr}");
+    assert!(
+        lines[0].to_lowercase().contains(&needle.to_lowercase()),
+        "error line should mention '{needle}': {stderr}"
+    );
+}
+
+/// `../shared/reference` beside the checkout, or `None` with a printed notice.
+pub fn reference_dir(what: &str) -> Option<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/reference");
+    if dir.is_dir() {
+        Some(dir)
+    } else {
+        eprintln!("NOTICE: skipping {what}: ../shared/reference is absent");
+        None
+    }
+}
+
+/// Every file under `dir` with its bytes, by relative path.
+pub fn tree_bytes(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.insert(
+                    p.strip_prefix(dir).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                );
+            }
+        }
+    }
+    out
+}
+
+/// What a recording holds: entity paths and timeline names of its data (not blueprint) chunks.
+#[derive(Debug, Default)]
+pub struct RrdContents {
+    pub entity_paths: std::collections::BTreeSet<String>,
+    pub timelines: std::collections::BTreeSet<String>,
+    pub num_chunks: usize,
+    pub has_blueprint: bool,
+}
+
+/// Decodes an `.rrd` file with Rerun's own decoder.
+pub fn read_rrd(path: &Path) -> RrdContents {
+    let file = std::fs::File::open(path).expect("recording exists");
+    let decoder = re_log_encoding::Decoder::<re_log_types::LogMsg>::decode_eager(
+        std::io::BufReader::new(file),
+    )
+    .expect("valid rrd header");
+    let mut out = RrdContents::default();
+    for msg in decoder {
+        let msg = msg.expect("decodable message");
+        if let re_log_types::LogMsg::ArrowMsg(store, arrow) = &msg {
+            if !store.is_recording() {
+                out.has_blueprint = true;
+                continue;
+            }
+            let chunk = re_chunk::Chunk::from_arrow_msg(arrow).expect("decodable chunk");
+            out.entity_paths.insert(chunk.entity_path().to_string());
+            out.timelines
+                .extend(chunk.timelines().keys().map(|t| t.to_string()));
+            out.num_chunks += 1;
+        }
+    }
+    out
+}
