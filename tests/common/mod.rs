@@ -75,8 +75,25 @@ pub struct RrdContents {
     pub has_blueprint: bool,
 }
 
-/// Decodes an `.rrd` file with Rerun's own decoder.
+/// Decodes an `.rrd` file with Rerun's own decoder; where the `rerun` CLI of rerun-sdk is
+/// installed (CI installs it), also requires `rerun rrd verify` to pass.
 pub fn read_rrd(path: &Path) -> RrdContents {
+    match std::process::Command::new("rerun")
+        .args(["rrd", "verify"])
+        .arg(path)
+        .output()
+    {
+        Ok(out) => assert!(
+            out.status.success(),
+            "rerun rrd verify failed on {}: {}",
+            path.display(),
+            String::from_utf8_lossy(&out.stderr)
+        ),
+        Err(_) => eprintln!(
+            "NOTICE: `rerun` CLI not installed; checking {} with the Rust decoder only",
+            path.display()
+        ),
+    }
     let file = std::fs::File::open(path).expect("recording exists");
     let decoder = re_log_encoding::Decoder::<re_log_types::LogMsg>::decode_eager(
         std::io::BufReader::new(file),

@@ -1,0 +1,439 @@
+//! Perception: Transporter keypoints (Kulkarni et al. 2019) as V-CDN uses them.
+//!
+//! Two CNNs share one body of five blocks (conv, BatchNorm, LeakyReLU 0.2):
+//! `k7 s1 (3->nf)`, `k5 s1 (nf->nf)`, `k4 s2 (nf->2nf)`, `k3 s1 (2nf->2nf)`, `k4 s2 (2nf->4nf)`,
+//! taking a 64x64 image to a 16x16 map. The feature extractor's map is `F`; the keypoint
+//! detector adds a 1x1 conv to `K` heatmap logits `h_k`, and each keypoint is the expected
+//! position under a spatial softmax:
+//!
+//! `p_k = sum_ij softmax(h_k)_ij (x_j, y_i)`, with `x`, `y` = linspace(-1, 1) along columns, rows.
+//!
+//! Keypoints become Gaussian heatmaps `H_k(u) = exp(-|u - p_k|^2 inv_std^2)`, summed over `k`.
+//! Transport moves the target's features at its keypoints into the source's feature map:
+//!
+//! `F_mix = F_src (1 - H_src) (1 - H_tgt) + H_tgt F_tgt`,
+//!
+//! and the refiner (`convT k4 s2`, `conv k3`, `convT k4 s2`, `conv k5`, `conv k7`, linear
+//! output) decodes `F_mix` into the target image. Loss: `10 * MSE(reconstruction, target)`.
+//!
+//! Parameter names are the reference's (`feature_extractor.model.0.weight`, ...,
+//! `keypoint_predictor.model.15.bias`, `keypoint_predictor.integrater.pos_x`,
+//! `refiner.model.12.bias`), so the released checkpoints load unchanged.
+
+use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::{BatchNorm, BatchNormConfig, Init, ModuleT, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use super::conv;
+
+/// Architecture of a Transporter.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PerceptionConfig {
+    /// Number of keypoints `K`.
+    pub num_keypoints: usize,
+    /// Base width `nf` of the CNNs.
+    pub nf: usize,
+    /// Inverse standard deviation of the Gaussian heatmaps (in [-1, 1] units).
+    pub inv_std: f64,
+    /// Side of the square model input in pixels (64 in the reference).
+    pub image_size: usize,
+}
+
+impl PerceptionConfig {
+    /// The reference's Multi-Body (Ball) model.
+    pub fn ball() -> Self {
+        PerceptionConfig {
+            num_keypoints: 5,
+            nf: 16,
+            inv_std: 10.0,
+            image_size: 64,
+        }
+    }
+
+    /// The reference's Fabric (Cloth) model.
+    pub fn cloth() -> Self {
+        PerceptionConfig {
+            num_keypoints: 10,
+            nf: 32,
+            inv_std: 10.0,
+            image_size: 64,
+        }
+    }
+
+    /// Side of the feature map and heatmaps (`image_size / 4`).
+    pub fn map_size(&self) -> usize {
+        self.image_size / 4
+    }
+
+    /// Checks the configuration.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.num_keypoints == 0 || self.nf == 0 {
+            return Err(format!(
+                "num_keypoints and nf must be positive, got {} and {}",
+                self.num_keypoints, self.nf
+            ));
+        }
+        if self.image_size < 8 || self.image_size % 4 != 0 {
+            return Err(format!(
+                "image_size must be a multiple of 4 and at least 8, got {}",
+                self.image_size
+            ));
+        }
+        if !(self.inv_std.is_finite() && self.inv_std > 0.0) {
+            return Err(format!("inv_std must be positive, got {}", self.inv_std));
+        }
+        Ok(())
+    }
+}
+
+const BN_EPS: f64 = 1e-5;
+const LEAKY_SLOPE: f64 = 0.2;
+
+/// `max(x, 0.2 x)`.
+pub fn leaky_relu(x: &Tensor) -> Result<Tensor> {
+    x.maximum(&(x * LEAKY_SLOPE)?)
+}
+
+/// One convolution (plain or transposed) with its parameters.
+#[derive(Debug, Clone)]
+pub struct Conv {
+    pub weight: Tensor,
+    pub bias: Tensor,
+    pub stride: usize,
+    pub padding: usize,
+    pub transposed: bool,
+}
+
+impl Conv {
+    /// Loads or initialises `{prefix}.weight` and `{prefix}.bias` (PyTorch's default
+    /// uniform initialisation bound `1 / sqrt(fan_in)`).
+    pub fn new(
+        vb: VarBuilder,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        transposed: bool,
+    ) -> Result<Self> {
+        let padding = if k == 4 { 1 } else { (k - 1) / 2 };
+        let (shape, fan_in) = if transposed {
+            ((cin, cout, k, k), cout * k * k)
+        } else {
+            ((cout, cin, k, k), cin * k * k)
+        };
+        let bound = 1.0 / (fan_in as f64).sqrt();
+        let init = Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
+        let weight = vb.get_with_hints(shape, "weight", init)?;
+        let bias = vb.get_with_hints(cout, "bias", init)?;
+        Ok(Conv {
+            weight,
+            bias,
+            stride,
+            padding,
+            transposed,
+        })
+    }
+}
+
+impl Module for Conv {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.transposed {
+            conv::conv_transpose2d(x, &self.weight, Some(&self.bias), self.stride, self.padding)
+        } else {
+            conv::conv2d(x, &self.weight, Some(&self.bias), self.stride, self.padding)
+        }
+    }
+}
+
+/// Conv, BatchNorm, LeakyReLU: modules `{2i}` and `{2i+1}` of a reference `nn.Sequential`.
+#[derive(Debug, Clone)]
+pub struct ConvBlock {
+    pub conv: Conv,
+    pub norm: BatchNorm,
+}
+
+impl ConvBlock {
+    fn new(
+        vb: &VarBuilder,
+        index: usize,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        transposed: bool,
+    ) -> Result<Self> {
+        let conv = Conv::new(vb.pp(index), cin, cout, k, stride, transposed)?;
+        let cfg = BatchNormConfig {
+            eps: BN_EPS,
+            remove_mean: true,
+            affine: true,
+            momentum: 0.1,
+        };
+        let norm = candle_nn::batch_norm(cout, cfg, vb.pp(index + 1))?;
+        Ok(ConvBlock { conv, norm })
+    }
+
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        leaky_relu(&self.norm.forward_t(&self.conv.forward(x)?, train)?)
+    }
+}
+
+/// The shared CNN body: 64x64x3 -> 16x16x4nf.
+#[derive(Debug, Clone)]
+pub struct Encoder {
+    pub blocks: Vec<ConvBlock>,
+}
+
+impl Encoder {
+    /// Builds `{vb}.model.{0,1,3,4,...,12,13}`.
+    pub fn new(vb: &VarBuilder, nf: usize) -> Result<Self> {
+        let specs = [
+            (3, nf, 7, 1),
+            (nf, nf, 5, 1),
+            (nf, 2 * nf, 4, 2),
+            (2 * nf, 2 * nf, 3, 1),
+            (2 * nf, 4 * nf, 4, 2),
+        ];
+        let blocks = specs
+            .iter()
+            .enumerate()
+            .map(|(i, &(cin, cout, k, s))| ConvBlock::new(vb, 3 * i, cin, cout, k, s, false))
+            .collect::<Result<_>>()?;
+        Ok(Encoder { blocks })
+    }
+
+    /// `[B, 3, S, S] -> [B, 4nf, S/4, S/4]`.
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.blocks
+            .iter()
+            .try_fold(x.clone(), |h, b| b.forward_t(&h, train))
+    }
+}
+
+/// Heatmap logits and their spatial-softmax expectation.
+#[derive(Debug, Clone)]
+pub struct KeypointDetector {
+    pub encoder: Encoder,
+    pub head: Conv,
+    /// `[h*w]` x coordinate of every heatmap cell (row-major), linspace(-1, 1) along columns.
+    pub pos_x: Tensor,
+    /// `[h*w]` y coordinate of every heatmap cell, linspace(-1, 1) along rows.
+    pub pos_y: Tensor,
+}
+
+/// The reference's `integrater.pos_x` and `pos_y` buffers for an `n x n` map.
+pub fn position_grid(n: usize, device: &Device) -> Result<(Tensor, Tensor)> {
+    let lin: Vec<f32> = (0..n)
+        .map(|i| {
+            if n == 1 {
+                0.0
+            } else {
+                -1.0 + 2.0 * i as f32 / (n - 1) as f32
+            }
+        })
+        .collect();
+    let xs: Vec<f32> = (0..n * n).map(|k| lin[k % n]).collect();
+    let ys: Vec<f32> = (0..n * n).map(|k| lin[k / n]).collect();
+    Ok((
+        Tensor::from_vec(xs, n * n, device)?,
+        Tensor::from_vec(ys, n * n, device)?,
+    ))
+}
+
+impl KeypointDetector {
+    fn new(vb: &VarBuilder, cfg: &PerceptionConfig) -> Result<Self> {
+        let encoder = Encoder::new(&vb.pp("model"), cfg.nf)?;
+        let head = Conv::new(
+            vb.pp("model").pp(15),
+            4 * cfg.nf,
+            cfg.num_keypoints,
+            1,
+            1,
+            false,
+        )?;
+        let cells = cfg.map_size() * cfg.map_size();
+        let grid = vb.pp("integrater");
+        let (pos_x, pos_y) = if grid.contains_tensor("pos_x") {
+            (grid.get(cells, "pos_x")?, grid.get(cells, "pos_y")?)
+        } else {
+            position_grid(cfg.map_size(), vb.device())?
+        };
+        Ok(KeypointDetector {
+            encoder,
+            head,
+            pos_x,
+            pos_y,
+        })
+    }
+
+    /// Heatmap logits `[B, K, h, w]`.
+    pub fn heatmap_logits(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.head.forward(&self.encoder.forward_t(x, train)?)
+    }
+
+    /// Keypoints `[B, K, 2]` (x, y in [-1, 1]) and the softmax heatmaps `[B, K, h*w]`.
+    pub fn keypoints_and_softmax(&self, x: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
+        let logits = self.heatmap_logits(x, train)?;
+        let (b, k, h, w) = logits.dims4()?;
+        let prob = candle_nn::ops::softmax(&logits.reshape((b, k, h * w))?, D::Minus1)?;
+        let kx = prob.broadcast_mul(&self.pos_x)?.sum_keepdim(D::Minus1)?;
+        let ky = prob.broadcast_mul(&self.pos_y)?.sum_keepdim(D::Minus1)?;
+        Ok((Tensor::cat(&[kx, ky], D::Minus1)?, prob))
+    }
+}
+
+/// The whole Transporter.
+#[derive(Debug, Clone)]
+pub struct Transporter {
+    pub config: PerceptionConfig,
+    pub feature_extractor: Encoder,
+    pub keypoint_predictor: KeypointDetector,
+    pub refiner_blocks: Vec<ConvBlock>,
+    pub refiner_out: Conv,
+    /// `[h]` linspace(-1, 1), for the Gaussian heatmaps.
+    grid: Tensor,
+}
+
+impl Transporter {
+    /// Builds the network; `vb` either holds the weights (inference) or backs a `VarMap` (training).
+    pub fn new(config: PerceptionConfig, vb: VarBuilder) -> Result<Self> {
+        config.validate().map_err(candle_core::Error::Msg)?;
+        let nf = config.nf;
+        let feature_extractor = Encoder::new(&vb.pp("feature_extractor").pp("model"), nf)?;
+        let keypoint_predictor = KeypointDetector::new(&vb.pp("keypoint_predictor"), &config)?;
+        let rvb = vb.pp("refiner").pp("model");
+        let refiner_blocks = vec![
+            ConvBlock::new(&rvb, 0, 4 * nf, 4 * nf, 4, 2, true)?,
+            ConvBlock::new(&rvb, 3, 4 * nf, 2 * nf, 3, 1, false)?,
+            ConvBlock::new(&rvb, 6, 2 * nf, 2 * nf, 4, 2, true)?,
+            ConvBlock::new(&rvb, 9, 2 * nf, nf, 5, 1, false)?,
+        ];
+        let refiner_out = Conv::new(rvb.pp(12), nf, 3, 7, 1, false)?;
+        let n = config.map_size();
+        let (lin, _) = position_grid(n, vb.device())?;
+        let grid = lin.narrow(0, 0, n)?;
+        Ok(Transporter {
+            config,
+            feature_extractor,
+            keypoint_predictor,
+            refiner_blocks,
+            refiner_out,
+            grid,
+        })
+    }
+
+    /// Keypoints `[B, K, 2]` of preprocessed images `[B, 3, S, S]` (evaluation mode).
+    pub fn keypoints(&self, images: &Tensor) -> Result<Tensor> {
+        Ok(self
+            .keypoint_predictor
+            .keypoints_and_softmax(images, false)?
+            .0)
+    }
+
+    /// Gaussian heatmaps `[B, K, h, w]` of keypoints `[B, K, 2]`.
+    pub fn gaussian_heatmaps(&self, keypoints: &Tensor) -> Result<Tensor> {
+        let (b, k, _) = keypoints.dims3()?;
+        let n = self.config.map_size();
+        let mu_x = keypoints.narrow(2, 0, 1)?.reshape((b, k, 1, 1))?;
+        let mu_y = keypoints.narrow(2, 1, 1)?.reshape((b, k, 1, 1))?;
+        let gx = self
+            .grid
+            .reshape((1, 1, 1, n))?
+            .broadcast_sub(&mu_x)?
+            .sqr()?;
+        let gy = self
+            .grid
+            .reshape((1, 1, n, 1))?
+            .broadcast_sub(&mu_y)?
+            .sqr()?;
+        let dist = (gx.broadcast_add(&gy)? * (self.config.inv_std * self.config.inv_std))?;
+        dist.neg()?.exp()
+    }
+
+    /// Decodes mixed features `[B, 4nf, h, w]` into an image `[B, 3, S, S]`.
+    pub fn refine(&self, features: &Tensor, train: bool) -> Result<Tensor> {
+        let h = self
+            .refiner_blocks
+            .iter()
+            .try_fold(features.clone(), |h, b| b.forward_t(&h, train))?;
+        self.refiner_out.forward(&h)
+    }
+
+    /// Reconstructs `target` from `source` (both `[B, 3, S, S]`): features and keypoints of both
+    /// images are computed in one batch, as the reference does (BatchNorm sees both).
+    /// Returns the reconstruction and the keypoints of source and target.
+    pub fn reconstruct(
+        &self,
+        source: &Tensor,
+        target: &Tensor,
+        train: bool,
+    ) -> Result<Reconstruction> {
+        let b = source.dim(0)?;
+        let both = Tensor::cat(&[source, target], 0)?;
+        let features = self.feature_extractor.forward_t(&both, train)?;
+        let (keypoints, _) = self
+            .keypoint_predictor
+            .keypoints_and_softmax(&both, train)?;
+        let heat = self.gaussian_heatmaps(&keypoints)?.sum_keepdim(1)?;
+        let (f_src, f_tgt) = (features.narrow(0, 0, b)?, features.narrow(0, b, b)?);
+        let (h_src, h_tgt) = (heat.narrow(0, 0, b)?, heat.narrow(0, b, b)?);
+        let keep = h_src
+            .affine(-1.0, 1.0)?
+            .broadcast_mul(&h_tgt.affine(-1.0, 1.0)?)?;
+        let mixed = (f_src.broadcast_mul(&keep)? + f_tgt.broadcast_mul(&h_tgt)?)?;
+        let output = self.refine(&mixed, train)?;
+        Ok(Reconstruction {
+            output,
+            source_keypoints: keypoints.narrow(0, 0, b)?,
+            target_keypoints: keypoints.narrow(0, b, b)?,
+        })
+    }
+
+    /// The reference loss, `10 * MSE(reconstruction, target)`.
+    pub fn loss(output: &Tensor, target: &Tensor) -> Result<Tensor> {
+        (output - target)?.sqr()?.mean_all()? * 10.0
+    }
+}
+
+/// What [`Transporter::reconstruct`] returns.
+#[derive(Debug, Clone)]
+pub struct Reconstruction {
+    /// `[B, 3, S, S]`.
+    pub output: Tensor,
+    /// `[B, K, 2]`.
+    pub source_keypoints: Tensor,
+    /// `[B, K, 2]`.
+    pub target_keypoints: Tensor,
+}
+
+/// Turns frames into model input `[B, 3, S, S]`: antialiased bilinear resize to `size`
+/// (a triangle filter whose support widens with the downscale factor, like PIL's bilinear),
+/// then `(v / 255 - 0.5) / 0.5`.
+pub fn preprocess(frames: &[image::RgbImage], size: usize, device: &Device) -> Result<Tensor> {
+    let plane = size * size;
+    let mut data = vec![0f32; frames.len() * 3 * plane];
+    for (f, frame) in frames.iter().enumerate() {
+        let resized;
+        let img = if frame.dimensions() == (size as u32, size as u32) {
+            frame
+        } else {
+            resized = image::imageops::resize(
+                frame,
+                size as u32,
+                size as u32,
+                image::imageops::FilterType::Triangle,
+            );
+            &resized
+        };
+        let base = f * 3 * plane;
+        for (k, px) in img.pixels().enumerate() {
+            for c in 0..3 {
+                data[base + c * plane + k] = (px.0[c] as f32 / 255.0 - 0.5) / 0.5;
+            }
+        }
+    }
+    Tensor::from_vec(data, (frames.len(), 3, size, size), device)?.to_dtype(DType::F32)
+}
