@@ -9,9 +9,11 @@
 pub mod cli;
 pub mod data;
 pub mod error;
+pub mod eval;
 pub mod interrupt;
 pub mod model;
 pub mod sim;
+pub mod train;
 pub mod viz;
 
 pub use error::{Error, Result};

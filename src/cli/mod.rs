@@ -7,6 +7,7 @@ pub mod bench;
 pub mod common;
 pub mod render;
 pub mod simulate;
+pub mod train;
 pub mod view;
 
 /// vcdn: discover the causal structure of physical systems from video (V-CDN), and inspect
@@ -28,6 +29,8 @@ pub enum Command {
     Render(render::RenderArgs),
     /// Show the ground truth of an episode in Rerun (frames, balls, true graph, trails, speeds).
     View(view::ViewArgs),
+    /// Train a module (perception: Transporter keypoints), resumably.
+    Train(train::TrainArgs),
     /// Measure throughput (frames per second of simulate + render + write).
     Bench(bench::BenchArgs),
 }
@@ -39,6 +42,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Simulate(args) => simulate::run(args),
         Command::Render(args) => render::run(args),
         Command::View(args) => view::run(args),
+        Command::Train(args) => train::run(args),
         Command::Bench(args) => bench::run(args),
     }
 }

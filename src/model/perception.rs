@@ -437,3 +437,11 @@ pub fn preprocess(frames: &[image::RgbImage], size: usize, device: &Device) -> R
     }
     Tensor::from_vec(data, (frames.len(), 3, size, size), device)?.to_dtype(DType::F32)
 }
+
+/// Where a keypoint coordinate in [-1, 1] lies across the image, as a fraction in [0, 1] of
+/// its width (or height): the keypoint grid spans the centres of the first and last cells of
+/// the `map_size`-wide heatmap, not the image edges.
+pub fn keypoint_to_image_fraction(p: f64, map_size: usize) -> f64 {
+    let n = map_size as f64;
+    ((p + 1.0) * 0.5 * (n - 1.0) + 0.5) / n
+}

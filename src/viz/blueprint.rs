@@ -31,3 +31,28 @@ pub fn ground_truth() -> Blueprint {
     )
     .with_auto_views(false)
 }
+
+/// A training run: loss curves over the fixed validation pair's images.
+pub fn training() -> Blueprint {
+    Blueprint::new(
+        Vertical::new([
+            TimeSeriesView::new("Loss")
+                .with_contents(["/train/loss", "/train/valid_loss"])
+                .into(),
+            Horizontal::new([
+                Spatial2DView::new("Source")
+                    .with_origin("/train/sample/source")
+                    .into(),
+                Spatial2DView::new("Target and heatmaps")
+                    .with_contents(["/train/sample/target", "/train/sample/heatmaps"])
+                    .into(),
+                Spatial2DView::new("Reconstruction")
+                    .with_origin("/train/sample/reconstruction")
+                    .into(),
+            ])
+            .into(),
+        ])
+        .with_row_shares([1.0, 1.0]),
+    )
+    .with_auto_views(false)
+}

@@ -5,5 +5,6 @@
 pub mod blueprint;
 pub mod episode;
 pub mod paths;
+pub mod perception;
 pub mod recording;
 pub mod style;

@@ -11,6 +11,15 @@
 //! /plots/speed/ball_B            speed of ball B in world units per second (Scalars)
 //! /info/relations                the relation table with parameters (TextDocument, static)
 //! /info/episode                  where the episode came from (TextDocument, static)
+//!
+//! /world/frame/keypoints         detected keypoints (Points2D, one stable colour per keypoint)
+//! /world/frame/keypoint_trails   recent keypoint motion (LineStrips2D)
+//! /world/heatmaps                the keypoint heatmaps, coloured per keypoint (Image)
+//! /reconstruction                the Transporter's reconstruction of the frame from frame 0 (Image)
+//!
+//! /train/loss                    training loss per step (Scalars; timeline `step`)
+//! /train/valid_loss              validation loss (Scalars)
+//! /train/sample/{source,target,reconstruction,heatmaps}  a fixed validation pair (Image)
 //! ```
 //!
 //! Timelines: `frame` (sequence, the frame index) and `sim_time` (duration, `frame * dt`).
@@ -19,6 +28,8 @@
 pub const TIMELINE_FRAME: &str = "frame";
 /// Duration timeline: simulated seconds, `frame * dt`.
 pub const TIMELINE_SIM_TIME: &str = "sim_time";
+/// Sequence timeline of training runs: the optimiser step.
+pub const TIMELINE_STEP: &str = "step";
 
 /// Root of the 2D image-space scene.
 pub const WORLD: &str = "world";
@@ -42,6 +53,21 @@ pub const SPEED: &str = "plots/speed";
 pub const INFO_RELATIONS: &str = "info/relations";
 /// Episode provenance.
 pub const INFO_EPISODE: &str = "info/episode";
+
+/// Detected keypoints over the frame.
+pub const KEYPOINTS: &str = "world/frame/keypoints";
+/// Motion trails of the keypoints.
+pub const KEYPOINT_TRAILS: &str = "world/frame/keypoint_trails";
+/// Keypoint heatmaps (an image of the same size as the frame, beside it).
+pub const HEATMAPS: &str = "world/heatmaps";
+/// Reconstruction of the frame from frame 0 through the keypoints.
+pub const RECONSTRUCTION: &str = "reconstruction";
+/// Training loss.
+pub const TRAIN_LOSS: &str = "train/loss";
+/// Validation loss.
+pub const VALID_LOSS: &str = "train/valid_loss";
+/// Root of the fixed validation pair's images.
+pub const TRAIN_SAMPLE: &str = "train/sample";
 
 /// Entity of ball `b`'s speed series.
 pub fn speed(b: usize) -> String {

@@ -58,3 +58,23 @@ pub fn relation_polyline(
     pts.push(b);
     pts
 }
+
+/// matplotlib's tab10: the colour of keypoint `k` (stable across frames and recordings).
+pub const KEYPOINT_PALETTE: [[u8; 3]; 10] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+    [227, 119, 194],
+    [127, 127, 127],
+    [188, 189, 34],
+    [23, 190, 207],
+];
+
+/// RGBA colour of keypoint `k`.
+pub fn keypoint_rgba(k: usize) -> [u8; 4] {
+    let [r, g, b] = KEYPOINT_PALETTE[k % KEYPOINT_PALETTE.len()];
+    [r, g, b, 255]
+}

@@ -1,0 +1,297 @@
+//! `vcdn train perception`: train a Transporter on a dataset folder, resumably.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context as _};
+use candle_core::{Device, IndexOp};
+use clap::{Args, Subcommand};
+use indicatif::ProgressBar;
+
+use super::common::{progress, RecordingArgs};
+use crate::data::dataset::Dataset;
+use crate::model::perception::{PerceptionConfig, Transporter};
+use crate::train::frames::FrameBank;
+use crate::train::perception::{fixed_pairs, PerceptionRun, PerceptionTrainOptions, TrainObserver};
+use crate::viz::{self, paths, recording::Recording};
+
+/// Arguments of `vcdn train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    #[command(subcommand)]
+    pub what: TrainWhat,
+}
+
+/// What to train.
+#[derive(Debug, Subcommand)]
+pub enum TrainWhat {
+    /// The perception module (Transporter keypoints).
+    Perception(TrainPerceptionArgs),
+}
+
+/// Arguments of `vcdn train perception`.
+#[derive(Debug, Args)]
+pub struct TrainPerceptionArgs {
+    /// Dataset folder (vcdn or reference layout; `train/` + `valid/`, or flat with the last 5%
+    /// of episodes held out).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Checkpoint folder to write (and to resume from with --resume).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Total optimiser steps.
+    #[arg(long, default_value_t = 5000)]
+    pub steps: usize,
+    /// Pairs per step.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Seed of initialisation and batch sampling.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Number of keypoints.
+    #[arg(long, default_value_t = 5)]
+    pub keypoints: usize,
+    /// Base width of the CNNs.
+    #[arg(long, default_value_t = 16)]
+    pub nf: usize,
+    /// Inverse standard deviation of the Gaussian heatmaps.
+    #[arg(long, default_value_t = 10.0)]
+    pub inv_std: f64,
+    /// Model input size in pixels.
+    #[arg(long, default_value_t = 64)]
+    pub image_size: usize,
+    /// Frames kept in memory per episode (evenly spaced; default: all).
+    #[arg(long)]
+    pub frames_per_episode: Option<usize>,
+    /// Validate every this many steps.
+    #[arg(long, default_value_t = 250)]
+    pub valid_every: usize,
+    /// Checkpoint every this many steps (and every 10 minutes, at the end and on Ctrl-C).
+    #[arg(long, default_value_t = 250)]
+    pub checkpoint_every: usize,
+    /// Fixed validation pairs.
+    #[arg(long, default_value_t = 64)]
+    pub valid_pairs: usize,
+    /// Continue the run saved in --out (its options are kept; --steps may extend it).
+    #[arg(long)]
+    pub resume: bool,
+    #[command(flatten)]
+    pub recording: RecordingArgs,
+}
+
+/// Runs `vcdn train`.
+pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    match args.what {
+        TrainWhat::Perception(a) => perception(a),
+    }
+}
+
+struct Observer {
+    bar: ProgressBar,
+    rec: Option<Recording>,
+    sample: Option<(candle_core::Tensor, candle_core::Tensor)>,
+    error: Option<anyhow::Error>,
+}
+
+impl Observer {
+    fn log_validation(
+        &mut self,
+        step: usize,
+        valid_loss: f64,
+        model: &Transporter,
+    ) -> anyhow::Result<()> {
+        let Some(rec) = &self.rec else { return Ok(()) };
+        let rec = &rec.rec;
+        rec.set_time_sequence(paths::TIMELINE_STEP, step as i64);
+        rec.log(paths::VALID_LOSS, &rerun::Scalars::single(valid_loss))?;
+        if let Some((s, t)) = &self.sample {
+            let out = model.reconstruct(s, t, false)?;
+            let size = model.config.image_size as u32;
+            let kp = out.target_keypoints.i(0)?;
+            let heat = model.gaussian_heatmaps(&kp.unsqueeze(0)?)?.i(0)?;
+            viz::perception::log_rgb(
+                rec,
+                &format!("{}/source", paths::TRAIN_SAMPLE),
+                &viz::perception::model_image_to_rgb(&s.i(0)?)?,
+            )?;
+            viz::perception::log_rgb(
+                rec,
+                &format!("{}/target", paths::TRAIN_SAMPLE),
+                &viz::perception::model_image_to_rgb(&t.i(0)?)?,
+            )?;
+            viz::perception::log_rgb(
+                rec,
+                &format!("{}/reconstruction", paths::TRAIN_SAMPLE),
+                &viz::perception::model_image_to_rgb(&out.output.i(0)?)?,
+            )?;
+            viz::perception::log_rgba(
+                rec,
+                &format!("{}/heatmaps", paths::TRAIN_SAMPLE),
+                &viz::perception::heatmap_image(&heat, size)?,
+            )?;
+        }
+        Ok(())
+    }
+}
+
+impl TrainObserver for Observer {
+    fn on_step(&mut self, step: usize, total: usize, loss: f64) {
+        self.bar.set_length(total as u64);
+        self.bar.set_position(step as u64);
+        self.bar.set_message(format!("loss {loss:.4}"));
+        if let Some(rec) = &self.rec {
+            rec.rec.set_time_sequence(paths::TIMELINE_STEP, step as i64);
+            if let Err(e) = rec
+                .rec
+                .log(paths::TRAIN_LOSS, &rerun::Scalars::single(loss))
+            {
+                self.error.get_or_insert(e.into());
+            }
+        }
+    }
+
+    fn on_validation(&mut self, step: usize, valid_loss: f64, model: &Transporter) {
+        self.bar
+            .println(format!("step {step}: validation loss {valid_loss:.5}"));
+        if let Err(e) = self.log_validation(step, valid_loss, model) {
+            self.error.get_or_insert(e);
+        }
+    }
+}
+
+fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
+    let device = Device::Cpu;
+    let dataset = Dataset::open(&args.data)?;
+    let mut run = if args.resume {
+        let run = PerceptionRun::resume(&args.out, Some(args.steps), &device)
+            .with_context(|| format!("cannot resume from {}", args.out.display()))?;
+        eprintln!(
+            "resuming {} at step {} of {}",
+            args.out.display(),
+            run.adam.step,
+            run.options.steps
+        );
+        run
+    } else {
+        if args
+            .out
+            .join(crate::model::checkpoint::PERCEPTION_FILE)
+            .exists()
+        {
+            bail!(
+                "{} already holds a checkpoint (pass --resume to continue it)",
+                args.out.display()
+            );
+        }
+        let architecture = PerceptionConfig {
+            num_keypoints: args.keypoints,
+            nf: args.nf,
+            inv_std: args.inv_std,
+            image_size: args.image_size,
+        };
+        architecture.validate().map_err(anyhow::Error::msg)?;
+        if args.batch == 0 || args.steps == 0 {
+            bail!("--batch and --steps must be positive");
+        }
+        let options = PerceptionTrainOptions {
+            architecture,
+            steps: args.steps,
+            batch: args.batch,
+            lr: args.lr,
+            seed: args.seed,
+            valid_every: args.valid_every,
+            checkpoint_every: args.checkpoint_every,
+            valid_pairs: args.valid_pairs,
+        };
+        let mut run = PerceptionRun::new(&args.out, options, &device)?;
+        run.record.insert(
+            "command".into(),
+            std::env::args().collect::<Vec<_>>().join(" ").into(),
+        );
+        run.record.insert(
+            "data".into(),
+            describe_data(&dataset, args.frames_per_episode),
+        );
+        run
+    };
+    let (train_entries, valid_entries) = if dataset.valid.is_empty() {
+        let held = (dataset.train.len() / 20)
+            .max(1)
+            .min(dataset.train.len().saturating_sub(1));
+        let split = dataset.train.len() - held;
+        (
+            dataset.train[..split].to_vec(),
+            dataset.train[split..].to_vec(),
+        )
+    } else {
+        (dataset.train.clone(), dataset.valid.clone())
+    };
+    let size = run.options.architecture.image_size;
+    eprintln!(
+        "loading frames of {} training and {} validation episodes",
+        train_entries.len(),
+        valid_entries.len()
+    );
+    let train = FrameBank::load(&train_entries, size, args.frames_per_episode)?;
+    let valid = FrameBank::load(&valid_entries, size, args.frames_per_episode)?;
+    eprintln!(
+        "{} training frames, {} validation frames",
+        train.len(),
+        valid.len()
+    );
+    let rec = match args.recording.sink(None) {
+        Some(sink) => Some(Recording::open(
+            &sink,
+            "train perception",
+            viz::blueprint::training(),
+        )?),
+        None => None,
+    };
+    let sample = fixed_pairs(&valid, 1, 7)
+        .first()
+        .map(|&(s, t)| (valid.batch(&[s], &device), valid.batch(&[t], &device)));
+    let sample = match sample {
+        Some((s, t)) => Some((s?, t?)),
+        None => None,
+    };
+    let mut observer = Observer {
+        bar: progress(run.options.steps as u64, "training"),
+        rec,
+        sample,
+        error: None,
+    };
+    let summary = run.train(&train, &valid, &mut observer, &device)?;
+    observer.bar.finish_and_clear();
+    if let Some(e) = observer.error.take() {
+        return Err(e.context("training finished, but the recording failed"));
+    }
+    if let Some(rec) = observer.rec.take() {
+        rec.finish()?;
+    }
+    eprintln!(
+        "{} at step {} of {}: train loss {:.5}, validation loss {}, {:.0} s of training; checkpoint in {}",
+        if summary.interrupted { "stopped" } else { "finished" },
+        summary.steps_done,
+        run.options.steps,
+        summary.last_train_loss,
+        summary.last_valid_loss.map_or("-".into(), |v| format!("{v:.5}")),
+        summary.train_secs,
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn describe_data(dataset: &Dataset, frames_per_episode: Option<usize>) -> serde_json::Value {
+    let manifest = std::fs::read(dataset.root.join("manifest.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok());
+    serde_json::json!({
+        "root": dataset.root.display().to_string(),
+        "train_episodes": dataset.train.len(),
+        "valid_episodes": dataset.valid.len(),
+        "frames_per_episode": frames_per_episode,
+        "manifest": manifest,
+    })
+}

@@ -1,0 +1,3 @@
+//! Evaluation against ground truth: keypoint-to-object matching and metrics.
+
+pub mod keypoints;

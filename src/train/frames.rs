@@ -1,0 +1,128 @@
+//! Frames of a dataset held in memory at model resolution, as bytes (`[3, S, S]` per frame,
+//! channel-major), so that tens of thousands fit and batches are assembled without decoding.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use rayon::prelude::*;
+
+use crate::data::dataset::EpisodeEntry;
+use crate::data::video::{self, Video};
+use crate::error::{Error, Result};
+
+/// Frames of several episodes.
+pub struct FrameBank {
+    pub size: usize,
+    /// `frames[k]` holds `3 * size * size` bytes.
+    pub frames: Vec<Vec<u8>>,
+    /// `(first frame, number of frames)` of each episode.
+    pub episodes: Vec<(usize, usize)>,
+}
+
+/// Resizes an RGB frame to `size` (antialiased bilinear, as [`crate::model::perception::preprocess`])
+/// and lays it out channel-major.
+pub fn frame_bytes(img: &image::RgbImage, size: usize) -> Vec<u8> {
+    let resized;
+    let img = if img.dimensions() == (size as u32, size as u32) {
+        img
+    } else {
+        resized = image::imageops::resize(
+            img,
+            size as u32,
+            size as u32,
+            image::imageops::FilterType::Triangle,
+        );
+        &resized
+    };
+    let plane = size * size;
+    let mut out = vec![0u8; 3 * plane];
+    for (k, px) in img.pixels().enumerate() {
+        for c in 0..3 {
+            out[c * plane + k] = px.0[c];
+        }
+    }
+    out
+}
+
+impl FrameBank {
+    /// Loads up to `max_frames` frames (evenly spaced) of every episode's frame folder.
+    pub fn load(entries: &[EpisodeEntry], size: usize, max_frames: Option<usize>) -> Result<Self> {
+        let per_episode: Vec<Vec<Vec<u8>>> = entries
+            .par_iter()
+            .map(|e| -> Result<Vec<Vec<u8>>> {
+                let files = video::frame_files(&e.frames)?;
+                if files.is_empty() {
+                    return Err(Error::format(&e.frames, "episode has no frames"));
+                }
+                let picked: Vec<&std::path::PathBuf> = match max_frames {
+                    Some(m) if m < files.len() => {
+                        (0..m).map(|k| &files[k * files.len() / m]).collect()
+                    }
+                    _ => files.iter().collect(),
+                };
+                picked
+                    .into_iter()
+                    .map(|f| Ok(frame_bytes(&video::load_image(f)?, size)))
+                    .collect()
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self::from_episodes(per_episode, size))
+    }
+
+    /// Frames of one video as a single episode.
+    pub fn from_video(video: &Video, size: usize) -> Self {
+        let frames = video
+            .frames
+            .par_iter()
+            .map(|f| frame_bytes(f, size))
+            .collect();
+        Self::from_episodes(vec![frames], size)
+    }
+
+    fn from_episodes(per_episode: Vec<Vec<Vec<u8>>>, size: usize) -> Self {
+        let mut frames = Vec::new();
+        let mut episodes = Vec::new();
+        for ep in per_episode {
+            episodes.push((frames.len(), ep.len()));
+            frames.extend(ep);
+        }
+        FrameBank {
+            size,
+            frames,
+            episodes,
+        }
+    }
+
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// Whether there are no frames.
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    /// Model input `[B, 3, S, S]` in [-1, 1] for frame indices `ids`.
+    pub fn batch(&self, ids: &[usize], device: &Device) -> candle_core::Result<Tensor> {
+        let n = 3 * self.size * self.size;
+        let mut data = Vec::with_capacity(ids.len() * n);
+        for &i in ids {
+            data.extend(
+                self.frames[i]
+                    .iter()
+                    .map(|&v| (v as f32 / 255.0 - 0.5) / 0.5),
+            );
+        }
+        Tensor::from_vec(data, (ids.len(), 3, self.size, self.size), device)
+    }
+}
+
+/// Checks that `dir` exists before the (slow) loading starts.
+pub fn require_dir(dir: &Path) -> Result<()> {
+    if dir.is_dir() {
+        Ok(())
+    } else {
+        Err(Error::format(dir, "data folder does not exist"))
+    }
+}

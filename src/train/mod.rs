@@ -1,0 +1,6 @@
+//! Training: optimiser with saved state, in-memory frame banks, resumable training runs.
+//! Reports progress through observer traits, so it never imports the viewer side.
+
+pub mod adam;
+pub mod frames;
+pub mod perception;

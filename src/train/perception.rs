@@ -1,0 +1,392 @@
+//! Training the Transporter: Adam on `10 * MSE(reconstruction, target)`, where each pair is a
+//! random frame of a random episode (source) and another random frame of a random episode
+//! (target), as the reference trains it.
+//!
+//! A run is a checkpoint folder: `perception.safetensors`, `optimizer.safetensors` (Adam's
+//! moments) and `config.json` (architecture, command, data, progress, metrics), all written
+//! atomically at intervals, at the end and on Ctrl-C. `resume` continues from them, with the
+//! same random stream as an uninterrupted run (batches are drawn from a generator seeded by
+//! the run seed and the step number).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::adam::{Adam, AdamConfig};
+use super::frames::FrameBank;
+use crate::error::{Error, Result};
+use crate::model::checkpoint::{self, CheckpointConfig, PerceptionSection, PERCEPTION_FILE};
+use crate::model::perception::{PerceptionConfig, Transporter};
+
+/// File name of the optimizer state inside a checkpoint folder.
+pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+
+/// Everything a perception training run needs.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PerceptionTrainOptions {
+    pub architecture: PerceptionConfig,
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub seed: u64,
+    /// Validation every this many steps (0: only at the end).
+    pub valid_every: usize,
+    /// Checkpoint every this many steps (0: only at the end).
+    pub checkpoint_every: usize,
+    /// Number of fixed validation pairs.
+    pub valid_pairs: usize,
+}
+
+/// What a finished or interrupted run reports.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunSummary {
+    pub steps_done: usize,
+    pub last_train_loss: f64,
+    pub last_valid_loss: Option<f64>,
+    /// Wall-clock seconds spent training, summed over resumed sessions.
+    pub train_secs: f64,
+    pub interrupted: bool,
+}
+
+/// Receives progress; the command line draws it (progress bar, Rerun curves).
+pub trait TrainObserver {
+    /// After every step.
+    fn on_step(&mut self, _step: usize, _total: usize, _loss: f64) {}
+    /// After every validation, with the model to inspect.
+    fn on_validation(&mut self, _step: usize, _valid_loss: f64, _model: &Transporter) {}
+}
+
+/// Parameters that receive gradients (BatchNorm running statistics do not).
+fn trainable(varmap: &VarMap) -> Vec<(String, candle_core::Var)> {
+    let data = varmap.data().lock().expect("var map lock");
+    let mut vars: Vec<(String, candle_core::Var)> = data
+        .iter()
+        .filter(|(k, _)| !k.ends_with("running_mean") && !k.ends_with("running_var"))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    vars
+}
+
+/// Serialises named tensors with metadata into safetensors bytes.
+fn safetensors_bytes(
+    tensors: &HashMap<String, Tensor>,
+    metadata: HashMap<String, String>,
+) -> Result<Vec<u8>> {
+    let mut sorted: Vec<(&String, &Tensor)> = tensors.iter().collect();
+    sorted.sort_by(|a, b| a.0.cmp(b.0));
+    safetensors::serialize(sorted, Some(metadata))
+        .map_err(|e| Error::invalid(format!("cannot serialise tensors: {e}")))
+}
+
+/// The weights of `model`/`varmap` in the reference's layout: parameters, BatchNorm
+/// statistics, `num_batches_tracked` and the position grids, with architecture metadata.
+pub fn perception_tensors(
+    varmap: &VarMap,
+    model: &Transporter,
+    step: usize,
+) -> Result<HashMap<String, Tensor>> {
+    let mut out: HashMap<String, Tensor> = varmap
+        .data()
+        .lock()
+        .expect("var map lock")
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    out.insert(
+        "keypoint_predictor.integrater.pos_x".into(),
+        model.keypoint_predictor.pos_x.clone(),
+    );
+    out.insert(
+        "keypoint_predictor.integrater.pos_y".into(),
+        model.keypoint_predictor.pos_y.clone(),
+    );
+    let tracked: Vec<String> = out
+        .keys()
+        .filter_map(|k| {
+            k.strip_suffix(".running_mean")
+                .map(|p| format!("{p}.num_batches_tracked"))
+        })
+        .collect();
+    for key in tracked {
+        let t =
+            Tensor::new(&[step as i64], &Device::Cpu).map_err(|e| Error::invalid(e.to_string()))?;
+        out.insert(key, t);
+    }
+    Ok(out)
+}
+
+fn metadata(cfg: &PerceptionConfig, step: usize) -> HashMap<String, String> {
+    HashMap::from([
+        ("n_kp".to_string(), cfg.num_keypoints.to_string()),
+        ("nf_hidden_kp".to_string(), cfg.nf.to_string()),
+        ("inv_std".to_string(), cfg.inv_std.to_string()),
+        ("image_size".to_string(), cfg.image_size.to_string()),
+        ("step".to_string(), step.to_string()),
+        ("source".to_string(), format!("vcdn {} perception checkpoint", env!("CARGO_PKG_VERSION"))),
+        ("layout".to_string(), "PyTorch names and layouts: Conv2d weight [out,in,kh,kw], ConvTranspose2d weight [in,out,kh,kw]".to_string()),
+    ])
+}
+
+/// A training run in progress.
+pub struct PerceptionRun {
+    pub out: PathBuf,
+    pub options: PerceptionTrainOptions,
+    pub varmap: VarMap,
+    pub model: Transporter,
+    pub adam: Adam,
+    /// Free-form description stored in `config.json` (command, data, ...).
+    pub record: serde_json::Map<String, serde_json::Value>,
+    pub train_secs: f64,
+}
+
+impl PerceptionRun {
+    /// A fresh run writing into `out`.
+    pub fn new(out: &Path, options: PerceptionTrainOptions, device: &Device) -> Result<Self> {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let model = Transporter::new(options.architecture, vb)
+            .map_err(|e| Error::invalid(e.to_string()))?;
+        let adam = Adam::new(
+            trainable(&varmap),
+            AdamConfig {
+                lr: options.lr,
+                ..Default::default()
+            },
+        )
+        .map_err(|e| Error::invalid(e.to_string()))?;
+        Ok(PerceptionRun {
+            out: out.into(),
+            options,
+            varmap,
+            model,
+            adam,
+            record: Default::default(),
+            train_secs: 0.0,
+        })
+    }
+
+    /// Continues the run saved in `out`; `steps` (when given) replaces the planned total.
+    pub fn resume(out: &Path, steps: Option<usize>, device: &Device) -> Result<Self> {
+        let cfg = CheckpointConfig::read(out)?;
+        let section = cfg.perception.ok_or_else(|| {
+            Error::format(out.join("config.json"), "no perception section to resume")
+        })?;
+        let options: PerceptionTrainOptions =
+            serde_json::from_value(section.record.get("training").cloned().ok_or_else(|| {
+                Error::format(out.join("config.json"), "no training options to resume")
+            })?)
+            .map_err(|e| {
+                Error::format(out.join("config.json"), format!("training options: {e}"))
+            })?;
+        let mut run = Self::new(out, options, device)?;
+        if let Some(s) = steps {
+            run.options.steps = s;
+        }
+        let weights = out.join(PERCEPTION_FILE);
+        let (tensors, meta) = checkpoint::read_safetensors(&weights)?;
+        {
+            let data = run.varmap.data().lock().expect("var map lock");
+            for (name, var) in data.iter() {
+                let t = tensors
+                    .get(name)
+                    .ok_or_else(|| Error::format(&weights, format!("missing tensor {name}")))?;
+                if t.dims() != var.dims() {
+                    return Err(Error::format(
+                        &weights,
+                        format!(
+                            "tensor {name} has shape {:?}, the model needs {:?}",
+                            t.dims(),
+                            var.dims()
+                        ),
+                    ));
+                }
+                var.set(t)
+                    .map_err(|e| Error::format(&weights, e.to_string()))?;
+            }
+        }
+        let opt_path = out.join(OPTIMIZER_FILE);
+        let (state, opt_meta) = checkpoint::read_safetensors(&opt_path)?;
+        let step: usize = opt_meta
+            .get("step")
+            .and_then(|s| s.parse().ok())
+            .ok_or_else(|| Error::format(&opt_path, "no step count"))?;
+        if meta.get("step").map(String::as_str) != Some(step.to_string().as_str()) {
+            return Err(Error::format(
+                &weights,
+                format!(
+                    "weights and optimizer state are from different steps ({:?} vs {step})",
+                    meta.get("step")
+                ),
+            ));
+        }
+        run.adam
+            .load_state(&state, step)
+            .map_err(|m| Error::format(&opt_path, m))?;
+        run.record = section.record;
+        run.train_secs = run
+            .record
+            .get("summary")
+            .and_then(|s| s.get("train_secs"))
+            .and_then(|v| v.as_f64())
+            .unwrap_or(0.0);
+        Ok(run)
+    }
+
+    /// Writes weights, optimizer state and `config.json` (with `extra` merged into the record).
+    pub fn save(&mut self, summary: &RunSummary) -> Result<()> {
+        std::fs::create_dir_all(&self.out).map_err(|e| Error::io(&self.out, e))?;
+        let step = self.adam.step;
+        let meta = metadata(&self.options.architecture, step);
+        let opt_bytes = safetensors_bytes(
+            &self.adam.state(),
+            HashMap::from([("step".to_string(), step.to_string())]),
+        )?;
+        checkpoint::write_atomic(&self.out.join(OPTIMIZER_FILE), &opt_bytes)?;
+        let weights = perception_tensors(&self.varmap, &self.model, step)?;
+        checkpoint::write_atomic(
+            &self.out.join(PERCEPTION_FILE),
+            &safetensors_bytes(&weights, meta)?,
+        )?;
+        let mut cfg = CheckpointConfig::read(&self.out).unwrap_or_default();
+        self.record.insert(
+            "training".into(),
+            serde_json::to_value(&self.options).expect("options serialise"),
+        );
+        self.record.insert(
+            "summary".into(),
+            serde_json::to_value(summary).expect("summary serialises"),
+        );
+        cfg.perception = Some(PerceptionSection {
+            architecture: self.options.architecture,
+            record: self.record.clone(),
+        });
+        cfg.write(&self.out)
+    }
+
+    /// Validation loss over fixed pairs `(source, target)` of `bank` (evaluation mode).
+    pub fn validation_loss(
+        &self,
+        bank: &FrameBank,
+        pairs: &[(usize, usize)],
+        device: &Device,
+    ) -> Result<f64> {
+        let e = |e: candle_core::Error| Error::invalid(format!("validation: {e}"));
+        let mut total = 0.0;
+        for chunk in pairs.chunks(self.options.batch.max(1)) {
+            let src: Vec<usize> = chunk.iter().map(|p| p.0).collect();
+            let tgt: Vec<usize> = chunk.iter().map(|p| p.1).collect();
+            let (s, t) = (
+                bank.batch(&src, device).map_err(e)?,
+                bank.batch(&tgt, device).map_err(e)?,
+            );
+            let rec = self.model.reconstruct(&s, &t, false).map_err(e)?;
+            let loss = Transporter::loss(&rec.output, &t)
+                .map_err(e)?
+                .to_scalar::<f32>()
+                .map_err(e)?;
+            total += loss as f64 * chunk.len() as f64;
+        }
+        Ok(total / pairs.len().max(1) as f64)
+    }
+
+    /// Trains until `options.steps`, `Ctrl-C`, or an error; checkpoints as configured.
+    pub fn train(
+        &mut self,
+        train: &FrameBank,
+        valid: &FrameBank,
+        observer: &mut dyn TrainObserver,
+        device: &Device,
+    ) -> Result<RunSummary> {
+        if train.is_empty() {
+            return Err(Error::invalid("no training frames"));
+        }
+        let e = |e: candle_core::Error| Error::invalid(format!("training step: {e}"));
+        let valid_pairs = fixed_pairs(valid, self.options.valid_pairs, self.options.seed ^ 0xA11D);
+        let mut summary = RunSummary {
+            steps_done: self.adam.step,
+            last_train_loss: f64::NAN,
+            last_valid_loss: None,
+            train_secs: self.train_secs,
+            interrupted: false,
+        };
+        let mut since_save = Instant::now();
+        let mut clock = Instant::now();
+        while self.adam.step < self.options.steps {
+            if crate::interrupt::interrupted() {
+                summary.interrupted = true;
+                break;
+            }
+            let step = self.adam.step;
+            let mut rng = ChaCha8Rng::seed_from_u64(
+                self.options
+                    .seed
+                    .wrapping_mul(0x9E37_79B9)
+                    .wrapping_add(step as u64),
+            );
+            let src: Vec<usize> = (0..self.options.batch)
+                .map(|_| random_frame(train, &mut rng))
+                .collect();
+            let tgt: Vec<usize> = (0..self.options.batch)
+                .map(|_| random_frame(train, &mut rng))
+                .collect();
+            let (s, t) = (
+                train.batch(&src, device).map_err(e)?,
+                train.batch(&tgt, device).map_err(e)?,
+            );
+            let rec = self.model.reconstruct(&s, &t, true).map_err(e)?;
+            let loss = Transporter::loss(&rec.output, &t).map_err(e)?;
+            let grads = loss.backward().map_err(e)?;
+            self.adam.step(&grads).map_err(e)?;
+            let loss = loss.to_scalar::<f32>().map_err(e)? as f64;
+            if !loss.is_finite() {
+                return Err(Error::invalid(format!(
+                    "training diverged at step {step}: loss {loss}"
+                )));
+            }
+            summary.last_train_loss = loss;
+            summary.steps_done = self.adam.step;
+            let now = Instant::now();
+            summary.train_secs += (now - clock).as_secs_f64();
+            clock = now;
+            observer.on_step(self.adam.step, self.options.steps, loss);
+            let done = self.adam.step == self.options.steps;
+            let every = |n: usize| n > 0 && self.adam.step % n == 0;
+            if (every(self.options.valid_every) || done) && !valid_pairs.is_empty() {
+                let v = self.validation_loss(valid, &valid_pairs, device)?;
+                summary.last_valid_loss = Some(v);
+                observer.on_validation(self.adam.step, v, &self.model);
+                clock = Instant::now();
+            }
+            if every(self.options.checkpoint_every) || since_save.elapsed().as_secs() > 600 {
+                self.save(&summary)?;
+                since_save = Instant::now();
+                clock = Instant::now();
+            }
+        }
+        self.save(&summary)?;
+        Ok(summary)
+    }
+}
+
+fn random_frame(bank: &FrameBank, rng: &mut impl Rng) -> usize {
+    let (start, len) = bank.episodes[rng.random_range(0..bank.episodes.len())];
+    start + rng.random_range(0..len)
+}
+
+/// `n` reproducible (source, target) pairs of `bank`.
+pub fn fixed_pairs(bank: &FrameBank, n: usize, seed: u64) -> Vec<(usize, usize)> {
+    if bank.is_empty() {
+        return Vec::new();
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| (random_frame(bank, &mut rng), random_frame(bank, &mut rng)))
+        .collect()
+}
