@@ -49,3 +49,31 @@ impl Error {
         Error::Invalid(message.into())
     }
 }
+
+/// A candle error as one line: without the backtrace candle attaches when `RUST_BACKTRACE`
+/// is set, newlines folded.
+pub fn candle_message(e: &candle_core::Error) -> String {
+    let mut e = e;
+    loop {
+        match e {
+            candle_core::Error::WithBacktrace { inner, .. } => e = inner,
+            candle_core::Error::Context { inner, context } => {
+                return format!("{context}: {}", candle_message(inner));
+            }
+            other => {
+                return other
+                    .to_string()
+                    .lines()
+                    .next()
+                    .unwrap_or_default()
+                    .to_string()
+            }
+        }
+    }
+}
+
+impl From<candle_core::Error> for Error {
+    fn from(e: candle_core::Error) -> Self {
+        Error::Invalid(candle_message(&e))
+    }
+}

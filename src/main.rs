@@ -5,8 +5,26 @@ use clap::Parser;
 fn main() {
     let cli = vcdn::cli::Cli::parse();
     if let Err(err) = vcdn::cli::run(cli) {
-        // `{:#}` prints the whole context chain on one line.
-        eprintln!("error: {err:#}");
+        eprintln!("error: {}", one_line(&err));
         std::process::exit(1);
     }
+}
+
+/// The whole context chain on one line; candle errors without their backtraces.
+fn one_line(err: &anyhow::Error) -> String {
+    let parts: Vec<String> = err
+        .chain()
+        .map(|e| match e.downcast_ref::<candle_core::Error>() {
+            Some(c) => vcdn::error::candle_message(c),
+            None => e.to_string(),
+        })
+        .collect();
+    // A context repeats its source's text when it was built with `{e}`; keep the chain short.
+    let mut out: Vec<String> = Vec::new();
+    for p in parts {
+        if !out.last().is_some_and(|prev| prev.contains(&p)) {
+            out.push(p);
+        }
+    }
+    out.join(": ").replace('\n', "; ")
 }

@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 
 pub mod bench;
 pub mod common;
+pub mod keypoints;
 pub mod render;
 pub mod simulate;
 pub mod train;
@@ -29,6 +30,8 @@ pub enum Command {
     Render(render::RenderArgs),
     /// Show the ground truth of an episode in Rerun (frames, balls, true graph, trails, speeds).
     View(view::ViewArgs),
+    /// Detect keypoints on a video with a perception checkpoint (JSON and/or Rerun).
+    Keypoints(keypoints::KeypointsArgs),
     /// Train a module (perception: Transporter keypoints), resumably.
     Train(train::TrainArgs),
     /// Measure throughput (frames per second of simulate + render + write).
@@ -42,6 +45,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Simulate(args) => simulate::run(args),
         Command::Render(args) => render::run(args),
         Command::View(args) => view::run(args),
+        Command::Keypoints(args) => keypoints::run(args),
         Command::Train(args) => train::run(args),
         Command::Bench(args) => bench::run(args),
     }

@@ -219,8 +219,15 @@ pub fn load_perception(path: &Path, device: &Device) -> Result<LoadedPerception>
         .map(|(k, t)| (k, t.to_device(device).unwrap_or(t)))
         .collect();
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
-    let model = Transporter::new(config, vb)
-        .map_err(|e| Error::format(&weights, format!("weights do not fit the model: {e}")))?;
+    let model = Transporter::new(config, vb).map_err(|e| {
+        Error::format(
+            &weights,
+            format!(
+                "weights do not fit the model: {}",
+                crate::error::candle_message(&e)
+            ),
+        )
+    })?;
     Ok(LoadedPerception {
         model,
         config,

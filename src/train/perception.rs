@@ -115,8 +115,7 @@ pub fn perception_tensors(
         })
         .collect();
     for key in tracked {
-        let t =
-            Tensor::new(&[step as i64], &Device::Cpu).map_err(|e| Error::invalid(e.to_string()))?;
+        let t = Tensor::new(&[step as i64], &Device::Cpu).map_err(Error::from)?;
         out.insert(key, t);
     }
     Ok(out)
@@ -151,8 +150,8 @@ impl PerceptionRun {
     pub fn new(out: &Path, options: PerceptionTrainOptions, device: &Device) -> Result<Self> {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-        let model = Transporter::new(options.architecture, vb)
-            .map_err(|e| Error::invalid(e.to_string()))?;
+        let model = Transporter::new(options.architecture, vb).map_err(Error::from)?;
+        seeded_init(&varmap, options.seed)?;
         let adam = Adam::new(
             trainable(&varmap),
             AdamConfig {
@@ -160,7 +159,7 @@ impl PerceptionRun {
                 ..Default::default()
             },
         )
-        .map_err(|e| Error::invalid(e.to_string()))?;
+        .map_err(Error::from)?;
         Ok(PerceptionRun {
             out: out.into(),
             options,
@@ -208,7 +207,7 @@ impl PerceptionRun {
                     ));
                 }
                 var.set(t)
-                    .map_err(|e| Error::format(&weights, e.to_string()))?;
+                    .map_err(|e| Error::format(&weights, crate::error::candle_message(&e)))?;
             }
         }
         let opt_path = out.join(OPTIMIZER_FILE);
@@ -373,6 +372,40 @@ impl PerceptionRun {
         self.save(&summary)?;
         Ok(summary)
     }
+}
+
+/// Re-draws every convolution's parameters from a generator seeded by the run seed and the
+/// parameter's name (candle's own initialisers draw from an unseeded generator), with
+/// PyTorch's default bound `1 / sqrt(fan_in)`, `fan_in = dims[1] * kh * kw` (for this
+/// network's transposed convolutions, whose input and output widths are equal, the same).
+/// BatchNorm parameters keep their constant initialisation.
+fn seeded_init(varmap: &VarMap, seed: u64) -> Result<()> {
+    let data = varmap.data().lock().expect("var map lock");
+    let fan_in = |prefix: &str| -> Option<usize> {
+        let w = data.get(&format!("{prefix}.weight"))?;
+        let d = w.dims();
+        (d.len() == 4).then(|| d[1] * d[2] * d[3])
+    };
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let Some((prefix, _)) = name.rsplit_once('.') else {
+            continue;
+        };
+        let Some(fan) = fan_in(prefix) else { continue };
+        let var = &data[name];
+        let bound = 1.0 / (fan as f64).sqrt();
+        let hash = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+        });
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ hash);
+        let values: Vec<f32> = (0..var.elem_count())
+            .map(|_| rng.random_range(-bound..bound) as f32)
+            .collect();
+        let t = Tensor::from_vec(values, var.shape(), var.device()).map_err(Error::from)?;
+        var.set(&t).map_err(Error::from)?;
+    }
+    Ok(())
 }
 
 fn random_frame(bank: &FrameBank, rng: &mut impl Rng) -> usize {

@@ -56,3 +56,19 @@ pub fn training() -> Blueprint {
     )
     .with_auto_views(false)
 }
+
+/// Keypoints on a video: frame with keypoints, trails and heatmaps | reconstruction from frame 0.
+pub fn keypoints() -> Blueprint {
+    Blueprint::new(
+        Horizontal::new([
+            Spatial2DView::new("Frame, keypoints and heatmaps")
+                .with_origin(paths::WORLD)
+                .into(),
+            Spatial2DView::new("Reconstruction from frame 0")
+                .with_origin(paths::RECONSTRUCTION)
+                .into(),
+        ])
+        .with_column_shares([3.0, 2.0]),
+    )
+    .with_auto_views(false)
+}

@@ -1,0 +1,367 @@
+//! `vcdn train perception` and `vcdn keypoints` end to end, with tiny models.
+
+mod common;
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use common::{assert_clean_failure, read_rrd, run_in};
+
+fn tiny_data(dir: &Path) {
+    let out = run_in(
+        dir,
+        &[
+            "simulate",
+            "--episodes",
+            "4",
+            "--frames",
+            "8",
+            "--size",
+            "32",
+            "--out",
+            "data",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn train(dir: &Path, out: &str, steps: &str, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "train",
+        "perception",
+        "--data",
+        "data",
+        "--out",
+        out,
+        "--steps",
+        steps,
+        "--batch",
+        "2",
+        "--nf",
+        "2",
+        "--image-size",
+        "16",
+        "--keypoints",
+        "3",
+        "--valid-every",
+        "2",
+        "--checkpoint-every",
+        "2",
+        "--valid-pairs",
+        "2",
+    ];
+    args.extend_from_slice(extra);
+    run_in(dir, &args)
+}
+
+fn weights(path: &Path) -> HashMap<String, Vec<f32>> {
+    let (tensors, _) = vcdn::model::checkpoint::read_safetensors(path).unwrap();
+    tensors
+        .into_iter()
+        .filter(|(_, t)| t.dtype() == candle_core::DType::F32)
+        .map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1().unwrap()))
+        .collect()
+}
+
+#[test]
+fn training_writes_a_complete_checkpoint_and_a_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    tiny_data(dir.path());
+    let out = train(dir.path(), "ck", "4", &["--save", "train.rrd"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ck = dir.path().join("ck");
+    for f in [
+        "perception.safetensors",
+        "optimizer.safetensors",
+        "config.json",
+    ] {
+        assert!(ck.join(f).is_file(), "missing {f}");
+    }
+    let cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ck.join("config.json")).unwrap()).unwrap();
+    let p = &cfg["perception"];
+    assert_eq!(p["architecture"]["num_keypoints"], 3);
+    assert_eq!(p["summary"]["steps_done"], 4);
+    assert!(p["command"].as_str().unwrap().contains("train perception"));
+    assert_eq!(p["data"]["train_episodes"], 4);
+    assert!(p["summary"]["last_valid_loss"]
+        .as_f64()
+        .unwrap()
+        .is_finite());
+    // The checkpoint loads as a perception model with the reference's names.
+    let loaded = vcdn::model::checkpoint::load_perception(&ck, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(loaded.config.num_keypoints, 3);
+    assert!(weights(&ck.join("perception.safetensors")).contains_key("refiner.model.12.bias"));
+    let rrd = read_rrd(&dir.path().join("train.rrd"));
+    for path in [
+        "/train/loss",
+        "/train/valid_loss",
+        "/train/sample/reconstruction",
+        "/train/sample/heatmaps",
+    ] {
+        assert!(
+            rrd.entity_paths.contains(path),
+            "missing {path} in {:?}",
+            rrd.entity_paths
+        );
+    }
+}
+
+#[test]
+fn a_resumed_run_continues_where_it_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    tiny_data(dir.path());
+    assert!(train(dir.path(), "straight", "4", &[]).status.success());
+    assert!(train(dir.path(), "split", "2", &[]).status.success());
+    let out = train(dir.path(), "split", "4", &["--resume"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("resuming"));
+    let (a, b) = (
+        weights(&dir.path().join("straight/perception.safetensors")),
+        weights(&dir.path().join("split/perception.safetensors")),
+    );
+    assert_eq!(a.len(), b.len());
+    let worst = a
+        .iter()
+        .map(|(k, v)| {
+            v.iter()
+                .zip(&b[k])
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max)
+        })
+        .fold(0f32, f32::max);
+    assert!(
+        worst < 1e-4,
+        "resumed weights differ from an uninterrupted run by {worst}"
+    );
+    let fresh = weights(&dir.path().join("split/perception.safetensors"));
+    assert_ne!(fresh["refiner.model.12.bias"], vec![0.0; 3]);
+}
+
+#[test]
+fn training_refuses_bad_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    tiny_data(dir.path());
+    assert_clean_failure(
+        &train(dir.path(), "nothing", "2", &["--resume"]),
+        "cannot resume",
+    );
+    assert!(train(dir.path(), "ck", "2", &[]).status.success());
+    assert_clean_failure(
+        &train(dir.path(), "ck", "2", &[]),
+        "already holds a checkpoint",
+    );
+    std::fs::create_dir(dir.path().join("empty")).unwrap();
+    let out = run_in(
+        dir.path(),
+        &["train", "perception", "--data", "empty", "--out", "x"],
+    );
+    assert_clean_failure(&out, "holds no episodes");
+    assert!(!dir.path().join("x").exists());
+}
+
+#[test]
+fn keypoints_are_written_as_json_and_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    tiny_data(dir.path());
+    assert!(train(dir.path(), "ck", "2", &[]).status.success());
+    let out = run_in(
+        dir.path(),
+        &[
+            "keypoints",
+            "--checkpoint",
+            "ck",
+            "--video",
+            "data/0",
+            "--json",
+            "kp.json",
+            "--save",
+            "kp.rrd",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("kp.json")).unwrap()).unwrap();
+    let frames = json["keypoints"].as_array().unwrap();
+    assert_eq!(frames.len(), 8);
+    assert_eq!(frames[0].as_array().unwrap().len(), 3);
+    let kp = &frames[3][1];
+    let (x, px) = (kp["x"].as_f64().unwrap(), kp["x_px"].as_f64().unwrap());
+    assert!((-1.0..=1.0).contains(&x) && (0.0..=32.0).contains(&px));
+    let rrd = read_rrd(&dir.path().join("kp.rrd"));
+    for path in [
+        "/world/frame",
+        "/world/frame/keypoints",
+        "/world/frame/keypoint_trails",
+        "/world/heatmaps",
+        "/reconstruction",
+    ] {
+        assert!(
+            rrd.entity_paths.contains(path),
+            "missing {path} in {:?}",
+            rrd.entity_paths
+        );
+    }
+}
+
+#[test]
+fn reference_checkpoints_run_on_reference_videos() {
+    let Some(reference) = common::reference_dir("keypoints on reference videos") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let golden: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(reference.join("ball/golden_keypoints.json")).unwrap(),
+    )
+    .unwrap();
+    for (env, ext) in [("ball", "png"), ("cloth", "jpg")] {
+        // A short clip of the reference video: its first 3 frames.
+        let clip = dir.path().join(format!("{env}_clip"));
+        std::fs::create_dir(&clip).unwrap();
+        for t in 0..3 {
+            std::fs::copy(
+                reference.join(format!("{env}/demo/0/fig_{t}.{ext}")),
+                clip.join(format!("fig_{t}.{ext}")),
+            )
+            .unwrap();
+        }
+        let ck = reference.join(format!("{env}/perception.safetensors"));
+        let json = format!("{env}.json");
+        let out = run_in(
+            dir.path(),
+            &[
+                "keypoints",
+                "--checkpoint",
+                ck.to_str().unwrap(),
+                "--video",
+                clip.to_str().unwrap(),
+                "--json",
+                &json,
+            ],
+        );
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let ours: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join(&json)).unwrap()).unwrap();
+        assert_eq!(ours["keypoints"].as_array().unwrap().len(), 3);
+        if env == "ball" {
+            for t in 0..3 {
+                for k in 0..5 {
+                    let g = golden["episode0"][t][k].as_array().unwrap();
+                    let o = &ours["keypoints"][t][k];
+                    assert!((o["x"].as_f64().unwrap() - g[0].as_f64().unwrap()).abs() < 0.02);
+                    assert!((o["y"].as_f64().unwrap() - g[1].as_f64().unwrap()).abs() < 0.02);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn bad_checkpoints_and_videos_fail_with_one_line() {
+    let Some(reference) = common::reference_dir("bad checkpoints") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    tiny_data(dir.path());
+    let good = reference.join("ball/perception.safetensors");
+    let (tensors, meta) = vcdn::model::checkpoint::read_safetensors(&good).unwrap();
+    let write = |name: &str, tensors: &HashMap<String, candle_core::Tensor>| {
+        let mut sorted: Vec<_> = tensors.iter().collect();
+        sorted.sort_by(|a, b| a.0.cmp(b.0));
+        std::fs::write(
+            dir.path().join(name),
+            safetensors::serialize(sorted, Some(meta.clone())).unwrap(),
+        )
+        .unwrap();
+    };
+    let mut missing = tensors.clone();
+    missing.remove("refiner.model.9.weight");
+    write("missing.safetensors", &missing);
+    let mut wrong = tensors.clone();
+    wrong.insert(
+        "refiner.model.9.weight".into(),
+        candle_core::Tensor::zeros(
+            (16, 32, 3, 3),
+            candle_core::DType::F32,
+            &candle_core::Device::Cpu,
+        )
+        .unwrap(),
+    );
+    write("wrong.safetensors", &wrong);
+    let bytes = std::fs::read(&good).unwrap();
+    std::fs::write(
+        dir.path().join("truncated.safetensors"),
+        &bytes[..bytes.len() / 2],
+    )
+    .unwrap();
+    std::fs::write(dir.path().join("text.safetensors"), b"hello").unwrap();
+    std::fs::create_dir(dir.path().join("contradicting")).unwrap();
+    std::fs::copy(
+        &good,
+        dir.path().join("contradicting/perception.safetensors"),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("contradicting/config.json"),
+        br#"{"perception": {"architecture": {"num_keypoints": 7, "nf": 16, "inv_std": 10.0, "image_size": 64}}}"#,
+    )
+    .unwrap();
+    for (ck, needle) in [
+        ("missing.safetensors", "refiner.model.9.weight"),
+        ("wrong.safetensors", "[16, 32, 5, 5]"),
+        ("truncated.safetensors", "not a readable safetensors"),
+        ("text.safetensors", "not a readable safetensors"),
+        ("contradicting", "config says 7 keypoints"),
+        ("nowhere", "no such checkpoint"),
+    ] {
+        let out = run_in(
+            dir.path(),
+            &[
+                "keypoints",
+                "--checkpoint",
+                ck,
+                "--video",
+                "data/0",
+                "--json",
+                "kp.json",
+            ],
+        );
+        assert_clean_failure(&out, needle);
+        assert!(!dir.path().join("kp.json").exists());
+    }
+    std::fs::write(dir.path().join("data/0/fig_3.png"), b"broken").unwrap();
+    let out = run_in(
+        dir.path(),
+        &[
+            "keypoints",
+            "--checkpoint",
+            good.to_str().unwrap(),
+            "--video",
+            "data/0",
+            "--json",
+            "kp.json",
+        ],
+    );
+    assert_clean_failure(&out, "fig_3.png");
+    assert!(!dir.path().join("kp.json").exists());
+}
