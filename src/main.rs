@@ -3,6 +3,7 @@
 use clap::Parser;
 
 fn main() {
+    tune_allocator();
     let cli = vcdn::cli::Cli::parse();
     if let Err(err) = vcdn::cli::run(cli) {
         eprintln!("error: {}", one_line(&err));
@@ -27,4 +28,16 @@ fn one_line(err: &anyhow::Error) -> String {
         }
     }
     out.join(": ").replace('\n', "; ")
+}
+
+/// Training and inference allocate and free tensors of many megabytes every step; glibc's
+/// defaults hand each back to the kernel (mmap/munmap and page faults every time). Keeping
+/// them in the heap cut a training step by about a quarter here.
+fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; called before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
 }
