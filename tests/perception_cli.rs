@@ -365,3 +365,116 @@ fn bad_checkpoints_and_videos_fail_with_one_line() {
     assert_clean_failure(&out, "fig_3.png");
     assert!(!dir.path().join("kp.json").exists());
 }
+
+#[test]
+fn eval_reports_keypoint_error_and_records_it_in_the_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    // Three balls for the three keypoints of the tiny model.
+    let out = run_in(
+        dir.path(),
+        &[
+            "simulate",
+            "--episodes",
+            "4",
+            "--frames",
+            "8",
+            "--size",
+            "32",
+            "--balls",
+            "3",
+            "--out",
+            "data",
+        ],
+    );
+    assert!(out.status.success());
+    assert!(train(dir.path(), "ck", "2", &[]).status.success());
+    let out = run_in(
+        dir.path(),
+        &[
+            "eval",
+            "--checkpoint",
+            "ck",
+            "--data",
+            "data",
+            "--json",
+            "eval.json",
+            "--record-as",
+            "tiny",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("keypoint MSE"));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("eval.json")).unwrap()).unwrap();
+    assert_eq!(report["episodes"].as_array().unwrap().len(), 4);
+    assert!(report["mean_mse"].as_f64().unwrap() > 0.0);
+    let cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("ck/config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["perception"]["metrics"]["tiny"]["episodes"], 4);
+    // Training on keeps the recorded metrics.
+    assert!(train(dir.path(), "ck", "3", &["--resume"]).status.success());
+    let cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("ck/config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["perception"]["metrics"]["tiny"]["episodes"], 4);
+    // Three keypoints cannot cover five balls.
+    let out = run_in(
+        dir.path(),
+        &[
+            "simulate",
+            "--episodes",
+            "1",
+            "--frames",
+            "4",
+            "--size",
+            "32",
+            "--out",
+            "five",
+        ],
+    );
+    assert!(out.status.success());
+    let out = run_in(
+        dir.path(),
+        &["eval", "--checkpoint", "ck", "--data", "five"],
+    );
+    assert_clean_failure(&out, "3 keypoints cannot be matched to 5 balls");
+}
+
+#[test]
+fn the_reference_checkpoint_scores_as_published_on_its_demos() {
+    let Some(reference) = common::reference_dir("reference keypoint accuracy") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let ck = reference.join("ball/perception.safetensors");
+    let data = reference.join("ball/demo");
+    let out = run_in(
+        dir.path(),
+        &[
+            "eval",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--frames",
+            "40",
+            "--json",
+            "e.json",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("e.json")).unwrap()).unwrap();
+    let mse = report["mean_mse"].as_f64().unwrap();
+    assert!(
+        (0.001..0.006).contains(&mse),
+        "reference checkpoint keypoint MSE {mse}"
+    );
+}

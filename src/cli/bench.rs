@@ -27,6 +27,13 @@ pub enum BenchWhat {
         #[arg(long, default_value = "64,110")]
         sizes: String,
     },
+    /// The Ball Transporter (n_kp 5, nf 16): keypoint detection frames/s at batch 1 and 64,
+    /// training-step time at batch 16 and 32, and peak memory.
+    Perception {
+        /// Timed repetitions of each measurement (after one warm-up).
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+    },
 }
 
 /// One measurement.
@@ -84,6 +91,85 @@ pub fn simulate_bench(
     Ok(out)
 }
 
+/// One perception measurement.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PerceptionBench {
+    pub what: String,
+    pub batch: usize,
+    /// Median milliseconds per call.
+    pub ms: f64,
+    /// Frames per second (detection) or steps per second (training).
+    pub per_sec: f64,
+}
+
+/// Peak resident memory of this process so far, in MiB (Linux; `None` elsewhere).
+pub fn peak_memory_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+fn median_ms(repeats: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<f64> {
+    f()?;
+    let mut times = Vec::with_capacity(repeats);
+    for _ in 0..repeats.max(1) {
+        let start = std::time::Instant::now();
+        f()?;
+        times.push(start.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+/// Measures the Ball Transporter: detection at batch 1 and 64, Adam training steps at 16 and 32.
+pub fn perception_bench(repeats: usize) -> anyhow::Result<Vec<PerceptionBench>> {
+    use crate::model::perception::{PerceptionConfig, Transporter};
+    use crate::train::perception::{PerceptionRun, PerceptionTrainOptions};
+    use candle_core::{Device, Tensor};
+    let device = Device::Cpu;
+    let options = PerceptionTrainOptions {
+        architecture: PerceptionConfig::ball(),
+        steps: usize::MAX,
+        batch: 16,
+        lr: 1e-3,
+        seed: 0,
+        valid_every: 0,
+        checkpoint_every: 0,
+        valid_pairs: 0,
+    };
+    let dir = tempfile::tempdir()?;
+    let mut run = PerceptionRun::new(dir.path(), options, &device)?;
+    let mut out = Vec::new();
+    for batch in [1usize, 64] {
+        let x = Tensor::randn(0f32, 1.0, (batch, 3, 64, 64), &device)?;
+        let ms = median_ms(repeats, || Ok(run.model.keypoints(&x).map(|_| ())?))?;
+        out.push(PerceptionBench {
+            what: "keypoint detection".into(),
+            batch,
+            ms,
+            per_sec: batch as f64 * 1e3 / ms,
+        });
+    }
+    for batch in [16usize, 32] {
+        let s = Tensor::randn(0f32, 1.0, (batch, 3, 64, 64), &device)?;
+        let t = Tensor::randn(0f32, 1.0, (batch, 3, 64, 64), &device)?;
+        let ms = median_ms(repeats, || {
+            let rec = run.model.reconstruct(&s, &t, true)?;
+            let loss = Transporter::loss(&rec.output, &t)?;
+            run.adam.step(&loss.backward()?)?;
+            Ok(())
+        })?;
+        out.push(PerceptionBench {
+            what: "training step (forward, backward, Adam)".into(),
+            batch,
+            ms,
+            per_sec: 1e3 / ms,
+        });
+    }
+    Ok(out)
+}
+
 /// Prints measurements as a markdown table.
 pub fn print_simulate(results: &[SimulateBench]) {
     println!("| frame size | threads | frames | seconds | frames/s |");
@@ -112,6 +198,25 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                     anyhow::anyhow!("--sizes: '{sizes}' is not a comma-separated list of sizes")
                 })?;
             print_simulate(&simulate_bench(episodes, frames, &sizes)?);
+        }
+        BenchWhat::Perception { repeats } => {
+            let results = perception_bench(repeats)?;
+            println!("| measurement | batch | ms per call | per second |");
+            println!("|---|---|---|---|");
+            for r in &results {
+                let unit = if r.what.starts_with("training") {
+                    "steps/s"
+                } else {
+                    "frames/s"
+                };
+                println!(
+                    "| {} | {} | {:.2} | {:.1} {unit} |",
+                    r.what, r.batch, r.ms, r.per_sec
+                );
+            }
+            if let Some(mib) = peak_memory_mib() {
+                println!("\npeak resident memory: {mib:.0} MiB");
+            }
         }
     }
     Ok(())

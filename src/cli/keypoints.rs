@@ -58,13 +58,21 @@ pub struct KeypointsFile {
     pub keypoints: Vec<Vec<KeypointJson>>,
 }
 
-/// Keypoints `[T][K]` in [-1, 1] and softmax heatmaps `[T]` of `[K, h*w]` for every frame.
+/// What [`detect`] finds in a video.
+pub struct Detections {
+    /// `keypoints[t][k]`, in [-1, 1].
+    pub keypoints: Vec<Vec<[f64; 2]>>,
+    /// Per frame, the softmax heatmaps `[K, h*w]`.
+    pub softmax: Vec<Tensor>,
+}
+
+/// Keypoints and softmax heatmaps of every frame.
 pub fn detect(
     model: &Transporter,
     video: &Video,
     batch: usize,
     device: &Device,
-) -> anyhow::Result<(Vec<Vec<[f64; 2]>>, Vec<Tensor>)> {
+) -> anyhow::Result<Detections> {
     let mut keypoints = Vec::with_capacity(video.len());
     let mut heatmaps = Vec::with_capacity(video.len());
     let bar = progress(video.len() as u64, "keypoints");
@@ -79,7 +87,10 @@ pub fn detect(
         bar.inc(chunk.len() as u64);
     }
     bar.finish_and_clear();
-    Ok((keypoints, heatmaps))
+    Ok(Detections {
+        keypoints,
+        softmax: heatmaps,
+    })
 }
 
 /// Runs `vcdn keypoints`.
@@ -90,7 +101,10 @@ pub fn run(args: KeypointsArgs) -> anyhow::Result<()> {
     let model = &loaded.model;
     let (w, h) = video.size();
     let n = model.config.map_size();
-    let (keypoints, heatmaps) = detect(model, &video, args.batch, &device)?;
+    let Detections {
+        keypoints,
+        softmax: heatmaps,
+    } = detect(model, &video, args.batch, &device)?;
     let to_px = |p: [f64; 2]| {
         [
             keypoint_to_image_fraction(p[0], n) * w as f64,

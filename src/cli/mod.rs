@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 
 pub mod bench;
 pub mod common;
+pub mod eval;
 pub mod keypoints;
 pub mod render;
 pub mod simulate;
@@ -32,6 +33,8 @@ pub enum Command {
     View(view::ViewArgs),
     /// Detect keypoints on a video with a perception checkpoint (JSON and/or Rerun).
     Keypoints(keypoints::KeypointsArgs),
+    /// Measure a checkpoint against ground truth on a dataset folder, from pixels.
+    Eval(eval::EvalArgs),
     /// Train a module (perception: Transporter keypoints), resumably.
     Train(train::TrainArgs),
     /// Measure throughput (frames per second of simulate + render + write).
@@ -46,6 +49,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Render(args) => render::run(args),
         Command::View(args) => view::run(args),
         Command::Keypoints(args) => keypoints::run(args),
+        Command::Eval(args) => eval::run(args),
         Command::Train(args) => train::run(args),
         Command::Bench(args) => bench::run(args),
     }

@@ -141,6 +141,15 @@ impl TrainObserver for Observer {
         self.bar.set_length(total as u64);
         self.bar.set_position(step as u64);
         self.bar.set_message(format!("loss {loss:.4}"));
+        // Without a terminal (a background run writing a log) the bar is hidden: print a line now and then.
+        if self.bar.is_hidden() && (step % 50 == 0 || step == total) {
+            let eta = self.bar.eta().as_secs();
+            eprintln!(
+                "step {step}/{total}: loss {loss:.5} (ETA {}h{:02}m)",
+                eta / 3600,
+                eta / 60 % 60
+            );
+        }
         if let Some(rec) = &self.rec {
             rec.rec.set_time_sequence(paths::TIMELINE_STEP, step as i64);
             if let Err(e) = rec

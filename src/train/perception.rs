@@ -254,6 +254,14 @@ impl PerceptionRun {
             &safetensors_bytes(&weights, meta)?,
         )?;
         let mut cfg = CheckpointConfig::read(&self.out).unwrap_or_default();
+        // Metrics recorded by `vcdn eval --record-as` stay.
+        if let Some(metrics) = cfg
+            .perception
+            .as_ref()
+            .and_then(|p| p.record.get("metrics"))
+        {
+            self.record.insert("metrics".into(), metrics.clone());
+        }
         self.record.insert(
             "training".into(),
             serde_json::to_value(&self.options).expect("options serialise"),
