@@ -4,7 +4,9 @@
 //! - [`perception`]: Transporter keypoints (feature extractor, keypoint detector, refiner).
 //! - [`checkpoint`]: strict loading and atomic saving of weights plus `config.json`.
 //! - [`conv`]: the convolutions the CNNs run on.
+//! - [`norm`]: fused BatchNorm + LeakyReLU.
 
 pub mod checkpoint;
 pub mod conv;
+pub mod norm;
 pub mod perception;

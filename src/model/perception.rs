@@ -20,11 +20,12 @@
 //! `keypoint_predictor.model.15.bias`, `keypoint_predictor.integrater.pos_x`,
 //! `refiner.model.12.bias`), so the released checkpoints load unchanged.
 
+use candle_core::Var;
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{BatchNorm, BatchNormConfig, Init, ModuleT, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use super::conv;
+use super::{conv, norm};
 
 /// Architecture of a Transporter.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -87,6 +88,7 @@ impl PerceptionConfig {
 }
 
 const BN_EPS: f64 = 1e-5;
+const BN_MOMENTUM: f64 = 0.1;
 const LEAKY_SLOPE: f64 = 0.2;
 
 /// `max(x, 0.2 x)`.
@@ -148,11 +150,63 @@ impl Module for Conv {
     }
 }
 
+/// BatchNorm2d (eps 1e-5, momentum 0.1) with its parameters and running statistics, run by
+/// the fused BatchNorm + LeakyReLU op of [`super::norm`].
+#[derive(Debug, Clone)]
+pub struct Norm {
+    pub gamma: Tensor,
+    pub beta: Tensor,
+    pub running_mean: Var,
+    pub running_var: Var,
+}
+
+impl Norm {
+    /// Loads or initialises `{vb}.weight`, `.bias`, `.running_mean`, `.running_var`.
+    pub fn new(vb: VarBuilder, channels: usize) -> Result<Self> {
+        let gamma = vb.get_with_hints(channels, "weight", Init::Const(1.0))?;
+        let beta = vb.get_with_hints(channels, "bias", Init::Const(0.0))?;
+        // Variables of a VarMap are shared, so the running statistics are saved with the weights.
+        let running_mean =
+            Var::from_tensor(&vb.get_with_hints(channels, "running_mean", Init::Const(0.0))?)?;
+        let running_var =
+            Var::from_tensor(&vb.get_with_hints(channels, "running_var", Init::Const(1.0))?)?;
+        Ok(Norm {
+            gamma,
+            beta,
+            running_mean,
+            running_var,
+        })
+    }
+
+    /// `leaky(BatchNorm(x))`: batch statistics (and a running-statistics update) in training,
+    /// running statistics in evaluation.
+    pub fn forward_leaky(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if !train {
+            return norm::batch_norm_leaky_eval(
+                x,
+                &self.gamma,
+                &self.beta,
+                self.running_mean.as_tensor(),
+                self.running_var.as_tensor(),
+                BN_EPS,
+                LEAKY_SLOPE,
+            );
+        }
+        let (y, mean, var) =
+            norm::batch_norm_leaky_train(x, &self.gamma, &self.beta, BN_EPS, LEAKY_SLOPE)?;
+        for (running, batch) in [(&self.running_mean, mean), (&self.running_var, var)] {
+            let updated = ((running.as_tensor() * (1.0 - BN_MOMENTUM))? + (batch * BN_MOMENTUM)?)?;
+            running.set(&updated)?;
+        }
+        Ok(y)
+    }
+}
+
 /// Conv, BatchNorm, LeakyReLU: modules `{2i}` and `{2i+1}` of a reference `nn.Sequential`.
 #[derive(Debug, Clone)]
 pub struct ConvBlock {
     pub conv: Conv,
-    pub norm: BatchNorm,
+    pub norm: Norm,
 }
 
 impl ConvBlock {
@@ -166,18 +220,41 @@ impl ConvBlock {
         transposed: bool,
     ) -> Result<Self> {
         let conv = Conv::new(vb.pp(index), cin, cout, k, stride, transposed)?;
-        let cfg = BatchNormConfig {
-            eps: BN_EPS,
-            remove_mean: true,
-            affine: true,
-            momentum: 0.1,
-        };
-        let norm = candle_nn::batch_norm(cout, cfg, vb.pp(index + 1))?;
+        let norm = Norm::new(vb.pp(index + 1), cout)?;
         Ok(ConvBlock { conv, norm })
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        leaky_relu(&self.norm.forward_t(&self.conv.forward(x)?, train)?)
+        if train {
+            self.norm.forward_leaky(&self.conv.forward(x)?, true)
+        } else {
+            leaky_relu(&self.folded()?.forward(x)?)
+        }
+    }
+
+    /// The convolution with evaluation-mode BatchNorm folded into it:
+    /// `w' = w s`, `b' = (b - mean) s + beta`, `s = gamma / sqrt(var + eps)` per output channel.
+    /// Recomputed on every call (it is cheap next to the convolution), so it never goes stale
+    /// while the weights train.
+    pub fn folded(&self) -> Result<Conv> {
+        let n = &self.norm;
+        let scale = n
+            .gamma
+            .broadcast_div(&(n.running_var.as_tensor() + BN_EPS)?.sqrt()?)?;
+        let bias = ((&self.conv.bias - n.running_mean.as_tensor())? * &scale)?.add(&n.beta)?;
+        let c = scale.dim(0)?;
+        // Output channels are dim 0 of a conv weight, dim 1 of a transposed conv's.
+        let shape = if self.conv.transposed {
+            (1, c, 1, 1)
+        } else {
+            (c, 1, 1, 1)
+        };
+        let weight = self.conv.weight.broadcast_mul(&scale.reshape(shape)?)?;
+        Ok(Conv {
+            weight,
+            bias,
+            ..self.conv.clone()
+        })
     }
 }
 
