@@ -142,7 +142,7 @@ impl TrainObserver for Observer {
         self.bar.set_position(step as u64);
         self.bar.set_message(format!("loss {loss:.4}"));
         // Without a terminal (a background run writing a log) the bar is hidden: print a line now and then.
-        if self.bar.is_hidden() && (step % 50 == 0 || step == total) {
+        if self.bar.is_hidden() && (step.is_multiple_of(50) || step == total) {
             let eta = self.bar.eta().as_secs();
             eprintln!(
                 "step {step}/{total}: loss {loss:.5} (ETA {}h{:02}m)",

@@ -74,7 +74,7 @@ impl PerceptionConfig {
                 self.num_keypoints, self.nf
             ));
         }
-        if self.image_size < 8 || self.image_size % 4 != 0 {
+        if self.image_size < 8 || !self.image_size.is_multiple_of(4) {
             return Err(format!(
                 "image_size must be a multiple of 4 and at least 8, got {}",
                 self.image_size

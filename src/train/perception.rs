@@ -364,7 +364,7 @@ impl PerceptionRun {
             clock = now;
             observer.on_step(self.adam.step, self.options.steps, loss);
             let done = self.adam.step == self.options.steps;
-            let every = |n: usize| n > 0 && self.adam.step % n == 0;
+            let every = |n: usize| n > 0 && self.adam.step.is_multiple_of(n);
             if (every(self.options.valid_every) || done) && !valid_pairs.is_empty() {
                 let v = self.validation_loss(valid, &valid_pairs, device)?;
                 summary.last_valid_loss = Some(v);
