@@ -328,7 +328,9 @@ fn bad_checkpoints_and_videos_fail_with_one_line() {
     .unwrap();
     for (ck, needle) in [
         ("missing.safetensors", "refiner.model.9.weight"),
+        ("wrong.safetensors", "refiner.model.9.weight"),
         ("wrong.safetensors", "[16, 32, 5, 5]"),
+        ("wrong.safetensors", "[16, 32, 3, 3]"),
         ("truncated.safetensors", "not a readable safetensors"),
         ("text.safetensors", "not a readable safetensors"),
         ("contradicting", "config says 7 keypoints"),
