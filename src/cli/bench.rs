@@ -137,6 +137,7 @@ pub fn perception_bench(repeats: usize) -> anyhow::Result<Vec<PerceptionBench>> 
         valid_every: 0,
         checkpoint_every: 0,
         valid_pairs: 0,
+        pairs: Default::default(),
     };
     let dir = tempfile::tempdir()?;
     let mut run = PerceptionRun::new(dir.path(), options, &device)?;

@@ -11,7 +11,9 @@ use super::common::{progress, RecordingArgs};
 use crate::data::dataset::Dataset;
 use crate::model::perception::{PerceptionConfig, Transporter};
 use crate::train::frames::FrameBank;
-use crate::train::perception::{fixed_pairs, PerceptionRun, PerceptionTrainOptions, TrainObserver};
+use crate::train::perception::{
+    fixed_pairs, Pairing, PerceptionRun, PerceptionTrainOptions, TrainObserver,
+};
 use crate::viz::{self, paths, recording::Recording};
 
 /// Arguments of `vcdn train`.
@@ -74,6 +76,10 @@ pub struct TrainPerceptionArgs {
     /// Fixed validation pairs.
     #[arg(long, default_value_t = 64)]
     pub valid_pairs: usize,
+    /// How training pairs are drawn: any (independent random frames, as the reference) or
+    /// same-episode (two frames of one episode).
+    #[arg(long, value_enum, default_value_t = Pairing::Any)]
+    pub pairs: Pairing,
     /// Continue the run saved in --out (its options are kept; --steps may extend it).
     #[arg(long)]
     pub resume: bool,
@@ -213,6 +219,7 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
             valid_every: args.valid_every,
             checkpoint_every: args.checkpoint_every,
             valid_pairs: args.valid_pairs,
+            pairs: args.pairs,
         };
         let mut run = PerceptionRun::new(&args.out, options, &device)?;
         run.record.insert(
@@ -258,7 +265,7 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         )?),
         None => None,
     };
-    let sample = fixed_pairs(&valid, 1, 7)
+    let sample = fixed_pairs(&valid, 1, 7, run.options.pairs)
         .first()
         .map(|&(s, t)| (valid.batch(&[s], &device), valid.batch(&[t], &device)));
     let sample = match sample {

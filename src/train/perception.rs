@@ -41,6 +41,36 @@ pub struct PerceptionTrainOptions {
     pub checkpoint_every: usize,
     /// Number of fixed validation pairs.
     pub valid_pairs: usize,
+    /// How source and target frames are paired.
+    #[serde(default)]
+    pub pairs: Pairing,
+}
+
+/// How a training pair is drawn.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pairing {
+    /// Source and target are independent random frames of random episodes (the reference's way).
+    #[default]
+    Any,
+    /// Source and target are random frames of one random episode (the same scene).
+    SameEpisode,
+}
+
+impl Pairing {
+    /// Draws one (source, target) pair of frame indices.
+    pub fn draw(self, bank: &FrameBank, rng: &mut impl Rng) -> (usize, usize) {
+        match self {
+            Pairing::Any => (random_frame(bank, rng), random_frame(bank, rng)),
+            Pairing::SameEpisode => {
+                let (start, len) = bank.episodes[rng.random_range(0..bank.episodes.len())];
+                (
+                    start + rng.random_range(0..len),
+                    start + rng.random_range(0..len),
+                )
+            }
+        }
+    }
 }
 
 /// What a finished or interrupted run reports.
@@ -315,7 +345,12 @@ impl PerceptionRun {
             return Err(Error::invalid("no training frames"));
         }
         let e = |e: candle_core::Error| Error::invalid(format!("training step: {e}"));
-        let valid_pairs = fixed_pairs(valid, self.options.valid_pairs, self.options.seed ^ 0xA11D);
+        let valid_pairs = fixed_pairs(
+            valid,
+            self.options.valid_pairs,
+            self.options.seed ^ 0xA11D,
+            self.options.pairs,
+        );
         let mut summary = RunSummary {
             steps_done: self.adam.step,
             last_train_loss: f64::NAN,
@@ -337,12 +372,9 @@ impl PerceptionRun {
                     .wrapping_mul(0x9E37_79B9)
                     .wrapping_add(step as u64),
             );
-            let src: Vec<usize> = (0..self.options.batch)
-                .map(|_| random_frame(train, &mut rng))
-                .collect();
-            let tgt: Vec<usize> = (0..self.options.batch)
-                .map(|_| random_frame(train, &mut rng))
-                .collect();
+            let (src, tgt): (Vec<usize>, Vec<usize>) = (0..self.options.batch)
+                .map(|_| self.options.pairs.draw(train, &mut rng))
+                .unzip();
             let (s, t) = (
                 train.batch(&src, device).map_err(e)?,
                 train.batch(&tgt, device).map_err(e)?,
@@ -422,12 +454,34 @@ fn random_frame(bank: &FrameBank, rng: &mut impl Rng) -> usize {
 }
 
 /// `n` reproducible (source, target) pairs of `bank`.
-pub fn fixed_pairs(bank: &FrameBank, n: usize, seed: u64) -> Vec<(usize, usize)> {
+pub fn fixed_pairs(bank: &FrameBank, n: usize, seed: u64, pairing: Pairing) -> Vec<(usize, usize)> {
     if bank.is_empty() {
         return Vec::new();
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    (0..n)
-        .map(|_| (random_frame(bank, &mut rng), random_frame(bank, &mut rng)))
-        .collect()
+    (0..n).map(|_| pairing.draw(bank, &mut rng)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn same_episode_pairs_stay_within_one_episode() {
+        let bank = FrameBank {
+            size: 1,
+            frames: vec![vec![0; 3]; 10],
+            episodes: vec![(0, 3), (3, 7)],
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let episode = |i: usize| usize::from(i >= 3);
+        let mut crossed = false;
+        for _ in 0..200 {
+            let (s, t) = Pairing::SameEpisode.draw(&bank, &mut rng);
+            assert_eq!(episode(s), episode(t));
+            let (s, t) = Pairing::Any.draw(&bank, &mut rng);
+            crossed |= episode(s) != episode(t);
+        }
+        assert!(crossed, "independent pairs never crossed episodes");
+    }
 }
