@@ -21,7 +21,7 @@
 //! `refiner.model.12.bias`), so the released checkpoints load unchanged.
 
 use candle_core::Var;
-use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_core::{Device, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -490,29 +490,41 @@ pub struct Reconstruction {
 /// (a triangle filter whose support widens with the downscale factor, like PIL's bilinear),
 /// then `(v / 255 - 0.5) / 0.5`.
 pub fn preprocess(frames: &[image::RgbImage], size: usize, device: &Device) -> Result<Tensor> {
+    let mut data = Vec::with_capacity(frames.len() * 3 * size * size);
+    for frame in frames {
+        data.extend(model_bytes(frame, size).into_iter().map(normalise_byte));
+    }
+    Tensor::from_vec(data, (frames.len(), 3, size, size), device)
+}
+
+/// A frame resized to the model input (antialiased bilinear) as channel-major bytes
+/// `[3, size, size]`: the first half of [`preprocess`], for callers that keep frames as bytes.
+pub fn model_bytes(frame: &image::RgbImage, size: usize) -> Vec<u8> {
+    let resized;
+    let img = if frame.dimensions() == (size as u32, size as u32) {
+        frame
+    } else {
+        resized = image::imageops::resize(
+            frame,
+            size as u32,
+            size as u32,
+            image::imageops::FilterType::Triangle,
+        );
+        &resized
+    };
     let plane = size * size;
-    let mut data = vec![0f32; frames.len() * 3 * plane];
-    for (f, frame) in frames.iter().enumerate() {
-        let resized;
-        let img = if frame.dimensions() == (size as u32, size as u32) {
-            frame
-        } else {
-            resized = image::imageops::resize(
-                frame,
-                size as u32,
-                size as u32,
-                image::imageops::FilterType::Triangle,
-            );
-            &resized
-        };
-        let base = f * 3 * plane;
-        for (k, px) in img.pixels().enumerate() {
-            for c in 0..3 {
-                data[base + c * plane + k] = (px.0[c] as f32 / 255.0 - 0.5) / 0.5;
-            }
+    let mut out = vec![0u8; 3 * plane];
+    for (k, px) in img.pixels().enumerate() {
+        for (c, v) in px.0.iter().enumerate() {
+            out[c * plane + k] = *v;
         }
     }
-    Tensor::from_vec(data, (frames.len(), 3, size, size), device)?.to_dtype(DType::F32)
+    out
+}
+
+/// The reference's input scaling, `(v / 255 - 0.5) / 0.5`.
+pub fn normalise_byte(v: u8) -> f32 {
+    (v as f32 / 255.0 - 0.5) / 0.5
 }
 
 /// Where a keypoint coordinate in [-1, 1] lies across the image, as a fraction in [0, 1] of

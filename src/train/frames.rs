@@ -9,6 +9,7 @@ use rayon::prelude::*;
 use crate::data::dataset::EpisodeEntry;
 use crate::data::video::{self, Video};
 use crate::error::{Error, Result};
+use crate::model::perception::{model_bytes, normalise_byte};
 
 /// Frames of several episodes.
 pub struct FrameBank {
@@ -17,31 +18,6 @@ pub struct FrameBank {
     pub frames: Vec<Vec<u8>>,
     /// `(first frame, number of frames)` of each episode.
     pub episodes: Vec<(usize, usize)>,
-}
-
-/// Resizes an RGB frame to `size` (antialiased bilinear, as [`crate::model::perception::preprocess`])
-/// and lays it out channel-major.
-pub fn frame_bytes(img: &image::RgbImage, size: usize) -> Vec<u8> {
-    let resized;
-    let img = if img.dimensions() == (size as u32, size as u32) {
-        img
-    } else {
-        resized = image::imageops::resize(
-            img,
-            size as u32,
-            size as u32,
-            image::imageops::FilterType::Triangle,
-        );
-        &resized
-    };
-    let plane = size * size;
-    let mut out = vec![0u8; 3 * plane];
-    for (k, px) in img.pixels().enumerate() {
-        for c in 0..3 {
-            out[c * plane + k] = px.0[c];
-        }
-    }
-    out
 }
 
 impl FrameBank {
@@ -62,7 +38,7 @@ impl FrameBank {
                 };
                 picked
                     .into_iter()
-                    .map(|f| Ok(frame_bytes(&video::load_image(f)?, size)))
+                    .map(|f| Ok(model_bytes(&video::load_image(f)?, size)))
                     .collect()
             })
             .collect::<Result<_>>()?;
@@ -74,7 +50,7 @@ impl FrameBank {
         let frames = video
             .frames
             .par_iter()
-            .map(|f| frame_bytes(f, size))
+            .map(|f| model_bytes(f, size))
             .collect();
         Self::from_episodes(vec![frames], size)
     }
@@ -108,11 +84,7 @@ impl FrameBank {
         let n = 3 * self.size * self.size;
         let mut data = Vec::with_capacity(ids.len() * n);
         for &i in ids {
-            data.extend(
-                self.frames[i]
-                    .iter()
-                    .map(|&v| (v as f32 / 255.0 - 0.5) / 0.5),
-            );
+            data.extend(self.frames[i].iter().copied().map(normalise_byte));
         }
         Tensor::from_vec(data, (ids.len(), 3, self.size, self.size), device)
     }
