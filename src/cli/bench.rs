@@ -142,9 +142,12 @@ pub fn perception_bench(repeats: usize) -> anyhow::Result<Vec<PerceptionBench>> 
     let dir = tempfile::tempdir()?;
     let mut run = PerceptionRun::new(dir.path(), options, &device)?;
     let mut out = Vec::new();
+    // Detection runs the inference path of a loaded checkpoint: BatchNorm folded once.
+    let mut inference = run.model.clone();
+    inference.freeze()?;
     for batch in [1usize, 64] {
         let x = Tensor::randn(0f32, 1.0, (batch, 3, 64, 64), &device)?;
-        let ms = median_ms(repeats, || Ok(run.model.keypoints(&x).map(|_| ())?))?;
+        let ms = median_ms(repeats, || Ok(inference.keypoints(&x).map(|_| ())?))?;
         out.push(PerceptionBench {
             what: "keypoint detection".into(),
             batch,

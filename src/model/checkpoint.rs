@@ -228,6 +228,10 @@ pub fn load_perception(path: &Path, device: &Device) -> Result<LoadedPerception>
             ),
         )
     })?;
+    let mut model = model;
+    model
+        .freeze()
+        .map_err(|e| Error::format(&weights, crate::error::candle_message(&e)))?;
     Ok(LoadedPerception {
         model,
         config,

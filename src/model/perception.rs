@@ -207,6 +207,8 @@ impl Norm {
 pub struct ConvBlock {
     pub conv: Conv,
     pub norm: Norm,
+    /// The folded convolution, precomputed by [`Transporter::freeze`] for inference-only models.
+    frozen: Option<Conv>,
 }
 
 impl ConvBlock {
@@ -221,14 +223,21 @@ impl ConvBlock {
     ) -> Result<Self> {
         let conv = Conv::new(vb.pp(index), cin, cout, k, stride, transposed)?;
         let norm = Norm::new(vb.pp(index + 1), cout)?;
-        Ok(ConvBlock { conv, norm })
+        Ok(ConvBlock {
+            conv,
+            norm,
+            frozen: None,
+        })
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         if train {
             self.norm.forward_leaky(&self.conv.forward(x)?, true)
         } else {
-            leaky_relu(&self.folded()?.forward(x)?)
+            match &self.frozen {
+                Some(conv) => leaky_relu(&conv.forward(x)?),
+                None => leaky_relu(&self.folded()?.forward(x)?),
+            }
         }
     }
 
@@ -400,6 +409,21 @@ impl Transporter {
             refiner_out,
             grid,
         })
+    }
+
+    /// Precomputes every block's BatchNorm-folded convolution, for a model that will only run
+    /// in evaluation mode (a loaded checkpoint); a model that trains must not be frozen.
+    pub fn freeze(&mut self) -> Result<()> {
+        let blocks = self
+            .feature_extractor
+            .blocks
+            .iter_mut()
+            .chain(self.keypoint_predictor.encoder.blocks.iter_mut())
+            .chain(self.refiner_blocks.iter_mut());
+        for block in blocks {
+            block.frozen = Some(block.folded()?);
+        }
+        Ok(())
     }
 
     /// Keypoints `[B, K, 2]` of preprocessed images `[B, 3, S, S]` (evaluation mode).
