@@ -1,13 +1,11 @@
 //! Frames of a dataset held in memory at model resolution, as bytes (`[3, S, S]` per frame,
 //! channel-major), so that tens of thousands fit and batches are assembled without decoding.
 
-use std::path::Path;
-
 use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 
 use crate::data::dataset::EpisodeEntry;
-use crate::data::video::{self, Video};
+use crate::data::video;
 use crate::error::{Error, Result};
 use crate::model::perception::{model_bytes, normalise_byte};
 
@@ -45,16 +43,6 @@ impl FrameBank {
         Ok(Self::from_episodes(per_episode, size))
     }
 
-    /// Frames of one video as a single episode.
-    pub fn from_video(video: &Video, size: usize) -> Self {
-        let frames = video
-            .frames
-            .par_iter()
-            .map(|f| model_bytes(f, size))
-            .collect();
-        Self::from_episodes(vec![frames], size)
-    }
-
     fn from_episodes(per_episode: Vec<Vec<Vec<u8>>>, size: usize) -> Self {
         let mut frames = Vec::new();
         let mut episodes = Vec::new();
@@ -87,14 +75,5 @@ impl FrameBank {
             data.extend(self.frames[i].iter().copied().map(normalise_byte));
         }
         Tensor::from_vec(data, (ids.len(), 3, self.size, self.size), device)
-    }
-}
-
-/// Checks that `dir` exists before the (slow) loading starts.
-pub fn require_dir(dir: &Path) -> Result<()> {
-    if dir.is_dir() {
-        Ok(())
-    } else {
-        Err(Error::format(dir, "data folder does not exist"))
     }
 }
