@@ -2,7 +2,7 @@
 //! For a perception checkpoint: keypoints matched to balls by the assignment with least
 //! error, and the mean squared error in the reference's normalised coordinates.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 use candle_core::Device;
@@ -10,11 +10,15 @@ use clap::Args;
 use serde::Serialize;
 
 use super::keypoints::detect;
+use super::train_dynamics::{perception_path, tracks_with_progress, KeypointsFrom};
+use crate::data::dataset::EpisodeEntry;
 use crate::data::dataset::{list_episodes, Dataset};
 use crate::data::episode::Episode;
 use crate::data::video::Video;
+use crate::eval::discovery::{evaluate, markdown, DiscoveryReport, Protocol};
 use crate::eval::keypoints::{match_keypoints, normalised_truth};
 use crate::model::checkpoint::{load_perception, write_atomic, CheckpointConfig};
+use crate::model::discovery::{load_causal, CausalSection, Variant};
 
 /// Arguments of `vcdn eval`.
 #[derive(Debug, Args)]
@@ -34,6 +38,20 @@ pub struct EvalArgs {
     /// Also store the results in the checkpoint's config.json under perception.metrics.NAME.
     #[arg(long, value_name = "NAME")]
     pub record_as: Option<String>,
+    /// Keypoints for the causal-discovery measures: detected from the frames by the
+    /// checkpoint's perception (default), or the true ball positions (ablation).
+    #[arg(long, value_enum, default_value_t = KeypointsFrom::Perception)]
+    pub keypoints: KeypointsFrom,
+    /// A perception checkpoint to detect with instead of the checkpoint's own.
+    #[arg(long)]
+    pub perception: Option<PathBuf>,
+    /// Datasets with other numbers of balls to measure extrapolation on (ground-truth
+    /// keypoints; repeatable).
+    #[arg(long, value_name = "DIR")]
+    pub extrapolate: Vec<PathBuf>,
+    /// Only measure keypoints, even when the checkpoint has inference and dynamics weights.
+    #[arg(long)]
+    pub perception_only: bool,
 }
 
 /// Keypoint accuracy on one episode.
@@ -57,16 +75,144 @@ pub struct KeypointReport {
     pub protocol: String,
 }
 
-/// Runs `vcdn eval`.
+/// Runs `vcdn eval`: causal discovery when the checkpoint has inference + dynamics weights,
+/// keypoints otherwise.
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let has_dynamics = args.checkpoint.is_dir()
+        && CausalSection::read(
+            &CheckpointConfig::read(&args.checkpoint)?,
+            Variant::Full,
+            &args.checkpoint,
+        )?
+        .is_some();
+    if has_dynamics && !args.perception_only {
+        discovery(args)
+    } else {
+        perception(args)
+    }
+}
+
+/// The episodes of a dataset folder to evaluate on: `valid/` of a split one, else all.
+fn eval_entries(data: &Path) -> anyhow::Result<Vec<EpisodeEntry>> {
+    let dataset = Dataset::open(data)?;
+    Ok(if dataset.valid.is_empty() {
+        dataset.train
+    } else {
+        list_episodes(&data.join("valid"))?
+    })
+}
+
+fn discovery(args: EvalArgs) -> anyhow::Result<()> {
+    let device = Device::Cpu;
+    let loaded = load_causal(&args.checkpoint, Variant::Full, &device)?;
+    let baseline = load_causal(&args.checkpoint, Variant::Baseline, &device).ok();
+    let perception = perception_path(args.keypoints, args.perception.as_deref(), &args.checkpoint)?;
+    if let (Some(p), Some(trained)) = (
+        &perception,
+        loaded
+            .section
+            .record
+            .get("num_keypoints")
+            .and_then(|v| v.as_u64()),
+    ) {
+        let k = load_perception(p, &device)?.config.num_keypoints;
+        anyhow::ensure!(
+            k as u64 == trained,
+            "perception {} detects {k} keypoints, the dynamics in {} was trained on {trained}",
+            p.display(),
+            args.checkpoint.display()
+        );
+    }
+    let protocol = Protocol::default();
+    let measure = |data: &Path, perception: Option<&Path>| -> anyhow::Result<DiscoveryReport> {
+        let entries = eval_entries(data)?;
+        anyhow::ensure!(!entries.is_empty(), "{} holds no episodes", data.display());
+        let cache = data.join(".vcdn-cache");
+        let mut tracks = tracks_with_progress(&entries, perception, &cache, &device)?;
+        if let Some(f) = args.frames {
+            for t in &mut tracks {
+                t.keypoints.truncate(f);
+                t.actions.truncate(f);
+            }
+        }
+        evaluate(
+            &loaded.model,
+            &loaded.relation_names,
+            baseline.as_ref().map(|b| &b.model),
+            &tracks,
+            &protocol,
+            &device,
+        )
+        .with_context(|| format!("evaluating on {}", data.display()))
+    };
+    let main = measure(&args.data, perception.as_deref())?;
+    println!(
+        "## {} ({})\n",
+        args.data.display(),
+        match &perception {
+            Some(p) => format!("keypoints from {}", p.display()),
+            None => "ground-truth keypoints".into(),
+        }
+    );
+    println!("{}", markdown(&main));
+    let mut extrapolation = Vec::new();
+    for dir in &args.extrapolate {
+        let r = measure(dir, None)?;
+        println!(
+            "## extrapolation: {} (ground-truth keypoints)\n",
+            dir.display()
+        );
+        println!("{}", markdown(&r));
+        extrapolation.push(serde_json::json!({"data": dir.display().to_string(), "report": r}));
+    }
+    let everything = serde_json::json!({
+        "checkpoint": args.checkpoint.display().to_string(),
+        "data": args.data.display().to_string(),
+        "keypoints": perception.as_ref().map_or("ground truth".to_string(), |p| p.display().to_string()),
+        "relation_names": loaded.relation_names,
+        "report": main,
+        "extrapolation": extrapolation,
+    });
+    if let Some(path) = &args.json {
+        write_atomic(path, &serde_json::to_vec_pretty(&everything)?)?;
+    }
+    if let Some(name) = &args.record_as {
+        let mut cfg = CheckpointConfig::read(&args.checkpoint)?;
+        let section = cfg
+            .other
+            .get_mut(Variant::Full.section())
+            .and_then(|v| v.as_object_mut())
+            .context("the checkpoint's config.json has no dynamics section")?;
+        let metrics = section
+            .entry("metrics")
+            .or_insert_with(|| serde_json::json!({}));
+        let at = |obs: usize| {
+            main.edge_accuracy
+                .iter()
+                .find(|p| p.observed_frames == obs)
+                .map(|p| p.median)
+        };
+        metrics[name] = serde_json::json!({
+            "data": args.data.display().to_string(),
+            "keypoints": everything["keypoints"],
+            "episodes": main.episodes,
+            "keypoint_mse_mean": main.keypoint_mse_mean,
+            "edge_accuracy_median_100_frames": at(100),
+            "edge_accuracy": main.edge_accuracy,
+            "correlation": main.correlation,
+            "rollout_error_step_40_model": main.rollout_model.last(),
+            "rollout_error_step_40_baseline": main.rollout_baseline.as_ref().and_then(|b| b.last()),
+            "rollout_episodes": main.rollout_episodes,
+        });
+        cfg.write(&args.checkpoint)?;
+    }
+    Ok(())
+}
+
+fn perception(args: EvalArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
     let loaded = load_perception(&args.checkpoint, &device)?;
-    let dataset = Dataset::open(&args.data)?;
-    let entries = if dataset.valid.is_empty() {
-        dataset.train.clone()
-    } else {
-        list_episodes(&args.data.join("valid"))?
-    };
+    let entries = eval_entries(&args.data)?;
     let mut episodes = Vec::new();
     for entry in &entries {
         let episode = Episode::read(&entry.path)?;

@@ -6,10 +6,12 @@ use clap::{Parser, Subcommand};
 pub mod bench;
 pub mod common;
 pub mod eval;
+pub mod infer;
 pub mod keypoints;
 pub mod render;
 pub mod simulate;
 pub mod train;
+pub mod train_dynamics;
 pub mod view;
 
 /// vcdn: discover the causal structure of physical systems from video (V-CDN), and inspect
@@ -33,6 +35,9 @@ pub enum Command {
     View(view::ViewArgs),
     /// Detect keypoints on a video with a perception checkpoint (JSON and/or Rerun).
     Keypoints(keypoints::KeypointsArgs),
+    /// Infer the causal graph of a video: per keypoint pair, the probability of each relation
+    /// and the edge parameter.
+    Infer(infer::InferArgs),
     /// Measure a checkpoint against ground truth on a dataset folder, from pixels.
     Eval(eval::EvalArgs),
     /// Train a module (perception: Transporter keypoints), resumably.
@@ -49,6 +54,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Render(args) => render::run(args),
         Command::View(args) => view::run(args),
         Command::Keypoints(args) => keypoints::run(args),
+        Command::Infer(args) => infer::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Train(args) => train::run(args),
         Command::Bench(args) => bench::run(args),

@@ -28,6 +28,8 @@ pub struct TrainArgs {
 pub enum TrainWhat {
     /// The perception module (Transporter keypoints).
     Perception(TrainPerceptionArgs),
+    /// The inference and dynamics modules (or the no-inference baseline) on keypoint tracks.
+    Dynamics(super::train_dynamics::TrainDynamicsArgs),
 }
 
 /// Arguments of `vcdn train perception`.
@@ -91,6 +93,7 @@ pub struct TrainPerceptionArgs {
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     match args.what {
         TrainWhat::Perception(a) => perception(a),
+        TrainWhat::Dynamics(a) => super::train_dynamics::run(a),
     }
 }
 
@@ -168,8 +171,13 @@ impl TrainObserver for Observer {
     }
 
     fn on_validation(&mut self, step: usize, valid_loss: f64, model: &Transporter) {
-        self.bar
-            .println(format!("step {step}: validation loss {valid_loss:.5}"));
+        let line = format!("step {step}: validation loss {valid_loss:.5}");
+        // A hidden bar (no terminal) drops println: write the line to stderr instead.
+        if self.bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            self.bar.println(line);
+        }
         if let Err(e) = self.log_validation(step, valid_loss, model) {
             self.error.get_or_insert(e);
         }
@@ -299,7 +307,7 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn describe_data(dataset: &Dataset, frames_per_episode: Option<usize>) -> serde_json::Value {
+pub fn describe_data(dataset: &Dataset, frames_per_episode: Option<usize>) -> serde_json::Value {
     let manifest = std::fs::read(dataset.root.join("manifest.json"))
         .ok()
         .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok());

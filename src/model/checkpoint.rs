@@ -193,6 +193,17 @@ pub struct LoadedPerception {
     pub weights: PathBuf,
 }
 
+/// Safetensors bytes of `tensors` (sorted by name) with `metadata`.
+pub fn safetensors_bytes(
+    tensors: &HashMap<String, Tensor>,
+    metadata: HashMap<String, String>,
+) -> Result<Vec<u8>> {
+    let mut sorted: Vec<(&String, &Tensor)> = tensors.iter().collect();
+    sorted.sort_by(|a, b| a.0.cmp(b.0));
+    safetensors::serialize(sorted, Some(metadata))
+        .map_err(|e| Error::invalid(format!("cannot serialise tensors: {e}")))
+}
+
 /// Loads the perception model of a checkpoint folder or `.safetensors` file.
 pub fn load_perception(path: &Path, device: &Device) -> Result<LoadedPerception> {
     let weights = perception_weights_path(path)?;

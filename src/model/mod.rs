@@ -5,8 +5,18 @@
 //! - [`checkpoint`]: strict loading and atomic saving of weights plus `config.json`.
 //! - [`conv`]: the convolutions the CNNs run on.
 //! - [`norm`]: fused BatchNorm + LeakyReLU.
+//! - [`graph`]: the interaction-network block both graph modules are built from.
+//! - [`inference`]: keypoint tracks to a posterior over edge types and edge parameters.
+//! - [`dynamics`]: history + graph to the next keypoints (Gaussian), rollouts.
+//! - [`discovery`]: inference + dynamics (and the no-inference baseline) as one checkpoint.
+//! - [`tracks`]: keypoint tracks from ground truth or a perception checkpoint (cached).
 
 pub mod checkpoint;
 pub mod conv;
+pub mod discovery;
+pub mod dynamics;
+pub mod graph;
+pub mod inference;
 pub mod norm;
 pub mod perception;
+pub mod tracks;

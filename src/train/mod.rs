@@ -2,5 +2,6 @@
 //! Reports progress through observer traits, so it never imports the viewer side.
 
 pub mod adam;
+pub mod dynamics;
 pub mod frames;
 pub mod perception;

@@ -21,7 +21,9 @@ use serde::{Deserialize, Serialize};
 use super::adam::{Adam, AdamConfig};
 use super::frames::FrameBank;
 use crate::error::{Error, Result};
-use crate::model::checkpoint::{self, CheckpointConfig, PerceptionSection, PERCEPTION_FILE};
+use crate::model::checkpoint::{
+    self, safetensors_bytes, CheckpointConfig, PerceptionSection, PERCEPTION_FILE,
+};
 use crate::model::perception::{PerceptionConfig, Transporter};
 
 /// File name of the optimizer state inside a checkpoint folder.
@@ -102,17 +104,6 @@ fn trainable(varmap: &VarMap) -> Vec<(String, candle_core::Var)> {
         .collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     vars
-}
-
-/// Serialises named tensors with metadata into safetensors bytes.
-fn safetensors_bytes(
-    tensors: &HashMap<String, Tensor>,
-    metadata: HashMap<String, String>,
-) -> Result<Vec<u8>> {
-    let mut sorted: Vec<(&String, &Tensor)> = tensors.iter().collect();
-    sorted.sort_by(|a, b| a.0.cmp(b.0));
-    safetensors::serialize(sorted, Some(metadata))
-        .map_err(|e| Error::invalid(format!("cannot serialise tensors: {e}")))
 }
 
 /// The weights of `model`/`varmap` in the reference's layout: parameters, BatchNorm

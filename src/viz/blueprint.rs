@@ -57,6 +57,22 @@ pub fn training() -> Blueprint {
     .with_auto_views(false)
 }
 
+/// Dynamics training curves: loss | validation likelihood and edge accuracy.
+pub fn dynamics_training() -> Blueprint {
+    Blueprint::new(
+        Vertical::new([
+            TimeSeriesView::new("Loss")
+                .with_contents(["/train/loss", "/train/valid_nll"])
+                .into(),
+            TimeSeriesView::new("Validation edge accuracy")
+                .with_contents(["/train/valid_edge_accuracy"])
+                .into(),
+        ])
+        .with_row_shares([1.0, 1.0]),
+    )
+    .with_auto_views(false)
+}
+
 /// Keypoints on a video: frame with keypoints, trails and heatmaps | reconstruction from frame 0.
 pub fn keypoints() -> Blueprint {
     Blueprint::new(

@@ -68,6 +68,10 @@ pub const TRAIN_LOSS: &str = "train/loss";
 pub const VALID_LOSS: &str = "train/valid_loss";
 /// Root of the fixed validation pair's images.
 pub const TRAIN_SAMPLE: &str = "train/sample";
+/// Validation negative log-likelihood of the dynamics (`step` timeline).
+pub const VALID_NLL: &str = "train/valid_nll";
+/// Validation edge accuracy of the inferred graph (`step` timeline).
+pub const VALID_EDGE_ACCURACY: &str = "train/valid_edge_accuracy";
 
 /// Entity of ball `b`'s speed series.
 pub fn speed(b: usize) -> String {

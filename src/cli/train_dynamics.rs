@@ -1,0 +1,309 @@
+//! `vcdn train dynamics`: train the inference + dynamics modules (or the no-inference
+//! baseline) on keypoint tracks of a dataset folder, resumably.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context as _};
+use candle_core::Device;
+use clap::{Args, ValueEnum};
+use indicatif::ProgressBar;
+
+use super::common::{progress, RecordingArgs};
+use super::train::describe_data;
+use crate::data::dataset::{Dataset, EpisodeEntry};
+use crate::model::checkpoint::{load_perception, PERCEPTION_FILE};
+use crate::model::discovery::{CausalConfig, Variant};
+use crate::model::tracks::{load_tracks, Track};
+use crate::train::dynamics::{DynamicsObserver, DynamicsRun, DynamicsTrainOptions};
+use crate::viz::{self, paths, recording::Recording};
+
+/// Where the keypoints come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum KeypointsFrom {
+    /// Detected on the frames by the perception checkpoint (--perception, or the one in --out).
+    Perception,
+    /// The episodes' true ball positions (ablation).
+    GroundTruth,
+}
+
+/// Arguments of `vcdn train dynamics`.
+#[derive(Debug, Args)]
+pub struct TrainDynamicsArgs {
+    /// Dataset folder with ground truth and frames.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Checkpoint folder to write (and to resume from with --resume).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Perception checkpoint whose keypoints to train on (default: the one in --out).
+    #[arg(long)]
+    pub perception: Option<PathBuf>,
+    /// Keypoint source.
+    #[arg(long, value_enum, default_value_t = KeypointsFrom::Perception)]
+    pub keypoints: KeypointsFrom,
+    /// full: inference + dynamics; baseline: dynamics with the graph drawn from the prior.
+    #[arg(long, value_enum, default_value_t = Variant::Full)]
+    pub variant: Variant,
+    /// Total optimiser steps.
+    #[arg(long, default_value_t = 6000)]
+    pub steps: usize,
+    /// Episodes per step.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 5e-4)]
+    pub lr: f64,
+    /// Seed of initialisation and sampling.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Width of every graph network.
+    #[arg(long, default_value_t = 64)]
+    pub hidden: usize,
+    /// Rollout steps of the loss.
+    #[arg(long, default_value_t = 20)]
+    pub rollout: usize,
+    /// Rollout curriculum: start at 2 steps, one more every this many steps (0: off).
+    #[arg(long, default_value_t = 150)]
+    pub curriculum_every: usize,
+    /// Fewest observed frames given to the inference module in training.
+    #[arg(long, default_value_t = 20)]
+    pub min_observed: usize,
+    /// Weight of KL(posterior || prior).
+    #[arg(long, default_value_t = 1.0)]
+    pub kl_weight: f64,
+    /// Validate every this many steps.
+    #[arg(long, default_value_t = 200)]
+    pub valid_every: usize,
+    /// Checkpoint every this many steps (and every 10 minutes, at the end and on Ctrl-C).
+    #[arg(long, default_value_t = 500)]
+    pub checkpoint_every: usize,
+    /// Continue the run saved in --out (its options are kept; --steps may extend it).
+    #[arg(long)]
+    pub resume: bool,
+    #[command(flatten)]
+    pub recording: RecordingArgs,
+}
+
+struct Observer {
+    bar: ProgressBar,
+    rec: Option<Recording>,
+    error: Option<anyhow::Error>,
+}
+
+impl DynamicsObserver for Observer {
+    fn on_step(&mut self, step: usize, total: usize, loss: f64) {
+        self.bar.set_length(total as u64);
+        self.bar.set_position(step as u64);
+        self.bar.set_message(format!("loss {loss:.3}"));
+        if self.bar.is_hidden() && (step.is_multiple_of(50) || step == total) {
+            let eta = self.bar.eta().as_secs();
+            eprintln!(
+                "step {step}/{total}: loss {loss:.4} (ETA {}h{:02}m)",
+                eta / 3600,
+                eta / 60 % 60
+            );
+        }
+        if let Some(rec) = &self.rec {
+            rec.rec.set_time_sequence(paths::TIMELINE_STEP, step as i64);
+            if let Err(e) = rec
+                .rec
+                .log(paths::TRAIN_LOSS, &rerun::Scalars::single(loss))
+            {
+                self.error.get_or_insert(e.into());
+            }
+        }
+    }
+
+    fn on_validation(&mut self, step: usize, nll: f64, edge_accuracy: Option<f64>) {
+        let line = format!(
+            "step {step}: validation NLL {nll:.4}, edge accuracy {}",
+            edge_accuracy.map_or("-".into(), |a| format!("{:.1}%", 100.0 * a))
+        );
+        // A hidden bar (no terminal) drops println: write the line to stderr instead.
+        if self.bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            self.bar.println(line);
+        }
+        if let Some(rec) = &self.rec {
+            rec.rec.set_time_sequence(paths::TIMELINE_STEP, step as i64);
+            let mut r = rec.rec.log(paths::VALID_NLL, &rerun::Scalars::single(nll));
+            if let (Ok(()), Some(a)) = (&r, edge_accuracy) {
+                r = rec
+                    .rec
+                    .log(paths::VALID_EDGE_ACCURACY, &rerun::Scalars::single(a));
+            }
+            if let Err(e) = r {
+                self.error.get_or_insert(e.into());
+            }
+        }
+    }
+}
+
+/// The perception checkpoint to detect with, if keypoints come from perception.
+pub fn perception_path(
+    from: KeypointsFrom,
+    explicit: Option<&Path>,
+    checkpoint: &Path,
+) -> anyhow::Result<Option<PathBuf>> {
+    Ok(match from {
+        KeypointsFrom::GroundTruth => None,
+        KeypointsFrom::Perception => match explicit {
+            Some(p) => Some(p.to_path_buf()),
+            None if checkpoint.join(PERCEPTION_FILE).exists() => Some(checkpoint.to_path_buf()),
+            None => bail!(
+                "no perception checkpoint: pass --perception CKPT, or --keypoints ground-truth ({} has no {PERCEPTION_FILE})",
+                checkpoint.display()
+            ),
+        },
+    })
+}
+
+/// Tracks of `entries` with a progress bar.
+pub fn tracks_with_progress(
+    entries: &[EpisodeEntry],
+    perception: Option<&Path>,
+    cache_dir: &Path,
+    device: &Device,
+) -> anyhow::Result<Vec<Track>> {
+    let loaded = perception.map(|p| load_perception(p, device)).transpose()?;
+    let bar = progress(entries.len() as u64, "keypoint tracks");
+    let tracks = load_tracks(entries, loaded.as_ref(), cache_dir, device, &mut || {
+        bar.inc(1)
+    })?;
+    bar.finish_and_clear();
+    Ok(tracks)
+}
+
+/// Runs `vcdn train dynamics`.
+pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
+    let device = Device::Cpu;
+    let dataset = Dataset::open(&args.data)?;
+    let perception = perception_path(args.keypoints, args.perception.as_deref(), &args.out)?;
+    let mut run = if args.resume {
+        let run = DynamicsRun::resume(&args.out, args.variant, Some(args.steps), &device)
+            .with_context(|| format!("cannot resume from {}", args.out.display()))?;
+        eprintln!(
+            "resuming {} ({}) at step {} of {}",
+            args.out.display(),
+            args.variant.section(),
+            run.adam.step,
+            run.options.steps
+        );
+        run
+    } else {
+        if args.out.join(args.variant.file()).exists() {
+            bail!(
+                "{} already holds {} (pass --resume to continue it)",
+                args.out.display(),
+                args.variant.file()
+            );
+        }
+        if args.batch == 0 || args.steps == 0 || args.rollout == 0 || args.hidden == 0 {
+            bail!("--batch, --steps, --rollout and --hidden must be positive");
+        }
+        let mut architecture = CausalConfig::ball();
+        architecture.inference.hidden = args.hidden;
+        architecture.dynamics.hidden = args.hidden;
+        let options = DynamicsTrainOptions {
+            architecture,
+            variant: args.variant,
+            steps: args.steps,
+            batch: args.batch,
+            lr: args.lr,
+            seed: args.seed,
+            min_observed: args.min_observed,
+            rollout: args.rollout,
+            curriculum_every: args.curriculum_every,
+            kl_weight: args.kl_weight,
+            valid_every: args.valid_every,
+            checkpoint_every: args.checkpoint_every,
+        };
+        let mut run = DynamicsRun::new(&args.out, options, &device)?;
+        run.record.insert(
+            "command".into(),
+            std::env::args().collect::<Vec<_>>().join(" ").into(),
+        );
+        run.record
+            .insert("data".into(), describe_data(&dataset, None));
+        run
+    };
+    run.record.insert(
+        "keypoints".into(),
+        match &perception {
+            Some(p) => format!("detected by perception checkpoint {}", p.display()),
+            None => "ground truth".to_string(),
+        }
+        .into(),
+    );
+    let (train_entries, valid_entries) = if dataset.valid.is_empty() {
+        let held = (dataset.train.len() / 20)
+            .max(1)
+            .min(dataset.train.len().saturating_sub(1));
+        let split = dataset.train.len() - held;
+        (
+            dataset.train[..split].to_vec(),
+            dataset.train[split..].to_vec(),
+        )
+    } else {
+        (dataset.train.clone(), dataset.valid.clone())
+    };
+    let cache = dataset.root.join(".vcdn-cache");
+    let train = tracks_with_progress(&train_entries, perception.as_deref(), &cache, &device)?;
+    let valid = tracks_with_progress(&valid_entries, perception.as_deref(), &cache, &device)?;
+    if let Some(mse) = mean_keypoint_mse(&train) {
+        eprintln!(
+            "{} training and {} validation tracks (keypoint MSE against the balls {mse:.4})",
+            train.len(),
+            valid.len()
+        );
+    }
+    let rec = match args.recording.sink(None) {
+        Some(sink) => Some(Recording::open(
+            &sink,
+            "train dynamics",
+            viz::blueprint::dynamics_training(),
+        )?),
+        None => None,
+    };
+    let mut observer = Observer {
+        bar: progress(run.options.steps as u64, "training"),
+        rec,
+        error: None,
+    };
+    let summary = run.train(&train, &valid, &mut observer, &device)?;
+    observer.bar.finish_and_clear();
+    if let Some(e) = observer.error.take() {
+        return Err(e.context("training finished, but the recording failed"));
+    }
+    if let Some(rec) = observer.rec.take() {
+        rec.finish()?;
+    }
+    let names = run
+        .relation_names
+        .as_ref()
+        .map(|n| n.iter().map(|k| k.name()).collect::<Vec<_>>().join(", "));
+    eprintln!(
+        "{} at step {} of {}: train loss {:.4}, validation NLL {}, edge accuracy {}, {:.0} s of training; learned types named [{}]; checkpoint in {}",
+        if summary.interrupted { "stopped" } else { "finished" },
+        summary.steps_done,
+        run.options.steps,
+        summary.last_train_loss,
+        summary.last_valid_nll.map_or("-".into(), |v| format!("{v:.4}")),
+        summary
+            .last_valid_edge_accuracy
+            .map_or("-".into(), |a| format!("{:.1}%", 100.0 * a)),
+        summary.train_secs,
+        names.unwrap_or_default(),
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn mean_keypoint_mse(tracks: &[Track]) -> Option<f64> {
+    let v: Vec<f64> = tracks
+        .iter()
+        .filter_map(|t| t.truth.as_ref().map(|x| x.keypoint_mse))
+        .collect();
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}

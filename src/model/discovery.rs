@@ -1,0 +1,446 @@
+//! Causal discovery: the inference module and the dynamics module together, as one
+//! checkpoint file (`dynamics.safetensors`, tensors `inference.*` and `dynamics.*`), and the
+//! no-inference baseline (`baseline.safetensors`, `dynamics.*` only: its graph is drawn from
+//! the prior). `config.json` holds each one's section (`dynamics`, `baseline`): sizes, prior,
+//! the names of the learned edge types, and the training record.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use super::checkpoint::{read_safetensors, CheckpointConfig, CONFIG_FILE};
+use super::dynamics::{hard_types, DynamicsConfig, DynamicsModule, EdgeGraph};
+use super::graph::{one_hot, Topology};
+use super::inference::{EdgePosterior, InferenceConfig, InferenceModule};
+use crate::data::relation::RelationKind;
+use crate::error::{Error, Result};
+
+/// Weights of the inference + dynamics model.
+pub const DYNAMICS_FILE: &str = "dynamics.safetensors";
+/// Weights of the no-inference baseline.
+pub const BASELINE_FILE: &str = "baseline.safetensors";
+
+/// With or without the inference module.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Variant {
+    /// Inference + dynamics: the graph is inferred from the observed frames.
+    Full,
+    /// Dynamics only, the graph drawn from the prior (the reference's "without inference").
+    Baseline,
+}
+
+impl Variant {
+    /// The checkpoint file of this variant.
+    pub fn file(self) -> &'static str {
+        match self {
+            Variant::Full => DYNAMICS_FILE,
+            Variant::Baseline => BASELINE_FILE,
+        }
+    }
+
+    /// The `config.json` section of this variant.
+    pub fn section(self) -> &'static str {
+        match self {
+            Variant::Full => "dynamics",
+            Variant::Baseline => "baseline",
+        }
+    }
+}
+
+/// Architecture and graph prior.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CausalConfig {
+    pub inference: InferenceConfig,
+    pub dynamics: DynamicsConfig,
+    /// Prior over edge types (type 0 = no relation).
+    pub prior: Vec<f64>,
+    /// Gumbel-softmax temperature in training.
+    pub temperature: f64,
+}
+
+impl CausalConfig {
+    /// The sizes chosen for the Multi-Body world on a 2-core CPU (see the README).
+    pub fn ball() -> Self {
+        CausalConfig {
+            inference: InferenceConfig {
+                hidden: 64,
+                edge_types: 3,
+                kernel: 5,
+                temporal_layers: 2,
+                steps: 2,
+            },
+            dynamics: DynamicsConfig {
+                hidden: 64,
+                edge_types: 3,
+                history: 10,
+                steps: 2,
+            },
+            prior: vec![0.4, 0.3, 0.3],
+            temperature: 0.5,
+        }
+    }
+
+    /// Checks sizes that the modules cannot work with.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let (i, d) = (&self.inference, &self.dynamics);
+        if i.edge_types != d.edge_types || self.prior.len() != i.edge_types {
+            return Err(format!(
+                "edge types disagree: inference {}, dynamics {}, prior {}",
+                i.edge_types,
+                d.edge_types,
+                self.prior.len()
+            ));
+        }
+        if i.edge_types < 2 || i.hidden == 0 || d.hidden == 0 || i.kernel < 1 {
+            return Err("edge types must be at least 2 and sizes positive".into());
+        }
+        if d.history < 2 {
+            return Err("the dynamics history must be at least 2 frames".into());
+        }
+        let sum: f64 = self.prior.iter().sum();
+        if (sum - 1.0).abs() > 1e-6 || self.prior.iter().any(|&p| p <= 0.0) {
+            return Err(format!(
+                "the prior must be positive and sum to 1, got {:?}",
+                self.prior
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One variant's section of `config.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CausalSection {
+    pub architecture: CausalConfig,
+    /// `relation_names[k]`: what learned edge type `k` is (set after training by the best
+    /// label permutation on the training data).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub relation_names: Option<Vec<RelationKind>>,
+    #[serde(default, flatten)]
+    pub record: serde_json::Map<String, serde_json::Value>,
+}
+
+impl CausalSection {
+    /// The section of `variant` in `cfg`, if present.
+    pub fn read(cfg: &CheckpointConfig, variant: Variant, dir: &Path) -> Result<Option<Self>> {
+        cfg.other
+            .get(variant.section())
+            .map(|v| {
+                serde_json::from_value(v.clone()).map_err(|e| {
+                    Error::format(
+                        dir.join(CONFIG_FILE),
+                        format!("malformed {} section: {e}", variant.section()),
+                    )
+                })
+            })
+            .transpose()
+    }
+}
+
+/// The inference module (absent in the baseline) and the dynamics module.
+#[derive(Debug, Clone)]
+pub struct CausalModel {
+    pub config: CausalConfig,
+    pub variant: Variant,
+    pub inference: Option<InferenceModule>,
+    pub dynamics: DynamicsModule,
+}
+
+impl CausalModel {
+    pub fn new(config: CausalConfig, variant: Variant, vb: VarBuilder) -> Result<Self> {
+        config.validate().map_err(Error::invalid)?;
+        let inference = match variant {
+            Variant::Full => Some(InferenceModule::new(config.inference, vb.pp("inference"))?),
+            Variant::Baseline => None,
+        };
+        let dynamics = DynamicsModule::new(config.dynamics, vb.pp("dynamics"))?;
+        Ok(CausalModel {
+            config,
+            variant,
+            inference,
+            dynamics,
+        })
+    }
+
+    /// Frames the model must observe to infer a graph.
+    pub fn min_observed_frames(&self) -> usize {
+        self.inference.as_ref().map_or(0, |i| i.config.min_frames())
+    }
+
+    /// The posterior over the graph from keypoints and actions `[B, T, N, 2]`; for the
+    /// baseline, the prior itself.
+    pub fn posterior(
+        &self,
+        topology: &Topology,
+        keypoints: &Tensor,
+        actions: &Tensor,
+    ) -> Result<EdgePosterior> {
+        match &self.inference {
+            Some(inf) => Ok(inf.forward(topology, keypoints, actions)?),
+            None => {
+                let b = keypoints.dim(0)?;
+                let p = topology.num_pairs();
+                let k = self.config.prior.len();
+                let logp: Vec<f32> = (0..b * p)
+                    .flat_map(|_| self.config.prior.iter().map(|q| q.ln() as f32))
+                    .collect();
+                Ok(EdgePosterior {
+                    logits: Tensor::from_vec(logp, (b, p, k), keypoints.device())?,
+                    param: Tensor::zeros((b, p, 1), DType::F32, keypoints.device())?,
+                })
+            }
+        }
+    }
+
+    /// The graph used at evaluation: the most likely type per pair, or for the baseline a
+    /// graph drawn from the prior with `rng`.
+    pub fn hard_graph(&self, posterior: &EdgePosterior, rng: &mut impl Rng) -> Result<EdgeGraph> {
+        let weights = match self.variant {
+            Variant::Full => hard_types(&posterior.logits)?,
+            Variant::Baseline => {
+                let (b, p, k) = posterior.logits.dims3()?;
+                let draws = (0..b)
+                    .map(|_| (0..p).map(|_| sample(&self.config.prior, rng)).collect())
+                    .collect::<Vec<Vec<usize>>>();
+                one_hot(&draws, k, posterior.logits.device())?
+            }
+        };
+        Ok(EdgeGraph {
+            weights,
+            param: posterior.param.clone(),
+        })
+    }
+}
+
+/// A draw from a categorical distribution.
+pub fn sample(probs: &[f64], rng: &mut impl Rng) -> usize {
+    let u: f64 = rng.random_range(0.0..1.0);
+    let mut acc = 0.0;
+    for (k, p) in probs.iter().enumerate() {
+        acc += p;
+        if u < acc {
+            return k;
+        }
+    }
+    probs.len() - 1
+}
+
+/// A loaded model with its names for the edge types.
+pub struct LoadedCausal {
+    pub model: CausalModel,
+    pub relation_names: Vec<RelationKind>,
+    pub section: CausalSection,
+    pub weights: PathBuf,
+}
+
+/// Loads `variant` from checkpoint folder `dir`, strictly: the section must exist in
+/// `config.json`, every tensor must be present with the right shape.
+pub fn load_causal(dir: &Path, variant: Variant, device: &Device) -> Result<LoadedCausal> {
+    let cfg = CheckpointConfig::read(dir)?;
+    let weights = dir.join(variant.file());
+    let section = CausalSection::read(&cfg, variant, dir)?.ok_or_else(|| {
+        Error::invalid(format!(
+            "checkpoint {} has no {} weights (no '{}' section in config.json; train them with `vcdn train dynamics`)",
+            dir.display(),
+            match variant {
+                Variant::Full => "inference + dynamics",
+                Variant::Baseline => "baseline",
+            },
+            variant.section()
+        ))
+    })?;
+    if !weights.exists() {
+        return Err(Error::invalid(format!(
+            "checkpoint {} lacks {}",
+            dir.display(),
+            variant.file()
+        )));
+    }
+    let (tensors, _) = read_safetensors(&weights)?;
+    let tensors: HashMap<String, Tensor> = tensors;
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+    let model = CausalModel::new(section.architecture.clone(), variant, vb).map_err(|e| {
+        Error::format(
+            &weights,
+            format!("weights do not fit the model: {}", strip(&e.to_string())),
+        )
+    })?;
+    let k = section.architecture.prior.len();
+    let relation_names = section
+        .relation_names
+        .clone()
+        .unwrap_or_else(|| RelationKind::ALL.iter().copied().take(k).collect());
+    if relation_names.len() != k {
+        return Err(Error::format(
+            dir.join(CONFIG_FILE),
+            format!("{} relation names for {k} edge types", relation_names.len()),
+        ));
+    }
+    Ok(LoadedCausal {
+        model,
+        relation_names,
+        section,
+        weights,
+    })
+}
+
+fn strip(message: &str) -> String {
+    message.lines().next().unwrap_or(message).to_string()
+}
+
+/// The inferred graph of one track, per unordered pair (reference order).
+#[derive(Debug, Clone, Serialize)]
+pub struct InferredGraph {
+    /// Probability of each learned edge type.
+    pub probs: Vec<Vec<f32>>,
+    /// Most likely learned type.
+    pub types: Vec<usize>,
+    /// The continuous edge parameter.
+    pub params: Vec<f32>,
+}
+
+/// Infers the graphs of `tracks` (all with the same number of keypoints) from frames
+/// `start..start + len` of each, in batches.
+pub fn infer_graphs(
+    model: &CausalModel,
+    tracks: &[&super::tracks::Track],
+    start: usize,
+    len: usize,
+    device: &Device,
+) -> Result<Vec<InferredGraph>> {
+    let mut out = Vec::with_capacity(tracks.len());
+    let Some(first) = tracks.first() else {
+        return Ok(out);
+    };
+    let topology = Topology::new(first.num_nodes(), device)?;
+    for chunk in tracks.chunks(32) {
+        let mut kps = Vec::new();
+        let mut acts = Vec::new();
+        for t in chunk {
+            let (k, a) = t.window(start, len, device)?;
+            kps.push(k);
+            acts.push(a);
+        }
+        let post = model.posterior(&topology, &Tensor::cat(&kps, 0)?, &Tensor::cat(&acts, 0)?)?;
+        let probs: Vec<Vec<Vec<f32>>> =
+            candle_nn::ops::softmax(&post.logits, candle_core::D::Minus1)?.to_vec3()?;
+        let params: Vec<Vec<Vec<f32>>> = post.param.to_vec3()?;
+        for (p, q) in probs.into_iter().zip(params) {
+            let types = p
+                .iter()
+                .map(|row| {
+                    row.iter()
+                        .enumerate()
+                        .max_by(|a, b| a.1.total_cmp(b.1))
+                        .map_or(0, |(k, _)| k)
+                })
+                .collect();
+            out.push(InferredGraph {
+                probs: p,
+                types,
+                params: q.into_iter().map(|v| v[0]).collect(),
+            });
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::dynamics::{gaussian_nll, Prediction};
+    use crate::model::graph::seeded_linear_init;
+    use candle_nn::VarMap;
+
+    fn tiny() -> CausalConfig {
+        let mut c = CausalConfig::ball();
+        c.inference.hidden = 8;
+        c.dynamics.hidden = 8;
+        c.dynamics.history = 3;
+        c
+    }
+
+    #[test]
+    fn one_set_of_weights_runs_on_every_graph_size() {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let model = CausalModel::new(tiny(), Variant::Full, vb).unwrap();
+        seeded_linear_init(&varmap, 1).unwrap();
+        let need = model.min_observed_frames();
+        assert_eq!(need, 10);
+        let mut rng = rand::rng();
+        for n in [2usize, 3, 6] {
+            let topo = Topology::new(n, &dev).unwrap();
+            for t in [need, 37] {
+                let kp = Tensor::randn(0f32, 0.3, (2, t, n, 2), &dev).unwrap();
+                let act = Tensor::zeros((2, t, n, 2), DType::F32, &dev).unwrap();
+                let post = model.posterior(&topo, &kp, &act).unwrap();
+                assert_eq!(post.logits.dims(), &[2, n * (n - 1) / 2, 3]);
+                assert_eq!(post.param.dims(), &[2, n * (n - 1) / 2, 1]);
+                let graph = model.hard_graph(&post, &mut rng).unwrap();
+                let hist = kp.narrow(1, 0, 3).unwrap();
+                let acts = act.narrow(1, 0, 3 + 4).unwrap();
+                let preds = model
+                    .dynamics
+                    .rollout(&topo, &hist, &acts, &graph, 5)
+                    .unwrap();
+                assert_eq!(preds.len(), 5);
+                assert_eq!(preds[4].mean.dims(), &[2, n, 2]);
+                assert_eq!(preds[4].cholesky.dims(), &[2, n, 3]);
+            }
+        }
+        // Too few frames is an error that says how many are needed.
+        let topo = Topology::new(3, &dev).unwrap();
+        let kp = Tensor::zeros((1, need - 1, 3, 2), DType::F32, &dev).unwrap();
+        let err = model.posterior(&topo, &kp, &kp).unwrap_err().to_string();
+        assert!(err.contains("at least 10"), "{err}");
+    }
+
+    #[test]
+    fn the_likelihood_is_the_gaussian_one() {
+        let dev = Device::Cpu;
+        // Unit covariance: nll = |e|^2 / 2 with e in units of 1 / ACCELERATION_SCALE.
+        let s = crate::model::dynamics::ACCELERATION_SCALE as f32;
+        let mean = Tensor::new(&[[[0f32, 0.0]]], &dev).unwrap();
+        let p = Prediction {
+            mean: mean.clone(),
+            cholesky: Tensor::new(&[[[0f32, 0.0, 0.0]]], &dev).unwrap(),
+        };
+        let truth = Tensor::new(&[[[3.0 / s, 4.0 / s]]], &dev).unwrap();
+        let v: f32 = gaussian_nll(&p, &truth)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()[0];
+        assert!((v - 12.5).abs() < 1e-4, "{v}");
+        // L = [[2, 0], [1, 1]]: z1 = 3/2, z2 = (4 - 1.5) / 1 = 2.5; nll = (2.25 + 6.25)/2 + ln 2.
+        let p = Prediction {
+            mean,
+            cholesky: Tensor::new(&[[[2f32.ln(), 0.0, 1.0]]], &dev).unwrap(),
+        };
+        let v: f32 = gaussian_nll(&p, &truth)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()[0];
+        assert!((v - (4.25 + 2f32.ln())).abs() < 1e-4, "{v}");
+    }
+
+    #[test]
+    fn configs_that_cannot_work_are_refused() {
+        let mut c = tiny();
+        c.prior = vec![0.5, 0.5];
+        assert!(c.validate().unwrap_err().contains("edge types disagree"));
+        let mut c = tiny();
+        c.prior = vec![0.5, 0.3, 0.3];
+        assert!(c.validate().unwrap_err().contains("sum to 1"));
+    }
+}

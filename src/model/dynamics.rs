@@ -1,0 +1,201 @@
+//! The dynamics module: from a history window of keypoints (and actions) and a causal graph to
+//! the next keypoint positions, each with a 2-D Gaussian (mean and Cholesky factor of its
+//! covariance) as in the reference; rollouts feed the predicted means back in.
+//!
+//! One graph network with a relation encoder per edge type (type 0, "no relation", sends
+//! nothing) propagates over the graph; a decoder predicts each node's change of velocity (in
+//! units of [`ACCELERATION_SCALE`]) and the covariance factor of the error.
+
+use candle_core::{IndexOp, Result, Tensor, D};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use super::graph::{EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
+use super::inference::{edge_features, ACTION_SCALE, VELOCITY_SCALE};
+
+/// The decoder's velocity change is divided by this (a frame's change of velocity is a few
+/// thousandths of the [-1, 1] keypoint range); errors are measured in the same unit.
+pub const ACCELERATION_SCALE: f64 = 200.0;
+/// Log standard deviations are squashed into `[LOG_STD_RANGE.0, LOG_STD_RANGE.1]` (in units
+/// of `1 / ACCELERATION_SCALE`), which keeps the likelihood finite. The upper bound matters:
+/// with room for a large variance, early diverging rollouts make "predict huge uncertainty"
+/// a trap where the mean gets no gradient (measured: the loss stalled at the bound).
+pub const LOG_STD_RANGE: (f64, f64) = (-4.0, 3.0);
+
+/// Sizes of the dynamics module.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DynamicsConfig {
+    pub hidden: usize,
+    /// Edge types (type 0 sends no message).
+    pub edge_types: usize,
+    /// History frames per prediction.
+    pub history: usize,
+    /// Propagation steps.
+    pub steps: usize,
+}
+
+/// A graph over the unordered pairs: type weights (one-hot or soft) and the edge parameter.
+#[derive(Debug, Clone)]
+pub struct EdgeGraph {
+    /// `[B, P, K]`.
+    pub weights: Tensor,
+    /// `[B, P, 1]`.
+    pub param: Tensor,
+}
+
+/// One predicted step: Gaussian per keypoint.
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    /// `[B, N, 2]` predicted positions.
+    pub mean: Tensor,
+    /// `[B, N, 3]` Cholesky factor `(log l11, log l22, l21)` of the covariance, in units of
+    /// `1 / ACCELERATION_SCALE`.
+    pub cholesky: Tensor,
+}
+
+/// The dynamics module.
+#[derive(Debug, Clone)]
+pub struct DynamicsModule {
+    pub config: DynamicsConfig,
+    graph: GraphBlock,
+    decoder: Mlp,
+}
+
+/// Per-edge input: relative position, distance, relative velocity, edge parameter.
+const EDGE_IN: usize = 6;
+
+impl DynamicsModule {
+    pub fn new(config: DynamicsConfig, vb: VarBuilder) -> Result<Self> {
+        let h = config.hidden;
+        let node_in = 2 + 2 * (config.history - 1) + 2 * config.history;
+        Ok(DynamicsModule {
+            config,
+            graph: GraphBlock::new(
+                GraphBlockConfig {
+                    node_in,
+                    edge_in: EDGE_IN,
+                    hidden: h,
+                    edge_types: config.edge_types,
+                    steps: config.steps,
+                },
+                vb.pp("graph"),
+            )?,
+            decoder: Mlp::new(&[h, h, 5], vb.pp("decoder"))?,
+        })
+    }
+
+    /// The next step from `history` `[B, H, N, 2]` and the actions of those frames
+    /// `[B, H, N, 2]` (raw forces).
+    pub fn step(
+        &self,
+        topology: &Topology,
+        history: &Tensor,
+        actions: &Tensor,
+        graph: &EdgeGraph,
+    ) -> Result<Prediction> {
+        let (b, hlen, n, _) = history.dims4()?;
+        if hlen != self.config.history {
+            candle_core::bail!(
+                "the dynamics module needs {} history frames, got {hlen}",
+                self.config.history
+            );
+        }
+        let last = history.i((.., hlen - 1))?;
+        let vel = ((history.narrow(1, 1, hlen - 1)? - history.narrow(1, 0, hlen - 1)?)?
+            * VELOCITY_SCALE)?;
+        let last_vel = vel.i((.., hlen - 2))?;
+        let vel_flat = vel.permute((0, 2, 1, 3))?.reshape((b, n, 2 * (hlen - 1)))?;
+        let act_flat = (actions.permute((0, 2, 1, 3))?.reshape((b, n, 2 * hlen))? / ACTION_SCALE)?;
+        let nodes = Tensor::cat(&[&last, &vel_flat, &act_flat], D::Minus1)?;
+        let param = topology.from_pairs(&graph.param)?;
+        let edges = Tensor::cat(
+            &[&edge_features(topology, &last, &last_vel)?, &param],
+            D::Minus1,
+        )?;
+        let weights = topology.from_pairs(&graph.weights)?;
+        let (h, _) = self.graph.forward(
+            topology,
+            &nodes,
+            &edges,
+            &EdgeTypes::Weighted {
+                weights: &weights,
+                silent_first: true,
+            },
+        )?;
+        let out = self.decoder.forward(&h)?;
+        let accel = (out.narrow(D::Minus1, 0, 2)? / ACCELERATION_SCALE)?;
+        let velocity = (last_vel / VELOCITY_SCALE)?;
+        let mean = ((&last + velocity)? + accel)?;
+        let (lo, hi) = LOG_STD_RANGE;
+        let half = (hi - lo) / 2.0;
+        let log_diag = (((out.narrow(D::Minus1, 2, 2)? / half)?.tanh()? * half)? + (lo + half))?;
+        let cholesky = Tensor::cat(&[&log_diag, &out.narrow(D::Minus1, 4, 1)?], D::Minus1)?;
+        Ok(Prediction { mean, cholesky })
+    }
+
+    /// Autoregressive rollout of `steps` steps after `history` `[B, H, N, 2]`; `actions`
+    /// `[B, H + steps - 1, N, 2]` covers the history frames and every predicted frame but the
+    /// last (the action of frame `t` is known when frame `t + 1` is predicted).
+    pub fn rollout(
+        &self,
+        topology: &Topology,
+        history: &Tensor,
+        actions: &Tensor,
+        graph: &EdgeGraph,
+        steps: usize,
+    ) -> Result<Vec<Prediction>> {
+        let hlen = self.config.history;
+        let mut window = history.clone();
+        let mut out = Vec::with_capacity(steps);
+        for s in 0..steps {
+            let act = actions.narrow(1, s, hlen)?;
+            let p = self.step(topology, &window, &act, graph)?;
+            window = Tensor::cat(&[&window.narrow(1, 1, hlen - 1)?, &p.mean.unsqueeze(1)?], 1)?;
+            out.push(p);
+        }
+        Ok(out)
+    }
+}
+
+/// Negative log-likelihood `[B, N]` of `truth` `[B, N, 2]` under `prediction` (constant
+/// `log 2 pi` omitted), errors measured in units of `1 / ACCELERATION_SCALE`.
+pub fn gaussian_nll(prediction: &Prediction, truth: &Tensor) -> Result<Tensor> {
+    let e = ((truth - &prediction.mean)? * ACCELERATION_SCALE)?;
+    let (e1, e2) = (e.i((.., .., 0))?, e.i((.., .., 1))?);
+    let c = &prediction.cholesky;
+    let (a, bb, l21) = (c.i((.., .., 0))?, c.i((.., .., 1))?, c.i((.., .., 2))?);
+    let z1 = (e1 * a.neg()?.exp()?)?;
+    let z2 = ((e2 - (&l21 * &z1)?)? * bb.neg()?.exp()?)?;
+    (((z1.sqr()? + z2.sqr()?)? * 0.5)? + a)? + bb
+}
+
+/// Gumbel-softmax sample `[B, P, K]` of `logits` at temperature `tau` (soft: differentiable).
+pub fn gumbel_softmax(logits: &Tensor, tau: f64, rng: &mut impl rand::Rng) -> Result<Tensor> {
+    let n = logits.elem_count();
+    let g: Vec<f32> = (0..n)
+        .map(|_| {
+            let u: f64 = rng.random_range(1e-10..1.0);
+            -(-u.ln()).ln() as f32
+        })
+        .collect();
+    let g = Tensor::from_vec(g, logits.shape(), logits.device())?;
+    candle_nn::ops::softmax(&((logits + g)? / tau)?, D::Minus1)
+}
+
+/// One-hot of the most likely type per pair: `[B, P, K]`.
+pub fn hard_types(logits: &Tensor) -> Result<Tensor> {
+    let k = logits.dim(D::Minus1)?;
+    let idx = logits.argmax_keepdim(D::Minus1)?;
+    let range = Tensor::arange(0u32, k as u32, logits.device())?;
+    idx.broadcast_eq(&range.reshape((1, 1, k))?)?
+        .to_dtype(logits.dtype())
+}
+
+/// `KL(softmax(logits) || prior)` summed over pairs: `[B]`.
+pub fn kl_to_prior(logits: &Tensor, prior: &[f64]) -> Result<Tensor> {
+    let log_q = candle_nn::ops::log_softmax(logits, D::Minus1)?;
+    let q = log_q.exp()?;
+    let log_p: Vec<f32> = prior.iter().map(|p| p.max(1e-12).ln() as f32).collect();
+    let log_p = Tensor::from_vec(log_p, (1, 1, prior.len()), logits.device())?;
+    (q * log_q.broadcast_sub(&log_p)?)?.sum(D::Minus1)?.sum(1)
+}

@@ -1,0 +1,398 @@
+//! The graph network both the inference and the dynamics module are built from: an
+//! interaction network (Battaglia et al. 2016) over all ordered pairs of a fully connected
+//! graph of `N` nodes, with one relation encoder per edge type.
+//!
+//! Edges are ordered receiver-major (`for r in 0..N, for s in 0..N, s != r`), so summing the
+//! messages a node receives is a reshape to `[B, N, N - 1, H]` and a sum: no scatter, and the
+//! number of nodes is never part of the weights.
+
+use candle_core::{DType, Device, IndexOp, Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
+
+/// A multi-layer perceptron with ReLU between layers (none after the last).
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+}
+
+impl Mlp {
+    /// Layers `dims[0] -> dims[1] -> ... -> dims[last]`, named `0`, `1`, ... under `vb`.
+    pub fn new(dims: &[usize], vb: VarBuilder) -> Result<Self> {
+        let layers = dims
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| candle_nn::linear(w[0], w[1], vb.pp(i.to_string())))
+            .collect::<Result<_>>()?;
+        Ok(Mlp { layers })
+    }
+
+    /// Applies the MLP to the last dimension of `x` (any leading dimensions).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let lead: usize = dims[..dims.len() - 1].iter().product();
+        let mut h = x.reshape((lead, dims[dims.len() - 1]))?;
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(&h)?;
+            if i + 1 < self.layers.len() {
+                h = h.relu()?;
+            }
+        }
+        let mut out = dims;
+        let last = out.len() - 1;
+        out[last] = h.dim(1)?;
+        h.reshape(out)
+    }
+}
+
+/// Index tensors of the fully connected directed graph on `n` nodes (no self-loops).
+#[derive(Debug, Clone)]
+pub struct Topology {
+    pub nodes: usize,
+    /// `(receiver, sender)` of each directed edge, receiver-major.
+    pub edges: Vec<(usize, usize)>,
+    receivers: Tensor,
+    senders: Tensor,
+    /// For each directed edge, the index of the edge in the other direction.
+    reverse: Tensor,
+    /// For each directed edge, its unordered pair in the reference order (`(1,0), (2,0), ...`).
+    pair_of_edge: Tensor,
+    /// For each unordered pair `(i, j)`, `i > j`, the directed edge `i <- j`.
+    edge_of_pair: Tensor,
+}
+
+impl Topology {
+    /// The topology of `n >= 2` nodes.
+    pub fn new(n: usize, device: &Device) -> Result<Self> {
+        if n < 2 {
+            candle_core::bail!("a graph needs at least 2 nodes, got {n}");
+        }
+        let edges: Vec<(usize, usize)> = (0..n)
+            .flat_map(|r| (0..n).filter(move |&s| s != r).map(move |s| (r, s)))
+            .collect();
+        let index = |r: usize, s: usize| r * (n - 1) + if s < r { s } else { s - 1 };
+        let pair = |a: usize, b: usize| {
+            let (i, j) = if a > b { (a, b) } else { (b, a) };
+            i * (i - 1) / 2 + j
+        };
+        let t = |v: Vec<usize>| {
+            let v: Vec<u32> = v.into_iter().map(|x| x as u32).collect();
+            let len = v.len();
+            Tensor::from_vec(v, len, device)
+        };
+        let pairs: Vec<(usize, usize)> = (1..n).flat_map(|i| (0..i).map(move |j| (i, j))).collect();
+        Ok(Topology {
+            nodes: n,
+            receivers: t(edges.iter().map(|e| e.0).collect())?,
+            senders: t(edges.iter().map(|e| e.1).collect())?,
+            reverse: t(edges.iter().map(|&(r, s)| index(s, r)).collect())?,
+            pair_of_edge: t(edges.iter().map(|&(r, s)| pair(r, s)).collect())?,
+            edge_of_pair: t(pairs.iter().map(|&(i, j)| index(i, j)).collect())?,
+            edges,
+        })
+    }
+
+    /// Number of directed edges, `N (N - 1)`.
+    pub fn num_edges(&self) -> usize {
+        self.edges.len()
+    }
+
+    /// Number of unordered pairs, `N (N - 1) / 2`.
+    pub fn num_pairs(&self) -> usize {
+        self.edges.len() / 2
+    }
+
+    /// Node features `[B, N, F]` gathered at each edge's receiver and sender: `[B, E, F]` each.
+    pub fn ends(&self, nodes: &Tensor) -> Result<(Tensor, Tensor)> {
+        let nodes = nodes.contiguous()?;
+        Ok((
+            nodes.index_select(&self.receivers, 1)?,
+            nodes.index_select(&self.senders, 1)?,
+        ))
+    }
+
+    /// Sum of edge values `[B, E, F]` at their receivers: `[B, N, F]`.
+    pub fn sum_at_receivers(&self, edges: &Tensor) -> Result<Tensor> {
+        let (b, _, f) = edges.dims3()?;
+        edges.reshape((b, self.nodes, self.nodes - 1, f))?.sum(2)
+    }
+
+    /// The mean of each edge's value and its reverse edge's: symmetric in the two directions.
+    pub fn symmetrise(&self, edges: &Tensor) -> Result<Tensor> {
+        (edges + edges.contiguous()?.index_select(&self.reverse, 1)?)? * 0.5
+    }
+
+    /// Per-edge values `[B, E, F]` at the unordered pairs: `[B, P, F]` (edge `i <- j`).
+    pub fn at_pairs(&self, edges: &Tensor) -> Result<Tensor> {
+        edges.contiguous()?.index_select(&self.edge_of_pair, 1)
+    }
+
+    /// Per-pair values `[B, P, F]` spread to both directed edges of each pair: `[B, E, F]`.
+    pub fn from_pairs(&self, pairs: &Tensor) -> Result<Tensor> {
+        pairs.contiguous()?.index_select(&self.pair_of_edge, 1)
+    }
+}
+
+/// Sizes of one [`GraphBlock`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct GraphBlockConfig {
+    pub node_in: usize,
+    pub edge_in: usize,
+    pub hidden: usize,
+    /// Relation encoders (edge types). With [`EdgeTypes::Weighted`], type 0 may be silent.
+    pub edge_types: usize,
+    /// Propagation steps.
+    pub steps: usize,
+}
+
+/// How edges are typed in one forward pass.
+pub enum EdgeTypes<'a> {
+    /// One relation encoder (type 0) for every edge.
+    Single,
+    /// Per-edge type weights `[B, E, K]` (one-hot or soft); the message is the weighted sum of
+    /// the relation encoders' outputs. With `silent_first`, type 0 ("no relation") has no
+    /// encoder output: its weight only scales the others down.
+    Weighted {
+        weights: &'a Tensor,
+        silent_first: bool,
+    },
+}
+
+/// Interaction network: object encoder, relation encoders, residual node update, repeated
+/// `steps` times with shared weights.
+#[derive(Debug, Clone)]
+pub struct GraphBlock {
+    pub config: GraphBlockConfig,
+    object_encoder: Mlp,
+    relation_encoders: Vec<Mlp>,
+    node_update: Mlp,
+}
+
+impl GraphBlock {
+    pub fn new(config: GraphBlockConfig, vb: VarBuilder) -> Result<Self> {
+        let h = config.hidden;
+        let object_encoder = Mlp::new(&[config.node_in, h, h], vb.pp("object_encoder"))?;
+        let relation_encoders = (0..config.edge_types.max(1))
+            .map(|k| {
+                Mlp::new(
+                    &[config.edge_in + 2 * h, h, h],
+                    vb.pp(format!("relation_encoder.{k}")),
+                )
+            })
+            .collect::<Result<_>>()?;
+        let node_update = Mlp::new(&[2 * h, h, h], vb.pp("node_update"))?;
+        Ok(GraphBlock {
+            config,
+            object_encoder,
+            relation_encoders,
+            node_update,
+        })
+    }
+
+    /// Nodes `[B, N, node_in]` and edges `[B, E, edge_in]` to node embeddings `[B, N, H]`
+    /// and the last step's edge messages `[B, E, H]`.
+    pub fn forward(
+        &self,
+        topology: &Topology,
+        nodes: &Tensor,
+        edges: &Tensor,
+        types: &EdgeTypes,
+    ) -> Result<(Tensor, Tensor)> {
+        let mut h = self.object_encoder.forward(nodes)?;
+        let mut messages = None;
+        for _ in 0..self.config.steps.max(1) {
+            let (hr, hs) = topology.ends(&h)?;
+            let input = Tensor::cat(&[edges, &hr, &hs], D::Minus1)?;
+            let m = match types {
+                EdgeTypes::Single => self.relation_encoders[0].forward(&input)?,
+                EdgeTypes::Weighted {
+                    weights,
+                    silent_first,
+                } => {
+                    let first = usize::from(*silent_first);
+                    let mut sum: Option<Tensor> = None;
+                    for k in first..self.relation_encoders.len() {
+                        let w = weights.i((.., .., k..k + 1))?;
+                        let term = self.relation_encoders[k]
+                            .forward(&input)?
+                            .broadcast_mul(&w)?;
+                        sum = Some(match sum {
+                            Some(s) => (s + term)?,
+                            None => term,
+                        });
+                    }
+                    match sum {
+                        Some(s) => s,
+                        None => input.narrow(D::Minus1, 0, 1)?.zeros_like()?,
+                    }
+                }
+            };
+            let received = topology.sum_at_receivers(&m)?;
+            h = (&h
+                + self
+                    .node_update
+                    .forward(&Tensor::cat(&[&h, &received], D::Minus1)?)?)?;
+            messages = Some(m);
+        }
+        Ok((h, messages.expect("at least one step")))
+    }
+}
+
+/// Seeds every linear layer of a var map like PyTorch's default (`U(-1/sqrt(fan_in),
+/// 1/sqrt(fan_in))` for weight and bias), from the run seed and each parameter's name, so
+/// that a run is reproducible (candle's initialisers draw from an unseeded generator).
+pub fn seeded_linear_init(varmap: &candle_nn::VarMap, seed: u64) -> Result<()> {
+    use rand::{Rng, SeedableRng};
+    let data = varmap.data().lock().expect("var map lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let Some((prefix, _)) = name.rsplit_once('.') else {
+            continue;
+        };
+        let Some(w) = data.get(&format!("{prefix}.weight")) else {
+            continue;
+        };
+        let [_, fan_in] = w.dims() else { continue };
+        let bound = 1.0 / (*fan_in as f64).sqrt();
+        let hash = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+        });
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ hash);
+        let var = &data[name];
+        let values: Vec<f32> = (0..var.elem_count())
+            .map(|_| rng.random_range(-bound..bound) as f32)
+            .collect();
+        var.set(&Tensor::from_vec(values, var.shape(), var.device())?)?;
+    }
+    Ok(())
+}
+
+/// A `[B, E, K]` one-hot tensor from per-edge type indices.
+pub fn one_hot(types: &[Vec<usize>], k: usize, device: &Device) -> Result<Tensor> {
+    let b = types.len();
+    let e = types.first().map_or(0, Vec::len);
+    let mut v = vec![0f32; b * e * k];
+    for (bi, row) in types.iter().enumerate() {
+        for (ei, &t) in row.iter().enumerate() {
+            v[(bi * e + ei) * k + t] = 1.0;
+        }
+    }
+    Tensor::from_vec(v, (b, e, k), device)?.to_dtype(DType::F32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::VarMap;
+
+    #[test]
+    fn topology_indices_agree() {
+        let dev = Device::Cpu;
+        let t = Topology::new(4, &dev).unwrap();
+        assert_eq!(t.num_edges(), 12);
+        // Node values = node index; edge value = 10 * receiver + sender.
+        let nodes = Tensor::new(&[[[0f32], [1.], [2.], [3.]]], &dev).unwrap();
+        let (r, s) = t.ends(&nodes).unwrap();
+        let e = ((r * 10.0).unwrap() + s).unwrap();
+        let v: Vec<f32> = e.flatten_all().unwrap().to_vec1().unwrap();
+        let want: Vec<f32> = t.edges.iter().map(|&(r, s)| (10 * r + s) as f32).collect();
+        assert_eq!(v, want);
+        // Reverse of edge r<-s is s<-r.
+        let sym: Vec<f32> = t
+            .symmetrise(&e)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for (k, &(r, s)) in t.edges.iter().enumerate() {
+            assert_eq!(sym[k], (11 * (r + s)) as f32 / 2.0);
+        }
+        // Pairs in reference order (1,0),(2,0),(2,1),(3,0),...
+        let p: Vec<f32> = t
+            .at_pairs(&e)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(p, vec![10., 20., 21., 30., 31., 32.]);
+        let back: Vec<f32> = t
+            .from_pairs(&t.at_pairs(&e).unwrap())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for (k, &(r, s)) in t.edges.iter().enumerate() {
+            let (i, j) = (r.max(s), r.min(s));
+            assert_eq!(back[k], (10 * i + j) as f32);
+        }
+        // Receivers sum their incoming edges.
+        let sums: Vec<f32> = t
+            .sum_at_receivers(&e)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for (n, &got) in sums.iter().enumerate() {
+            let want: usize = (0..4).filter(|&s| s != n).map(|s| 10 * n + s).sum();
+            assert_eq!(got, want as f32);
+        }
+    }
+
+    #[test]
+    fn silent_type_sends_nothing() {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let cfg = GraphBlockConfig {
+            node_in: 2,
+            edge_in: 1,
+            hidden: 8,
+            edge_types: 3,
+            steps: 2,
+        };
+        let block = GraphBlock::new(cfg, vb).unwrap();
+        seeded_linear_init(&varmap, 3).unwrap();
+        let topo = Topology::new(3, &dev).unwrap();
+        let nodes = Tensor::randn(0f32, 1., (1, 3, 2), &dev).unwrap();
+        let edges = Tensor::randn(0f32, 1., (1, 6, 1), &dev).unwrap();
+        let none = one_hot(&[vec![0; 6]], 3, &dev).unwrap();
+        let (_, m) = block
+            .forward(
+                &topo,
+                &nodes,
+                &edges,
+                &EdgeTypes::Weighted {
+                    weights: &none,
+                    silent_first: true,
+                },
+            )
+            .unwrap();
+        let max: f32 = m.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        assert_eq!(max, 0.0);
+        let spring = one_hot(&[vec![1; 6]], 3, &dev).unwrap();
+        let (_, m) = block
+            .forward(
+                &topo,
+                &nodes,
+                &edges,
+                &EdgeTypes::Weighted {
+                    weights: &spring,
+                    silent_first: true,
+                },
+            )
+            .unwrap();
+        assert!(
+            m.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                > 0.0
+        );
+    }
+}

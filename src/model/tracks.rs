@@ -1,0 +1,298 @@
+//! Keypoint tracks: what the inference and dynamics modules consume. A track holds keypoint
+//! positions per frame (in the perception's [-1, 1] coordinates, x right, y down), the
+//! actions mapped to keypoints, and, for simulated or reference episodes, the ground truth
+//! aligned to the keypoints (which keypoint is which ball, the true relations).
+//!
+//! Tracks come from ground truth (`x / 80, -y / 80`, the ablation) or from a perception
+//! checkpoint. Detections are cached on disk beside the data (`DATA/.vcdn-cache/`), keyed by
+//! a hash of the perception weights and of the episode list, so that training runs and
+//! evaluations detect each frame once.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use image::RgbImage;
+
+use super::checkpoint::{read_safetensors, safetensors_bytes, write_atomic, LoadedPerception};
+use super::perception::{preprocess, Transporter};
+use crate::data::dataset::EpisodeEntry;
+use crate::data::episode::Episode;
+use crate::data::relation::{self, RelationKind};
+use crate::data::video::Video;
+use crate::error::{Error, Result};
+use crate::eval::keypoints::{match_keypoints, normalised_truth};
+
+/// Ground truth aligned to a track's keypoints.
+#[derive(Debug, Clone)]
+pub struct TrackTruth {
+    /// `ball_to_node[b]`: the keypoint that follows ball `b`.
+    pub ball_to_node: Vec<usize>,
+    /// True ball positions per frame, normalised like keypoints.
+    pub balls: Vec<Vec<[f32; 2]>>,
+    /// Per unordered keypoint pair (reference order): the true relation and its parameter
+    /// (world units) when both keypoints follow a ball.
+    pub pairs: Vec<Option<(RelationKind, f64)>>,
+    /// Keypoint-to-ball mean squared error of the matching.
+    pub keypoint_mse: f64,
+}
+
+/// Keypoints (and actions) of one episode or video.
+#[derive(Debug, Clone)]
+pub struct Track {
+    pub name: String,
+    /// `[T][N]` keypoint positions.
+    pub keypoints: Vec<Vec<[f32; 2]>>,
+    /// `[T][N]` forces on each keypoint's ball (zero where unknown).
+    pub actions: Vec<Vec<[f32; 2]>>,
+    pub truth: Option<TrackTruth>,
+}
+
+impl Track {
+    pub fn num_frames(&self) -> usize {
+        self.keypoints.len()
+    }
+
+    pub fn num_nodes(&self) -> usize {
+        self.keypoints.first().map_or(0, Vec::len)
+    }
+
+    /// A track without ground truth (a plain video), no actions.
+    pub fn from_keypoints(name: String, keypoints: Vec<Vec<[f32; 2]>>) -> Self {
+        let actions = keypoints.iter().map(|f| vec![[0.0; 2]; f.len()]).collect();
+        Track {
+            name,
+            keypoints,
+            actions,
+            truth: None,
+        }
+    }
+
+    /// The ground truth of `episode` as its own track: node `b` is ball `b`.
+    pub fn ground_truth(name: String, episode: &Episode) -> Self {
+        let balls: Vec<Vec<[f32; 2]>> = episode
+            .states
+            .iter()
+            .map(|f| {
+                f.iter()
+                    .map(|s| {
+                        let p = normalised_truth([s[0], s[1]]);
+                        [p[0] as f32, p[1] as f32]
+                    })
+                    .collect()
+            })
+            .collect();
+        let n = episode.num_balls();
+        let mut track = Track::from_keypoints(name, balls.clone());
+        track.attach_truth(episode, (0..n).collect(), 0.0);
+        track
+    }
+
+    /// Detected keypoints of `episode`'s frames, aligned to its balls by the least-error
+    /// assignment over the whole episode.
+    pub fn detected(
+        name: String,
+        keypoints: Vec<Vec<[f32; 2]>>,
+        episode: &Episode,
+    ) -> Result<Self> {
+        let frames = keypoints.len().min(episode.num_frames());
+        let as64 = |f: &Vec<[f32; 2]>| f.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
+        let kp: Vec<Vec<[f64; 2]>> = keypoints[..frames].iter().map(as64).collect();
+        let truth: Vec<Vec<[f64; 2]>> = (0..frames)
+            .map(|t| {
+                episode
+                    .positions(t)
+                    .into_iter()
+                    .map(normalised_truth)
+                    .collect()
+            })
+            .collect();
+        let m = match_keypoints(&kp, &truth).ok_or_else(|| {
+            Error::invalid(format!(
+                "{name}: {} keypoints cannot be matched to {} balls",
+                keypoints.first().map_or(0, Vec::len),
+                episode.num_balls()
+            ))
+        })?;
+        let mut track = Track::from_keypoints(name, keypoints[..frames].to_vec());
+        track.attach_truth(episode, m.ball_to_keypoint, m.mse);
+        Ok(track)
+    }
+
+    fn attach_truth(&mut self, episode: &Episode, ball_to_node: Vec<usize>, mse: f64) {
+        let n = self.num_nodes();
+        let frames = self.num_frames();
+        let mut node_to_ball = vec![None; n];
+        for (b, &k) in ball_to_node.iter().enumerate() {
+            node_to_ball[k] = Some(b);
+        }
+        for t in 0..frames {
+            for (k, ball) in node_to_ball.iter().enumerate() {
+                if let Some(b) = ball {
+                    let a = episode.actions[t][*b];
+                    self.actions[t][k] = [a[0] as f32, -a[1] as f32];
+                }
+            }
+        }
+        let pairs = relation::pairs(n)
+            .map(|(i, j)| match (node_to_ball[i], node_to_ball[j]) {
+                (Some(a), Some(b)) => {
+                    let r = episode.relation(a, b);
+                    Some((r.kind, r.param))
+                }
+                _ => None,
+            })
+            .collect();
+        let balls = (0..frames)
+            .map(|t| {
+                episode
+                    .positions(t)
+                    .into_iter()
+                    .map(|p| {
+                        let q = normalised_truth(p);
+                        [q[0] as f32, q[1] as f32]
+                    })
+                    .collect()
+            })
+            .collect();
+        self.truth = Some(TrackTruth {
+            ball_to_node,
+            balls,
+            pairs,
+            keypoint_mse: mse,
+        });
+    }
+
+    /// Frames `start..start + len` as tensors `[1, len, N, 2]`: keypoints and actions.
+    pub fn window(&self, start: usize, len: usize, device: &Device) -> Result<(Tensor, Tensor)> {
+        Ok((
+            frames_tensor(&self.keypoints[start..start + len], device)?,
+            frames_tensor(&self.actions[start..start + len], device)?,
+        ))
+    }
+}
+
+/// `[T][N]` points as a `[1, T, N, 2]` tensor.
+pub fn frames_tensor(frames: &[Vec<[f32; 2]>], device: &Device) -> Result<Tensor> {
+    let t = frames.len();
+    let n = frames.first().map_or(0, Vec::len);
+    let flat: Vec<f32> = frames
+        .iter()
+        .flat_map(|f| f.iter().flatten().copied())
+        .collect();
+    Tensor::from_vec(flat, (1, t, n, 2), device).map_err(Error::from)
+}
+
+/// Keypoints of `frames` detected by `model`, `[T][K]`, in batches of `batch`.
+pub fn detect_keypoints(
+    model: &Transporter,
+    frames: &[RgbImage],
+    batch: usize,
+    device: &Device,
+) -> Result<Vec<Vec<[f32; 2]>>> {
+    let mut out = Vec::with_capacity(frames.len());
+    for chunk in frames.chunks(batch.max(1)) {
+        let x = preprocess(chunk, model.config.image_size, device)?;
+        let kp: Vec<Vec<Vec<f32>>> = model.keypoints(&x)?.to_vec3()?;
+        out.extend(
+            kp.into_iter()
+                .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect()),
+        );
+    }
+    Ok(out)
+}
+
+/// Where a run's keypoints come from.
+#[derive(Debug, Clone)]
+pub enum KeypointSource {
+    /// The episodes' true ball positions.
+    GroundTruth,
+    /// Detected by a perception checkpoint.
+    Perception(PathBuf),
+}
+
+impl KeypointSource {
+    /// Description for configs and reports.
+    pub fn describe(&self) -> String {
+        match self {
+            KeypointSource::GroundTruth => "ground-truth".into(),
+            KeypointSource::Perception(p) => format!("perception {}", p.display()),
+        }
+    }
+}
+
+/// FNV-1a, for cache keys.
+fn fnv(bytes: &[u8], mut h: u64) -> u64 {
+    for &b in bytes {
+        h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
+    }
+    h
+}
+
+/// Tracks of `entries` (episodes with ground truth) from `source`. Detected keypoints are
+/// read from or written to the cache in `cache_dir`; `on_episode` is called once per episode
+/// (for progress).
+pub fn load_tracks(
+    entries: &[EpisodeEntry],
+    perception: Option<&LoadedPerception>,
+    cache_dir: &Path,
+    device: &Device,
+    on_episode: &mut dyn FnMut(),
+) -> Result<Vec<Track>> {
+    let episodes: Vec<Episode> = entries
+        .iter()
+        .map(|e| Episode::read(&e.path))
+        .collect::<Result<_>>()?;
+    let names: Vec<String> = entries.iter().map(|e| e.index.to_string()).collect();
+    let Some(perception) = perception else {
+        on_episode();
+        return Ok(names
+            .into_iter()
+            .zip(&episodes)
+            .map(|(n, e)| Track::ground_truth(n, e))
+            .collect());
+    };
+    let weights =
+        std::fs::read(&perception.weights).map_err(|e| Error::io(&perception.weights, e))?;
+    let mut key = fnv(&weights, 0xcbf2_9ce4_8422_2325);
+    for e in entries {
+        key = fnv(e.path.to_string_lossy().as_bytes(), key);
+    }
+    let cache = cache_dir.join(format!("keypoints-{key:016x}.safetensors"));
+    let mut cached: HashMap<String, Tensor> = if cache.exists() {
+        read_safetensors(&cache).map(|(t, _)| t).unwrap_or_default()
+    } else {
+        HashMap::new()
+    };
+    let mut fresh = false;
+    let mut tracks = Vec::with_capacity(entries.len());
+    for ((entry, episode), name) in entries.iter().zip(&episodes).zip(names) {
+        let kp: Vec<Vec<[f32; 2]>> = match cached.get(&name) {
+            Some(t) => t
+                .to_vec3::<f32>()
+                .map_err(|e| Error::format(&cache, crate::error::candle_message(&e)))?
+                .into_iter()
+                .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect())
+                .collect(),
+            None => {
+                let video = Video::open(&entry.frames)?;
+                let kp = detect_keypoints(&perception.model, &video.frames, 64, device)?;
+                let t = frames_tensor(&kp, device)?.squeeze(0)?;
+                cached.insert(name.clone(), t);
+                fresh = true;
+                kp
+            }
+        };
+        tracks.push(Track::detected(name, kp, episode)?);
+        on_episode();
+    }
+    if fresh {
+        std::fs::create_dir_all(cache_dir).map_err(|e| Error::io(cache_dir, e))?;
+        let meta = HashMap::from([(
+            "perception".to_string(),
+            perception.weights.display().to_string(),
+        )]);
+        write_atomic(&cache, &safetensors_bytes(&cached, meta)?)?;
+    }
+    Ok(tracks)
+}

@@ -1,0 +1,560 @@
+//! Training the inference and dynamics modules jointly (or the no-inference baseline) on
+//! keypoint tracks, resumably.
+//!
+//! Each step draws `batch` episodes; from each, an observed window (its length drawn once per
+//! step between `min_observed` and the episode length) for the inference module, and a
+//! window of `history + rollout` frames for the dynamics module. The loss is the reference's:
+//! `10 x` Gaussian negative log-likelihood of the rolled-out keypoints plus
+//! `KL(posterior || prior)` per node; edge types are Gumbel-softmax samples (soft).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::adam::{Adam, AdamConfig};
+use crate::data::relation::RelationKind;
+use crate::error::{Error, Result};
+use crate::eval::graph::best_names;
+use crate::model::checkpoint::{self, safetensors_bytes, CheckpointConfig};
+use crate::model::discovery::{
+    infer_graphs, sample, CausalConfig, CausalModel, CausalSection, Variant,
+};
+use crate::model::dynamics::{gaussian_nll, gumbel_softmax, kl_to_prior, EdgeGraph};
+use crate::model::graph::{one_hot, seeded_linear_init, Topology};
+use crate::model::tracks::{frames_tensor, Track};
+
+/// Everything that defines a run (stored in `config.json` so that `--resume` needs nothing).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DynamicsTrainOptions {
+    pub architecture: CausalConfig,
+    pub variant: Variant,
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub seed: u64,
+    /// Fewest observed frames drawn for the inference module.
+    pub min_observed: usize,
+    /// Rollout steps of the loss.
+    pub rollout: usize,
+    /// Curriculum: the rollout starts at 2 steps and grows by one every this many optimiser
+    /// steps up to `rollout` (0: full length from the start). Long rollouts of an untrained
+    /// model diverge, and the likelihood then rewards maximal uncertainty instead of a
+    /// better mean.
+    #[serde(default)]
+    pub curriculum_every: usize,
+    /// Weight of the KL term.
+    pub kl_weight: f64,
+    pub valid_every: usize,
+    pub checkpoint_every: usize,
+}
+
+/// Counts and losses of a run, stored in `config.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DynamicsSummary {
+    pub steps_done: usize,
+    pub last_train_loss: f64,
+    pub last_valid_nll: Option<f64>,
+    /// Edge accuracy on the validation tracks under the current naming (when they have truth).
+    pub last_valid_edge_accuracy: Option<f64>,
+    pub train_secs: f64,
+    pub interrupted: bool,
+}
+
+/// Progress callbacks.
+pub trait DynamicsObserver {
+    fn on_step(&mut self, step: usize, total: usize, loss: f64);
+    fn on_validation(&mut self, step: usize, nll: f64, edge_accuracy: Option<f64>);
+}
+
+impl DynamicsTrainOptions {
+    /// Rollout steps of the loss at optimiser step `step`.
+    pub fn rollout_at(&self, step: usize) -> usize {
+        match self.curriculum_every {
+            0 => self.rollout,
+            n => (2 + step / n).min(self.rollout),
+        }
+    }
+}
+
+/// The optimizer state file of a variant.
+pub fn optimizer_file(variant: Variant) -> String {
+    format!("{}.optimizer.safetensors", variant.section())
+}
+
+/// A training run in progress.
+pub struct DynamicsRun {
+    pub out: PathBuf,
+    pub options: DynamicsTrainOptions,
+    pub varmap: VarMap,
+    pub model: CausalModel,
+    pub adam: Adam,
+    pub relation_names: Option<Vec<RelationKind>>,
+    pub record: serde_json::Map<String, serde_json::Value>,
+    pub train_secs: f64,
+}
+
+impl DynamicsRun {
+    pub fn new(out: &Path, options: DynamicsTrainOptions, device: &Device) -> Result<Self> {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let model = CausalModel::new(options.architecture.clone(), options.variant, vb)?;
+        seeded_linear_init(&varmap, options.seed)?;
+        let mut vars: Vec<(String, candle_core::Var)> = varmap
+            .data()
+            .lock()
+            .expect("var map lock")
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let adam = Adam::new(
+            vars,
+            AdamConfig {
+                lr: options.lr,
+                ..Default::default()
+            },
+        )?;
+        Ok(DynamicsRun {
+            out: out.into(),
+            options,
+            varmap,
+            model,
+            adam,
+            relation_names: None,
+            record: Default::default(),
+            train_secs: 0.0,
+        })
+    }
+
+    /// Continues the run of `variant` saved in `out`; `steps` replaces the planned total.
+    pub fn resume(
+        out: &Path,
+        variant: Variant,
+        steps: Option<usize>,
+        device: &Device,
+    ) -> Result<Self> {
+        let cfg = CheckpointConfig::read(out)?;
+        let config_path = out.join(checkpoint::CONFIG_FILE);
+        let section = CausalSection::read(&cfg, variant, out)?.ok_or_else(|| {
+            Error::format(
+                &config_path,
+                format!("no {} section to resume", variant.section()),
+            )
+        })?;
+        let options: DynamicsTrainOptions = serde_json::from_value(
+            section
+                .record
+                .get("training")
+                .cloned()
+                .ok_or_else(|| Error::format(&config_path, "no training options to resume"))?,
+        )
+        .map_err(|e| Error::format(&config_path, format!("training options: {e}")))?;
+        let mut run = Self::new(out, options, device)?;
+        if let Some(s) = steps {
+            run.options.steps = s;
+        }
+        let weights = out.join(variant.file());
+        let (tensors, meta) = checkpoint::read_safetensors(&weights)?;
+        {
+            let data = run.varmap.data().lock().expect("var map lock");
+            for (name, var) in data.iter() {
+                let t = tensors
+                    .get(name)
+                    .ok_or_else(|| Error::format(&weights, format!("missing tensor {name}")))?;
+                if t.dims() != var.dims() {
+                    return Err(Error::format(
+                        &weights,
+                        format!(
+                            "tensor {name} has shape {:?}, the model needs {:?}",
+                            t.dims(),
+                            var.dims()
+                        ),
+                    ));
+                }
+                var.set(t)?;
+            }
+        }
+        let opt_path = out.join(optimizer_file(variant));
+        let (state, opt_meta) = checkpoint::read_safetensors(&opt_path)?;
+        let step: usize = opt_meta
+            .get("step")
+            .and_then(|s| s.parse().ok())
+            .ok_or_else(|| Error::format(&opt_path, "no step count"))?;
+        if meta.get("step").map(String::as_str) != Some(step.to_string().as_str()) {
+            return Err(Error::format(
+                &weights,
+                "weights and optimizer state are from different steps",
+            ));
+        }
+        run.adam
+            .load_state(&state, step)
+            .map_err(|m| Error::format(&opt_path, m))?;
+        run.relation_names = section.relation_names;
+        run.record = section.record;
+        run.train_secs = run
+            .record
+            .get("summary")
+            .and_then(|s| s.get("train_secs"))
+            .and_then(|v| v.as_f64())
+            .unwrap_or(0.0);
+        Ok(run)
+    }
+
+    /// Writes weights, optimizer state and this variant's `config.json` section.
+    pub fn save(&mut self, summary: &DynamicsSummary) -> Result<()> {
+        std::fs::create_dir_all(&self.out).map_err(|e| Error::io(&self.out, e))?;
+        let variant = self.options.variant;
+        let step = self.adam.step;
+        let meta = HashMap::from([
+            ("step".to_string(), step.to_string()),
+            ("variant".to_string(), variant.section().to_string()),
+            (
+                "source".to_string(),
+                format!("vcdn {}", env!("CARGO_PKG_VERSION")),
+            ),
+        ]);
+        let opt = safetensors_bytes(
+            &self.adam.state(),
+            HashMap::from([("step".to_string(), step.to_string())]),
+        )?;
+        checkpoint::write_atomic(&self.out.join(optimizer_file(variant)), &opt)?;
+        let weights: HashMap<String, Tensor> = self
+            .varmap
+            .data()
+            .lock()
+            .expect("var map lock")
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        checkpoint::write_atomic(
+            &self.out.join(variant.file()),
+            &safetensors_bytes(&weights, meta)?,
+        )?;
+        let mut cfg = CheckpointConfig::read(&self.out).unwrap_or_default();
+        if let Ok(Some(old)) = CausalSection::read(&cfg, variant, &self.out) {
+            if let Some(m) = old.record.get("metrics") {
+                self.record.insert("metrics".into(), m.clone());
+            }
+        }
+        self.record.insert(
+            "training".into(),
+            serde_json::to_value(&self.options).expect("options serialise"),
+        );
+        self.record.insert(
+            "summary".into(),
+            serde_json::to_value(summary).expect("summary serialises"),
+        );
+        let section = CausalSection {
+            architecture: self.options.architecture.clone(),
+            relation_names: self.relation_names.clone(),
+            record: self.record.clone(),
+        };
+        cfg.other.insert(
+            variant.section().into(),
+            serde_json::to_value(section).expect("section serialises"),
+        );
+        cfg.write(&self.out)
+    }
+
+    /// One batch: observed windows, history, actions, future. Every track of `group` has the
+    /// same number of keypoints.
+    fn batch(
+        &self,
+        group: &[&Track],
+        rollout: usize,
+        rng: &mut impl Rng,
+        device: &Device,
+    ) -> Result<Batch> {
+        let o = &self.options;
+        let h = o.architecture.dynamics.history;
+        let span = h + rollout;
+        let shortest = group.iter().map(|t| t.num_frames()).min().unwrap_or(0);
+        let min_obs = self
+            .model
+            .min_observed_frames()
+            .max(o.min_observed)
+            .min(shortest);
+        let observed = rng.random_range(min_obs..=shortest);
+        let mut parts: [Vec<Tensor>; 5] = Default::default();
+        for _ in 0..o.batch {
+            let track = group[rng.random_range(0..group.len())];
+            let t = track.num_frames();
+            let s_obs = rng.random_range(0..=t - observed);
+            let s_dyn = rng.random_range(0..=t - span);
+            let (k, a) = track.window(s_obs, observed, device)?;
+            parts[0].push(k);
+            parts[1].push(a);
+            parts[2].push(frames_tensor(&track.keypoints[s_dyn..s_dyn + h], device)?);
+            parts[3].push(frames_tensor(
+                &track.actions[s_dyn..s_dyn + span - 1],
+                device,
+            )?);
+            parts[4].push(frames_tensor(
+                &track.keypoints[s_dyn + h..s_dyn + span],
+                device,
+            )?);
+        }
+        let [a, b, c, d, e] = parts.map(|p| Tensor::cat(&p, 0));
+        Ok(Batch {
+            rollout,
+            observed: a?,
+            observed_actions: b?,
+            history: c?,
+            actions: d?,
+            future: e?,
+        })
+    }
+
+    /// Loss of one batch (`train`: Gumbel-softmax samples; otherwise the hard graph) and
+    /// its mean negative log-likelihood.
+    fn loss(
+        &self,
+        topology: &Topology,
+        batch: &Batch,
+        train: bool,
+        rng: &mut impl Rng,
+    ) -> Result<(Tensor, f64)> {
+        let o = &self.options;
+        let cfg = &o.architecture;
+        let post = self
+            .model
+            .posterior(topology, &batch.observed, &batch.observed_actions)?;
+        let graph = match (self.model.variant, train) {
+            (Variant::Full, true) => EdgeGraph {
+                weights: gumbel_softmax(&post.logits, cfg.temperature, rng)?,
+                param: post.param.clone(),
+            },
+            (Variant::Full, false) => self.model.hard_graph(&post, rng)?,
+            (Variant::Baseline, _) => {
+                let (b, p, k) = post.logits.dims3()?;
+                let draws: Vec<Vec<usize>> = (0..b)
+                    .map(|_| (0..p).map(|_| sample(&cfg.prior, rng)).collect())
+                    .collect();
+                EdgeGraph {
+                    weights: one_hot(&draws, k, post.logits.device())?,
+                    param: post.param.clone(),
+                }
+            }
+        };
+        let preds = self.model.dynamics.rollout(
+            topology,
+            &batch.history,
+            &batch.actions,
+            &graph,
+            batch.rollout,
+        )?;
+        let mut nll_sum: Option<Tensor> = None;
+        for (s, p) in preds.iter().enumerate() {
+            let truth = batch.future.narrow(1, s, 1)?.squeeze(1)?;
+            let nll = gaussian_nll(p, &truth)?.mean_all()?;
+            nll_sum = Some(match nll_sum {
+                Some(acc) => (acc + nll)?,
+                None => nll,
+            });
+        }
+        let nll = (nll_sum.expect("rollout of at least one step") / batch.rollout as f64)?;
+        let nll_value = nll.to_scalar::<f32>()? as f64;
+        let mut loss = (nll * 10.0)?;
+        if self.model.variant == Variant::Full {
+            let kl = (kl_to_prior(&post.logits, &cfg.prior)?.mean_all()? / topology.nodes as f64)?;
+            loss = (loss + (kl * o.kl_weight)?)?;
+        }
+        Ok((loss, nll_value))
+    }
+
+    /// Names the learned edge types by the best label permutation against the truth of
+    /// `tracks` (graphs inferred from all their frames); returns the agreement, or `None`
+    /// when no track has truth.
+    pub fn name_relations(&mut self, tracks: &[Track], device: &Device) -> Result<Option<f64>> {
+        if self.model.variant == Variant::Baseline {
+            return Ok(None);
+        }
+        let samples = edge_samples(&self.model, tracks, device)?;
+        if samples.is_empty() {
+            return Ok(None);
+        }
+        let (names, acc) = best_names(&samples, self.options.architecture.prior.len());
+        self.relation_names = Some(names);
+        Ok(Some(acc))
+    }
+
+    /// Trains until `options.steps` or Ctrl-C; validates, names relations and checkpoints.
+    pub fn train(
+        &mut self,
+        train: &[Track],
+        valid: &[Track],
+        observer: &mut dyn DynamicsObserver,
+        device: &Device,
+    ) -> Result<DynamicsSummary> {
+        let o = self.options.clone();
+        let span = o.architecture.dynamics.history + o.rollout;
+        let usable: Vec<&Track> = train
+            .iter()
+            .filter(|t| t.num_frames() >= span.max(self.model.min_observed_frames()))
+            .collect();
+        if usable.is_empty() {
+            return Err(Error::invalid(format!(
+                "no training episode has the {} frames a step needs",
+                span.max(self.model.min_observed_frames())
+            )));
+        }
+        let mut groups: HashMap<usize, Vec<&Track>> = HashMap::new();
+        for t in &usable {
+            groups.entry(t.num_nodes()).or_default().push(t);
+        }
+        let mut topologies: HashMap<usize, Topology> = HashMap::new();
+        for &n in groups.keys() {
+            topologies.insert(n, Topology::new(n, device)?);
+        }
+        let valid_usable: Vec<&Track> = valid.iter().filter(|t| t.num_frames() >= span).collect();
+        let mut summary = DynamicsSummary {
+            steps_done: self.adam.step,
+            last_train_loss: f64::NAN,
+            last_valid_nll: None,
+            last_valid_edge_accuracy: None,
+            train_secs: self.train_secs,
+            interrupted: false,
+        };
+        let mut since_save = Instant::now();
+        let mut clock = Instant::now();
+        while self.adam.step < o.steps {
+            if crate::interrupt::interrupted() {
+                summary.interrupted = true;
+                break;
+            }
+            let step = self.adam.step;
+            let mut rng = ChaCha8Rng::seed_from_u64(
+                o.seed.wrapping_mul(0x9E37_79B9).wrapping_add(step as u64),
+            );
+            let pick = usable[rng.random_range(0..usable.len())].num_nodes();
+            let group = &groups[&pick];
+            let batch = self.batch(group, o.rollout_at(step), &mut rng, device)?;
+            let (loss, _) = self.loss(&topologies[&pick], &batch, true, &mut rng)?;
+            let grads = loss.backward()?;
+            self.adam.step(&grads)?;
+            let loss = loss.to_scalar::<f32>()? as f64;
+            if !loss.is_finite() {
+                return Err(Error::invalid(format!(
+                    "training diverged at step {step}: loss {loss}"
+                )));
+            }
+            summary.last_train_loss = loss;
+            summary.steps_done = self.adam.step;
+            let now = Instant::now();
+            summary.train_secs += (now - clock).as_secs_f64();
+            clock = now;
+            observer.on_step(self.adam.step, o.steps, loss);
+            let done = self.adam.step == o.steps;
+            let every = |n: usize| n > 0 && self.adam.step.is_multiple_of(n);
+            if (every(o.valid_every) || done) && !valid_usable.is_empty() {
+                let nll = self.validation_nll(&valid_usable, device)?;
+                let acc = self.validation_accuracy(valid, device)?;
+                summary.last_valid_nll = Some(nll);
+                summary.last_valid_edge_accuracy = acc;
+                observer.on_validation(self.adam.step, nll, acc);
+                clock = Instant::now();
+            }
+            if every(o.checkpoint_every) || since_save.elapsed().as_secs() > 600 {
+                self.name_relations(train, device)?;
+                self.save(&summary)?;
+                since_save = Instant::now();
+                clock = Instant::now();
+            }
+        }
+        self.record
+            .insert("num_keypoints".into(), usable[0].num_nodes().into());
+        let agreement = self.name_relations(train, device)?;
+        if let Some(a) = agreement {
+            self.record
+                .insert("naming_agreement_on_training_data".into(), a.into());
+        }
+        self.save(&summary)?;
+        Ok(summary)
+    }
+
+    /// Mean negative log-likelihood over fixed windows of the validation tracks (hard graph).
+    fn validation_nll(&self, valid: &[&Track], device: &Device) -> Result<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.options.seed ^ 0x5EED);
+        let mut total = 0.0;
+        let mut count = 0;
+        let mut groups: HashMap<usize, Vec<&Track>> = HashMap::new();
+        for t in valid {
+            groups.entry(t.num_nodes()).or_default().push(t);
+        }
+        let mut keys: Vec<usize> = groups.keys().copied().collect();
+        keys.sort();
+        for n in keys {
+            let topology = Topology::new(n, device)?;
+            for _ in 0..4 {
+                let batch = self.batch(&groups[&n], self.options.rollout, &mut rng, device)?;
+                let (_, nll) = self.loss(&topology, &batch, false, &mut rng)?;
+                total += nll;
+                count += 1;
+            }
+        }
+        Ok(total / count.max(1) as f64)
+    }
+
+    /// Edge accuracy on `valid` under the current naming (the best one on `valid` when none
+    /// is set yet).
+    fn validation_accuracy(&self, valid: &[Track], device: &Device) -> Result<Option<f64>> {
+        if self.model.variant == Variant::Baseline {
+            return Ok(None);
+        }
+        let samples = edge_samples(&self.model, valid, device)?;
+        if samples.is_empty() {
+            return Ok(None);
+        }
+        Ok(Some(match &self.relation_names {
+            Some(names) => {
+                samples.iter().filter(|(t, k)| names[*t] == *k).count() as f64
+                    / samples.len() as f64
+            }
+            None => best_names(&samples, self.options.architecture.prior.len()).1,
+        }))
+    }
+}
+
+/// `(learned type, true kind)` for every pair with truth of `tracks`, graphs inferred from
+/// all frames of each track (at most 100).
+pub fn edge_samples(
+    model: &CausalModel,
+    tracks: &[Track],
+    device: &Device,
+) -> Result<Vec<(usize, RelationKind)>> {
+    let mut by_shape: HashMap<(usize, usize), Vec<&Track>> = HashMap::new();
+    for t in tracks.iter().filter(|t| t.truth.is_some()) {
+        let len = t.num_frames().min(100);
+        if len >= model.min_observed_frames() {
+            by_shape.entry((t.num_nodes(), len)).or_default().push(t);
+        }
+    }
+    let mut samples = Vec::new();
+    for ((_, len), group) in by_shape {
+        let graphs = infer_graphs(model, &group, 0, len, device)?;
+        for (track, g) in group.iter().zip(graphs) {
+            let truth = track.truth.as_ref().expect("filtered");
+            for (p, t) in truth.pairs.iter().enumerate() {
+                if let Some((kind, _)) = t {
+                    samples.push((g.types[p], *kind));
+                }
+            }
+        }
+    }
+    Ok(samples)
+}
+
+struct Batch {
+    rollout: usize,
+    observed: Tensor,
+    observed_actions: Tensor,
+    history: Tensor,
+    actions: Tensor,
+    future: Tensor,
+}

@@ -1,0 +1,350 @@
+//! `vcdn train dynamics`, `vcdn infer` and `vcdn eval` (causal discovery) end to end, with
+//! tiny models and short episodes.
+
+mod common;
+
+use std::path::Path;
+
+use common::{assert_clean_failure, run_in};
+
+fn ok(out: &std::process::Output) -> String {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn simulate(dir: &Path, out: &str, episodes: &str, frames: &str, balls: &str) {
+    ok(&run_in(
+        dir,
+        &[
+            "simulate",
+            "--episodes",
+            episodes,
+            "--frames",
+            frames,
+            "--balls",
+            balls,
+            "--size",
+            "32",
+            "--out",
+            out,
+        ],
+    ));
+}
+
+fn train_perception(dir: &Path, out: &str, keypoints: &str) {
+    ok(&run_in(
+        dir,
+        &[
+            "train",
+            "perception",
+            "--data",
+            "data",
+            "--out",
+            out,
+            "--steps",
+            "30",
+            "--batch",
+            "2",
+            "--nf",
+            "2",
+            "--image-size",
+            "16",
+            "--keypoints",
+            keypoints,
+            "--valid-every",
+            "0",
+            "--checkpoint-every",
+            "0",
+            "--valid-pairs",
+            "2",
+        ],
+    ));
+}
+
+fn train_dynamics(dir: &Path, steps: &str, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "train",
+        "dynamics",
+        "--data",
+        "data",
+        "--out",
+        "ckpt",
+        "--steps",
+        steps,
+        "--batch",
+        "2",
+        "--hidden",
+        "8",
+        "--rollout",
+        "2",
+        "--min-observed",
+        "10",
+        "--valid-every",
+        "2",
+        "--checkpoint-every",
+        "2",
+    ];
+    args.extend_from_slice(extra);
+    run_in(dir, &args)
+}
+
+fn config(dir: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(dir.join("ckpt/config.json")).unwrap()).unwrap()
+}
+
+/// Data (6 episodes of 3 balls, 40 frames), a tiny perception checkpoint `ckpt` and a
+/// 3-step inference + dynamics model in it.
+fn setup() -> tempfile::TempDir {
+    let tmp = tempfile::tempdir().unwrap();
+    simulate(tmp.path(), "data", "6", "40", "3");
+    train_perception(tmp.path(), "ckpt", "3");
+    ok(&train_dynamics(tmp.path(), "3", &[]));
+    tmp
+}
+
+#[test]
+fn dynamics_training_names_relations_caches_keypoints_and_resumes() {
+    let tmp = setup();
+    let dir = tmp.path();
+    for f in [
+        "dynamics.safetensors",
+        "dynamics.optimizer.safetensors",
+        "perception.safetensors",
+    ] {
+        assert!(dir.join("ckpt").join(f).exists(), "{f} missing");
+    }
+    let cfg = config(dir);
+    let section = &cfg["dynamics"];
+    let mut names: Vec<String> = section["relation_names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    names.sort();
+    assert_eq!(names, vec!["none", "rod", "spring"]);
+    assert_eq!(section["num_keypoints"], 3);
+    assert_eq!(section["summary"]["steps_done"], 3);
+    assert!(section["command"]
+        .as_str()
+        .unwrap()
+        .contains("train dynamics"));
+    assert!(section["keypoints"]
+        .as_str()
+        .unwrap()
+        .contains("perception"));
+    // The perception section survives.
+    assert!(cfg["perception"]["architecture"]["num_keypoints"] == 3);
+    // Detected keypoints were cached beside the data.
+    let cache: Vec<_> = std::fs::read_dir(dir.join("data/.vcdn-cache"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert!(
+        cache.iter().any(|n| n.starts_with("keypoints-")),
+        "{cache:?}"
+    );
+
+    // A second start refuses to overwrite; --resume continues to the new total.
+    assert_clean_failure(&train_dynamics(dir, "5", &[]), "--resume");
+    ok(&train_dynamics(dir, "5", &["--resume"]));
+    assert_eq!(config(dir)["dynamics"]["summary"]["steps_done"], 5);
+
+    // The baseline trains beside it, under its own name.
+    ok(&train_dynamics(dir, "2", &["--variant", "baseline"]));
+    assert!(dir.join("ckpt/baseline.safetensors").exists());
+    let cfg = config(dir);
+    assert_eq!(cfg["baseline"]["summary"]["steps_done"], 2);
+    assert_eq!(cfg["dynamics"]["summary"]["steps_done"], 5);
+}
+
+#[test]
+fn infer_prints_named_relations_and_rejects_bad_input() {
+    let tmp = setup();
+    let dir = tmp.path();
+    let out = ok(&run_in(
+        dir,
+        &[
+            "infer",
+            "--checkpoint",
+            "ckpt",
+            "--video",
+            "data/0",
+            "--json",
+            "graph.json",
+        ],
+    ));
+    for pair in ["1-0", "2-0", "2-1"] {
+        assert!(out.contains(&format!("| {pair} |")), "{out}");
+    }
+    assert!(
+        out.contains("P(spring)") && out.contains("P(rod)") && out.contains("P(none)"),
+        "{out}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("graph.json")).unwrap()).unwrap();
+    let pairs = json["pairs"].as_array().unwrap();
+    assert_eq!(pairs.len(), 3);
+    for p in pairs {
+        let total: f64 = p["probabilities"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x[1].as_f64().unwrap())
+            .sum();
+        assert!((total - 1.0).abs() < 1e-4, "{p}");
+        assert!(["none", "spring", "rod"].contains(&p["relation"].as_str().unwrap()));
+    }
+    assert_eq!(json["keypoints"].as_array().unwrap().len(), 40);
+
+    // Too few observed frames says how many are needed.
+    let out = run_in(
+        dir,
+        &[
+            "infer",
+            "--checkpoint",
+            "ckpt",
+            "--video",
+            "data/0",
+            "--frames",
+            "0..5",
+        ],
+    );
+    assert_clean_failure(&out, "at least 10");
+    let out = run_in(
+        dir,
+        &[
+            "infer",
+            "--checkpoint",
+            "ckpt",
+            "--video",
+            "data/0",
+            "--frames",
+            "x..5",
+        ],
+    );
+    assert_clean_failure(&out, "malformed frame range");
+    // A video without motion.
+    std::fs::create_dir(dir.join("still")).unwrap();
+    for t in 0..20 {
+        std::fs::copy(
+            dir.join("data/0/fig_0.png"),
+            dir.join(format!("still/fig_{t}.png")),
+        )
+        .unwrap();
+    }
+    let out = run_in(dir, &["infer", "--checkpoint", "ckpt", "--video", "still"]);
+    assert_clean_failure(&out, "no detectable motion");
+    // A checkpoint without inference weights.
+    train_perception(dir, "perception_only", "3");
+    let out = run_in(
+        dir,
+        &[
+            "infer",
+            "--checkpoint",
+            "perception_only",
+            "--video",
+            "data/0",
+        ],
+    );
+    assert_clean_failure(&out, "no inference + dynamics weights");
+}
+
+#[test]
+fn eval_measures_edges_parameters_rollouts_and_extrapolation() {
+    let tmp = setup();
+    let dir = tmp.path();
+    ok(&train_dynamics(dir, "2", &["--variant", "baseline"]));
+    simulate(dir, "test", "2", "150", "3");
+    simulate(dir, "test4", "2", "40", "4");
+    let out = ok(&run_in(
+        dir,
+        &[
+            "eval",
+            "--checkpoint",
+            "ckpt",
+            "--data",
+            "test",
+            "--extrapolate",
+            "test4",
+            "--json",
+            "eval.json",
+            "--record-as",
+            "tiny",
+        ],
+    ));
+    assert!(out.contains("edge accuracy median"), "{out}");
+    assert!(
+        out.contains("| spring |") && out.contains("| rod |"),
+        "{out}"
+    );
+    assert!(out.contains("| 40 |"), "{out}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("eval.json")).unwrap()).unwrap();
+    let r = &json["report"];
+    let observed: Vec<u64> = r["edge_accuracy"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["observed_frames"].as_u64().unwrap())
+        .collect();
+    assert_eq!(observed, (20..=100).step_by(10).collect::<Vec<u64>>());
+    for p in r["edge_accuracy"].as_array().unwrap() {
+        let (q1, m, q3) = (
+            p["q1"].as_f64().unwrap(),
+            p["median"].as_f64().unwrap(),
+            p["q3"].as_f64().unwrap(),
+        );
+        assert!((0.0..=1.0).contains(&m) && q1 <= m && m <= q3, "{p}");
+    }
+    assert_eq!(r["rollout_model"].as_array().unwrap().len(), 40);
+    assert_eq!(r["rollout_baseline"].as_array().unwrap().len(), 40);
+    assert_eq!(r["rollout_episodes"], 2);
+    assert!(r["rollout_model"][39].as_f64().unwrap().is_finite());
+    // Pixels through the checkpoint's perception: the keypoint error is measured.
+    assert!(r["keypoint_mse_mean"].as_f64().unwrap() > 0.0);
+    // Extrapolation: 4 balls, ground-truth keypoints (zero keypoint error), same weights.
+    let x = &json["extrapolation"][0]["report"];
+    assert_eq!(x["nodes"], 4);
+    assert_eq!(x["keypoint_mse_mean"].as_f64().unwrap(), 0.0);
+    assert_eq!(x["per_episode"][0]["inferred"].as_array().unwrap().len(), 6);
+    // --record-as stores the headline numbers in the checkpoint.
+    let m = &config(dir)["dynamics"]["metrics"]["tiny"];
+    assert_eq!(m["episodes"], 2);
+    assert!(m["rollout_error_step_40_baseline"].as_f64().is_some());
+
+    // Ground-truth keypoints: zero keypoint error.
+    let out = ok(&run_in(
+        dir,
+        &[
+            "eval",
+            "--checkpoint",
+            "ckpt",
+            "--data",
+            "test",
+            "--keypoints",
+            "ground-truth",
+        ],
+    ));
+    assert!(out.contains("keypoint MSE 0.00000"), "{out}");
+
+    // A perception that disagrees with the dynamics on the number of keypoints.
+    train_perception(dir, "four", "4");
+    let out = run_in(
+        dir,
+        &[
+            "eval",
+            "--checkpoint",
+            "ckpt",
+            "--data",
+            "test",
+            "--perception",
+            "four",
+        ],
+    );
+    assert_clean_failure(&out, "detects 4 keypoints");
+}
