@@ -34,6 +34,13 @@ pub enum BenchWhat {
         #[arg(long, default_value_t = 5)]
         repeats: usize,
     },
+    /// Causal discovery at the shipped sizes (5 keypoints): inferring a graph from 100 frames
+    /// (perception included) and rollout steps per second, at batch 1 and batched.
+    Discovery {
+        /// Timed repetitions of each measurement (after one warm-up).
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+    },
 }
 
 /// One measurement.
@@ -174,6 +181,85 @@ pub fn perception_bench(repeats: usize) -> anyhow::Result<Vec<PerceptionBench>> 
     Ok(out)
 }
 
+/// Measures the inference + dynamics model at the shipped sizes with the Ball Transporter:
+/// a graph from 100 frames (detection included, and without it), and rollout steps at batch
+/// 1 and 64.
+pub fn discovery_bench(repeats: usize) -> anyhow::Result<Vec<PerceptionBench>> {
+    use crate::model::discovery::{CausalConfig, CausalModel, Variant};
+    use crate::model::graph::{seeded_linear_init, Topology};
+    use crate::model::perception::{PerceptionConfig, Transporter};
+    use candle_core::{DType, Device, Tensor};
+    use candle_nn::{VarBuilder, VarMap};
+    let device = Device::Cpu;
+    let pvars = VarMap::new();
+    let mut perception = Transporter::new(
+        PerceptionConfig::ball(),
+        VarBuilder::from_varmap(&pvars, DType::F32, &device),
+    )?;
+    perception.freeze()?;
+    let varmap = VarMap::new();
+    let model = CausalModel::new(
+        CausalConfig::ball(),
+        Variant::Full,
+        VarBuilder::from_varmap(&varmap, DType::F32, &device),
+    )?;
+    seeded_linear_init(&varmap, 0)?;
+    let n = PerceptionConfig::ball().num_keypoints;
+    let topology = Topology::new(n, &device)?;
+    let frames = Tensor::randn(0f32, 1.0, (100, 3, 64, 64), &device)?;
+    let mut out = Vec::new();
+    let graph_of = |kp: &Tensor| -> anyhow::Result<()> {
+        let act = kp.zeros_like()?;
+        model
+            .posterior(&topology, kp, &act)?
+            .logits
+            .to_vec3::<f32>()?;
+        Ok(())
+    };
+    let ms = median_ms(repeats, || {
+        let kp = perception.keypoints(&frames)?.unsqueeze(0)?;
+        graph_of(&kp)
+    })?;
+    out.push(PerceptionBench {
+        what: "graph from 100 frames, detection included".into(),
+        batch: 1,
+        ms,
+        per_sec: 1e3 / ms,
+    });
+    let kp = Tensor::randn(0f32, 0.3, (1, 100, n, 2), &device)?;
+    let ms = median_ms(repeats, || graph_of(&kp))?;
+    out.push(PerceptionBench {
+        what: "graph from 100 frames of keypoints".into(),
+        batch: 1,
+        ms,
+        per_sec: 1e3 / ms,
+    });
+    let h = model.dynamics.config.history;
+    for batch in [1usize, 64] {
+        let kp = Tensor::randn(0f32, 0.3, (batch, 100, n, 2), &device)?;
+        let act = kp.zeros_like()?;
+        let post = model.posterior(&topology, &kp, &act)?;
+        let graph = model.hard_graph(&post, &mut rand::rng())?;
+        let hist = kp.narrow(1, 0, h)?;
+        let steps = 40;
+        let acts = act.narrow(1, 0, h + steps - 1)?;
+        let ms = median_ms(repeats, || {
+            let p = model
+                .dynamics
+                .rollout(&topology, &hist, &acts, &graph, steps)?;
+            p[steps - 1].mean.to_vec3::<f32>()?;
+            Ok(())
+        })?;
+        out.push(PerceptionBench {
+            what: "rollout step (40-step rollout)".into(),
+            batch,
+            ms: ms / steps as f64,
+            per_sec: (batch * steps) as f64 * 1e3 / ms,
+        });
+    }
+    Ok(out)
+}
+
 /// Prints measurements as a markdown table.
 pub fn print_simulate(results: &[SimulateBench]) {
     println!("| frame size | threads | frames | seconds | frames/s |");
@@ -202,6 +288,22 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                     anyhow::anyhow!("--sizes: '{sizes}' is not a comma-separated list of sizes")
                 })?;
             print_simulate(&simulate_bench(episodes, frames, &sizes)?);
+        }
+        BenchWhat::Discovery { repeats } => {
+            let results = discovery_bench(repeats)?;
+            println!("| measurement | batch | ms per call | per second |");
+            println!("|---|---|---|---|");
+            for r in &results {
+                let unit = if r.what.starts_with("rollout") {
+                    "keypoint-graph steps/s"
+                } else {
+                    "graphs/s"
+                };
+                println!(
+                    "| {} | {} | {:.2} | {:.1} {unit} |",
+                    r.what, r.batch, r.ms, r.per_sec
+                );
+            }
         }
         BenchWhat::Perception { repeats } => {
             let results = perception_bench(repeats)?;
