@@ -128,6 +128,16 @@ fn dynamics_training_names_relations_caches_keypoints_and_resumes() {
     names.sort();
     assert_eq!(names, vec!["none", "rod", "spring"]);
     assert_eq!(section["num_keypoints"], 3);
+    // Edge parameters are mapped to world units per relation kind.
+    let calibration = section["param_calibration"].as_array().unwrap();
+    assert!(!calibration.is_empty());
+    for c in calibration {
+        assert!(
+            ["spring", "rod"].contains(&c["kind"].as_str().unwrap()),
+            "{c}"
+        );
+        assert!(c["slope"].as_f64().unwrap().is_finite());
+    }
     assert_eq!(section["summary"]["steps_done"], 3);
     assert!(section["command"]
         .as_str()

@@ -11,6 +11,7 @@ use serde::Serialize;
 
 use crate::data::relation::{self, RelationKind};
 use crate::data::video::Video;
+use crate::eval::graph::ParamCalibration;
 use crate::model::checkpoint::{load_perception, write_atomic};
 use crate::model::discovery::{infer_graphs, load_causal, InferredGraph, Variant};
 use crate::model::tracks::{detect_keypoints, Track};
@@ -65,11 +66,20 @@ pub struct PairOut {
     /// Probability per relation name.
     pub probabilities: Vec<(RelationKind, f32)>,
     pub relation: RelationKind,
+    /// The model's edge parameter.
     pub param: f32,
+    /// The parameter in world units (rest length of a spring, length of a rod), through the
+    /// calibration fitted on the training data; None for "none" or without a calibration.
+    pub param_world: Option<f64>,
 }
 
 /// The named pairs of an inferred graph.
-pub fn named_pairs(graph: &InferredGraph, names: &[RelationKind], nodes: usize) -> Vec<PairOut> {
+pub fn named_pairs(
+    graph: &InferredGraph,
+    names: &[RelationKind],
+    calibration: &[ParamCalibration],
+    nodes: usize,
+) -> Vec<PairOut> {
     relation::pairs(nodes)
         .enumerate()
         .map(|(p, (i, j))| {
@@ -86,12 +96,18 @@ pub fn named_pairs(graph: &InferredGraph, names: &[RelationKind], nodes: usize) 
                 })
                 .collect();
             probabilities.retain(|(k, q)| *q > 0.0 || names.contains(k));
+            let relation = names[graph.types[p]];
+            let param_world = calibration
+                .iter()
+                .find(|c| c.kind == relation)
+                .map(|c| c.to_world(graph.params[p] as f64));
             PairOut {
                 i,
                 j,
                 probabilities,
-                relation: names[graph.types[p]],
+                relation,
                 param: graph.params[p],
+                param_world,
             }
         })
         .collect()
@@ -148,7 +164,13 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         ),
     )?;
     let graph = infer_graphs(&causal.model, &[&track], 0, track.num_frames(), &device)?.remove(0);
-    let pairs = named_pairs(&graph, &causal.relation_names, track.num_nodes());
+    let calibration = causal.section.param_calibration.clone().unwrap_or_default();
+    let pairs = named_pairs(
+        &graph,
+        &causal.relation_names,
+        &calibration,
+        track.num_nodes(),
+    );
     println!(
         "{} keypoints, frames {}..{} of {}\n",
         track.num_nodes(),
@@ -160,15 +182,16 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     for (k, _) in &pairs[0].probabilities {
         header.push_str(&format!(" P({k}) |"));
     }
-    header.push_str(" relation | parameter |");
+    header.push_str(" relation | parameter | length (world units) |");
     println!("{header}");
-    println!("|{}", "---|".repeat(pairs[0].probabilities.len() + 3));
+    println!("|{}", "---|".repeat(pairs[0].probabilities.len() + 4));
     for p in &pairs {
         let mut row = format!("| {}-{} |", p.i, p.j);
         for (_, q) in &p.probabilities {
             row.push_str(&format!(" {q:.3} |"));
         }
-        row.push_str(&format!(" {} | {:.3} |", p.relation, p.param));
+        let world = p.param_world.map_or("-".to_string(), |w| format!("{w:.1}"));
+        row.push_str(&format!(" {} | {:.3} | {world} |", p.relation, p.param));
         println!("{row}");
     }
     if let Some(path) = &args.json {

@@ -65,6 +65,53 @@ pub fn abs_pearson(x: &[f64], y: &[f64]) -> f64 {
     (sxy / (sxx * syy).sqrt()).abs()
 }
 
+/// A linear map from the model's edge parameter to the true one (world units) for one
+/// relation kind, fitted by least squares on training pairs of that kind.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ParamCalibration {
+    pub kind: RelationKind,
+    pub slope: f64,
+    pub intercept: f64,
+    pub pairs: usize,
+    pub abs_pearson: f64,
+}
+
+impl ParamCalibration {
+    /// Least-squares fit of `truth = slope * param + intercept` (None with fewer than 3
+    /// points or a constant parameter).
+    pub fn fit(kind: RelationKind, param: &[f64], truth: &[f64]) -> Option<Self> {
+        let n = param.len().min(truth.len());
+        if n < 3 {
+            return None;
+        }
+        let mx = param[..n].iter().sum::<f64>() / n as f64;
+        let my = truth[..n].iter().sum::<f64>() / n as f64;
+        let sxx: f64 = param[..n].iter().map(|x| (x - mx).powi(2)).sum();
+        let sxy: f64 = (0..n).map(|i| (param[i] - mx) * (truth[i] - my)).sum();
+        if sxx <= 1e-12 {
+            return None;
+        }
+        let slope = sxy / sxx;
+        Some(ParamCalibration {
+            kind,
+            slope,
+            intercept: my - slope * mx,
+            pairs: n,
+            abs_pearson: abs_pearson(&param[..n], &truth[..n]),
+        })
+    }
+
+    /// The world-unit value of a model parameter.
+    pub fn to_world(&self, param: f64) -> f64 {
+        self.slope * param + self.intercept
+    }
+
+    /// The model parameter of a world-unit value (e.g. a rest length to set in an edit).
+    pub fn to_model(&self, world: f64) -> f64 {
+        (world - self.intercept) / self.slope
+    }
+}
+
 /// Median and quartiles (linear interpolation) of `v`.
 pub fn quartiles(v: &[f64]) -> [f64; 3] {
     let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
@@ -107,5 +154,9 @@ mod tests {
         assert!((abs_pearson(&x, &[8.0, 6.0, 4.0, 2.0]) - 1.0).abs() < 1e-12);
         assert!(abs_pearson(&x[..2], &x[..2]).is_nan());
         assert_eq!(quartiles(&[1.0, 2.0, 3.0, 4.0, 5.0]), [2.0, 3.0, 4.0]);
+        let c = ParamCalibration::fit(RelationKind::Spring, &x, &[3.0, 5.0, 7.0, 9.0]).unwrap();
+        assert!((c.slope - 2.0).abs() < 1e-12 && (c.intercept - 1.0).abs() < 1e-12);
+        assert!((c.to_model(c.to_world(0.3)) - 0.3).abs() < 1e-12);
+        assert!(ParamCalibration::fit(RelationKind::Rod, &[1.0; 4], &x).is_none());
     }
 }

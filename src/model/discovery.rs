@@ -121,6 +121,10 @@ pub struct CausalSection {
     /// label permutation on the training data).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub relation_names: Option<Vec<RelationKind>>,
+    /// Linear maps from the learned edge parameter to world units per relation kind, fitted
+    /// on the training data with the naming.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub param_calibration: Option<Vec<crate::eval::graph::ParamCalibration>>,
     #[serde(default, flatten)]
     pub record: serde_json::Map<String, serde_json::Value>,
 }

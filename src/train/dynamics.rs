@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use super::adam::{Adam, AdamConfig};
 use crate::data::relation::RelationKind;
 use crate::error::{Error, Result};
-use crate::eval::graph::best_names;
+use crate::eval::graph::{best_names, ParamCalibration};
 use crate::model::checkpoint::{self, safetensors_bytes, CheckpointConfig};
 use crate::model::discovery::{
     infer_graphs, sample, CausalConfig, CausalModel, CausalSection, Variant,
@@ -95,6 +95,7 @@ pub struct DynamicsRun {
     pub model: CausalModel,
     pub adam: Adam,
     pub relation_names: Option<Vec<RelationKind>>,
+    pub param_calibration: Option<Vec<ParamCalibration>>,
     pub record: serde_json::Map<String, serde_json::Value>,
     pub train_secs: f64,
 }
@@ -127,6 +128,7 @@ impl DynamicsRun {
             model,
             adam,
             relation_names: None,
+            param_calibration: None,
             record: Default::default(),
             train_secs: 0.0,
         })
@@ -196,6 +198,7 @@ impl DynamicsRun {
             .load_state(&state, step)
             .map_err(|m| Error::format(&opt_path, m))?;
         run.relation_names = section.relation_names;
+        run.param_calibration = section.param_calibration;
         run.record = section.record;
         run.train_secs = run
             .record
@@ -253,6 +256,7 @@ impl DynamicsRun {
         let section = CausalSection {
             architecture: self.options.architecture.clone(),
             relation_names: self.relation_names.clone(),
+            param_calibration: self.param_calibration.clone(),
             record: self.record.clone(),
         };
         cfg.other.insert(
@@ -379,8 +383,10 @@ impl DynamicsRun {
         if samples.is_empty() {
             return Ok(None);
         }
-        let (names, acc) = best_names(&samples, self.options.architecture.prior.len());
+        let (names, acc, calibration) =
+            name_and_calibrate(&samples, self.options.architecture.prior.len());
         self.relation_names = Some(names);
+        self.param_calibration = Some(calibration);
         Ok(Some(acc))
     }
 
@@ -513,21 +519,33 @@ impl DynamicsRun {
         }
         Ok(Some(match &self.relation_names {
             Some(names) => {
-                samples.iter().filter(|(t, k)| names[*t] == *k).count() as f64
+                samples
+                    .iter()
+                    .filter(|s| names[s.learned] == s.kind)
+                    .count() as f64
                     / samples.len() as f64
             }
-            None => best_names(&samples, self.options.architecture.prior.len()).1,
+            None => name_and_calibrate(&samples, self.options.architecture.prior.len()).1,
         }))
     }
 }
 
-/// `(learned type, true kind)` for every pair with truth of `tracks`, graphs inferred from
-/// all frames of each track (at most 100).
+/// One pair with ground truth: what the model inferred and what is true.
+#[derive(Debug, Clone, Copy)]
+pub struct EdgeSample {
+    pub learned: usize,
+    pub kind: RelationKind,
+    pub param: f64,
+    pub true_param: f64,
+}
+
+/// Every pair with truth of `tracks`, graphs inferred from all frames of each track (at most
+/// 100).
 pub fn edge_samples(
     model: &CausalModel,
     tracks: &[Track],
     device: &Device,
-) -> Result<Vec<(usize, RelationKind)>> {
+) -> Result<Vec<EdgeSample>> {
     let mut by_shape: HashMap<(usize, usize), Vec<&Track>> = HashMap::new();
     for t in tracks.iter().filter(|t| t.truth.is_some()) {
         let len = t.num_frames().min(100);
@@ -535,19 +553,46 @@ pub fn edge_samples(
             by_shape.entry((t.num_nodes(), len)).or_default().push(t);
         }
     }
+    let mut keys: Vec<(usize, usize)> = by_shape.keys().copied().collect();
+    keys.sort();
     let mut samples = Vec::new();
-    for ((_, len), group) in by_shape {
-        let graphs = infer_graphs(model, &group, 0, len, device)?;
+    for key in keys {
+        let group = &by_shape[&key];
+        let graphs = infer_graphs(model, group, 0, key.1, device)?;
         for (track, g) in group.iter().zip(graphs) {
             let truth = track.truth.as_ref().expect("filtered");
             for (p, t) in truth.pairs.iter().enumerate() {
-                if let Some((kind, _)) = t {
-                    samples.push((g.types[p], *kind));
+                if let Some((kind, true_param)) = t {
+                    samples.push(EdgeSample {
+                        learned: g.types[p],
+                        kind: *kind,
+                        param: g.params[p] as f64,
+                        true_param: *true_param,
+                    });
                 }
             }
         }
     }
     Ok(samples)
+}
+
+/// Names and parameter calibrations from `samples`.
+pub fn name_and_calibrate(
+    samples: &[EdgeSample],
+    k: usize,
+) -> (Vec<RelationKind>, f64, Vec<ParamCalibration>) {
+    let pairs: Vec<(usize, RelationKind)> = samples.iter().map(|s| (s.learned, s.kind)).collect();
+    let (names, acc) = best_names(&pairs, k);
+    let calibration = [RelationKind::Spring, RelationKind::Rod]
+        .into_iter()
+        .filter_map(|kind| {
+            let of: Vec<&EdgeSample> = samples.iter().filter(|s| s.kind == kind).collect();
+            let x: Vec<f64> = of.iter().map(|s| s.param).collect();
+            let y: Vec<f64> = of.iter().map(|s| s.true_param).collect();
+            ParamCalibration::fit(kind, &x, &y)
+        })
+        .collect();
+    (names, acc, calibration)
 }
 
 struct Batch {
