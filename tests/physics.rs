@@ -139,3 +139,57 @@ fn the_random_force_drives_only_the_actuated_balls_and_replays_exactly() {
     let replay = multibody::run(&cfg, &scene, Some(&ep.actions), &mut rng).unwrap();
     assert_eq!(replay.states, ep.states);
 }
+
+#[test]
+fn counterfactual_resimulation_keeps_the_past_and_obeys_the_edited_graph() {
+    let cfg = MultiBodyConfig {
+        num_frames: 120,
+        ..Default::default()
+    };
+    let (mut scene, _) = multibody::simulate_with_scene(&cfg, 9).unwrap();
+    // Every pair a spring: every ball feels every other.
+    for r in &mut scene.relations {
+        r.kind = RelationKind::Spring;
+        r.param = 50.0;
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let ep = multibody::run(&cfg, &scene, None, &mut rng).unwrap();
+    let from = 60;
+    // An edit that changes nothing reproduces the episode exactly.
+    let same =
+        multibody::resimulate_edited(&cfg, &scene, &ep.actions, from, &scene.relations).unwrap();
+    assert_eq!(same.states, ep.states);
+    // Removing every relation: the past is untouched, the future differs, and the balls move
+    // independently: pushing ball 0 differently after `from` leaves the others unchanged.
+    let none: Vec<Relation> = scene
+        .relations
+        .iter()
+        .map(|r| Relation {
+            kind: RelationKind::None,
+            param: 0.0,
+            ..*r
+        })
+        .collect();
+    let free = multibody::resimulate_edited(&cfg, &scene, &ep.actions, from, &none).unwrap();
+    assert_eq!(free.states[..=from], ep.states[..=from]);
+    assert_ne!(free.states[from + 5], ep.states[from + 5]);
+    let mut pushed = ep.actions.clone();
+    for row in &mut pushed[from..] {
+        row[0] = [800.0, -600.0];
+    }
+    let free_pushed = multibody::resimulate_edited(&cfg, &scene, &pushed, from, &none).unwrap();
+    let connected_pushed =
+        multibody::resimulate_edited(&cfg, &scene, &pushed, from, &scene.relations).unwrap();
+    let last = cfg.num_frames - 1;
+    for b in 1..cfg.num_balls {
+        assert_eq!(
+            free_pushed.states[last][b], free.states[last][b],
+            "ball {b} felt ball 0"
+        );
+        assert_ne!(
+            connected_pushed.states[last][b], ep.states[last][b],
+            "ball {b} did not feel ball 0 through its spring"
+        );
+    }
+    assert_ne!(free_pushed.states[last][0], free.states[last][0]);
+}

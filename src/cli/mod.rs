@@ -5,11 +5,14 @@ use clap::{Parser, Subcommand};
 
 pub mod bench;
 pub mod common;
+pub mod counterfactual;
 pub mod eval;
 pub mod infer;
 pub mod keypoints;
 pub mod render;
+pub mod rollout;
 pub mod simulate;
+pub mod source;
 pub mod train;
 pub mod train_dynamics;
 pub mod view;
@@ -38,6 +41,12 @@ pub enum Command {
     /// Infer the causal graph of a video: per keypoint pair, the probability of each relation
     /// and the edge parameter.
     Infer(infer::InferArgs),
+    /// Infer the graph of an episode, roll the dynamics out and record predicted versus true
+    /// futures.
+    Rollout(rollout::RolloutArgs),
+    /// Edit edges of the inferred graph and re-roll from the same history (re-simulating the
+    /// truth of simulated episodes); factual and counterfactual side by side.
+    Counterfactual(counterfactual::CounterfactualArgs),
     /// Measure a checkpoint against ground truth on a dataset folder, from pixels.
     Eval(eval::EvalArgs),
     /// Train a module (perception: Transporter keypoints), resumably.
@@ -55,6 +64,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::View(args) => view::run(args),
         Command::Keypoints(args) => keypoints::run(args),
         Command::Infer(args) => infer::run(args),
+        Command::Rollout(args) => rollout::run(args),
+        Command::Counterfactual(args) => counterfactual::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Train(args) => train::run(args),
         Command::Bench(args) => bench::run(args),

@@ -62,8 +62,11 @@ pub struct TrainDynamicsArgs {
     /// Rollout steps of the loss.
     #[arg(long, default_value_t = 20)]
     pub rollout: usize,
+    /// History frames of the dynamics (2: position and velocity).
+    #[arg(long, default_value_t = 2)]
+    pub history: usize,
     /// Rollout curriculum: start at 2 steps, one more every this many steps (0: off).
-    #[arg(long, default_value_t = 150)]
+    #[arg(long, default_value_t = 100)]
     pub curriculum_every: usize,
     /// Fewest observed frames given to the inference module in training.
     #[arg(long, default_value_t = 20)]
@@ -205,6 +208,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
         let mut architecture = CausalConfig::ball();
         architecture.inference.hidden = args.hidden;
         architecture.dynamics.hidden = args.hidden;
+        architecture.dynamics.history = args.history;
         let options = DynamicsTrainOptions {
             architecture,
             variant: args.variant,

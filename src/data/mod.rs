@@ -2,6 +2,7 @@
 //! sources. Knows nothing of the layers above it.
 
 pub mod dataset;
+pub mod edit;
 pub mod episode;
 pub mod relation;
 pub mod video;

@@ -212,16 +212,19 @@ pub fn evaluate(
         });
     }
     // Rollouts.
+    // The history window is `G..G + history`; a model that needs fewer frames reads the last
+    // ones of it, so every model predicts the same frames `G + history..`.
     let h = model.dynamics.config.history;
-    if h != protocol.history {
+    if h > protocol.history {
         return Err(Error::invalid(format!(
-            "the model's history is {h} frames, the protocol asks for {}",
+            "the model's history is {h} frames, the protocol gives {}",
             protocol.history
         )));
     }
     let g0 = protocol.graph_frames;
+    let h0 = g0 + protocol.history - h;
     let long: Vec<usize> = (0..tracks.len())
-        .filter(|&i| tracks[i].num_frames() >= g0 + h + protocol.steps)
+        .filter(|&i| tracks[i].num_frames() >= g0 + protocol.history + protocol.steps)
         .collect();
     let mut rollout_model = Vec::new();
     let mut rollout_baseline = None;
@@ -244,11 +247,11 @@ pub fn evaluate(
                 let graph = m.hard_graph(&post, &mut rng)?;
                 let hist: Vec<Tensor> = chunk
                     .iter()
-                    .map(|t| frames_tensor(&t.keypoints[g0..g0 + h], device))
+                    .map(|t| frames_tensor(&t.keypoints[h0..h0 + h], device))
                     .collect::<Result<_>>()?;
                 let acts: Vec<Tensor> = chunk
                     .iter()
-                    .map(|t| frames_tensor(&t.actions[g0..g0 + h + protocol.steps - 1], device))
+                    .map(|t| frames_tensor(&t.actions[h0..h0 + h + protocol.steps - 1], device))
                     .collect::<Result<_>>()?;
                 let preds = m.dynamics.rollout(
                     &topology,
@@ -265,7 +268,7 @@ pub fn evaluate(
                     let truth = t.truth.as_ref().expect("checked");
                     let per_step = (0..protocol.steps)
                         .map(|s| {
-                            let frame = g0 + h + s;
+                            let frame = g0 + protocol.history + s;
                             let mut e = 0.0;
                             for (ball, &node) in truth.ball_to_node.iter().enumerate() {
                                 let p = &means[s][b][node];

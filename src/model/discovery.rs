@@ -74,10 +74,14 @@ impl CausalConfig {
                 temporal_layers: 2,
                 steps: 2,
             },
+            // The state is Markov in (position, velocity), so two frames suffice; a longer
+            // history lets the dynamics extrapolate the last acceleration and ignore the
+            // graph (measured: with 10 frames the edge accuracy stayed at chance for 1,800
+            // steps while the likelihood improved).
             dynamics: DynamicsConfig {
                 hidden: 64,
                 edge_types: 3,
-                history: 10,
+                history: 2,
                 steps: 2,
             },
             prior: vec![0.4, 0.3, 0.3],
@@ -352,6 +356,101 @@ pub fn infer_graphs(
         }
     }
     Ok(out)
+}
+
+/// A definite graph over the unordered pairs: a learned edge type and a parameter each, as
+/// inferred (most likely type) or as edited by a user.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PairGraph {
+    pub types: Vec<usize>,
+    pub params: Vec<f32>,
+}
+
+impl PairGraph {
+    /// The most likely graph of an inference.
+    pub fn from_inferred(g: &InferredGraph) -> Self {
+        PairGraph {
+            types: g.types.clone(),
+            params: g.params.clone(),
+        }
+    }
+
+    /// As the dynamics module's input (batch of one), with `k` edge types.
+    pub fn to_edge_graph(&self, k: usize, device: &Device) -> Result<EdgeGraph> {
+        let p = self.types.len();
+        Ok(EdgeGraph {
+            weights: one_hot(std::slice::from_ref(&self.types), k, device)?,
+            param: Tensor::from_vec(self.params.clone(), (1, p, 1), device)?,
+        })
+    }
+}
+
+/// A predicted future: per step, per keypoint, the mean and the Cholesky factor
+/// `(log l11, log l22, l21)` of its Gaussian (in units of `1 / ACCELERATION_SCALE`).
+#[derive(Debug, Clone, Serialize)]
+pub struct Rollout {
+    /// Frame index of the first predicted frame.
+    pub first_frame: usize,
+    pub means: Vec<Vec<[f32; 2]>>,
+    pub cholesky: Vec<Vec<[f32; 3]>>,
+}
+
+/// Rolls `model`'s dynamics out for `steps` frames after the history
+/// `history_start..history_start + H` of `track`, under `graph`. Actions come from the track
+/// (zero beyond its end).
+pub fn rollout_track(
+    model: &CausalModel,
+    track: &super::tracks::Track,
+    history_start: usize,
+    steps: usize,
+    graph: &PairGraph,
+    device: &Device,
+) -> Result<Rollout> {
+    let h = model.dynamics.config.history;
+    let n = track.num_nodes();
+    if history_start + h > track.num_frames() {
+        return Err(Error::invalid(format!(
+            "the history {}..{} lies beyond the {} frames",
+            history_start,
+            history_start + h,
+            track.num_frames()
+        )));
+    }
+    if graph.types.len() != n * (n - 1) / 2 {
+        return Err(Error::invalid(format!(
+            "a graph of {} pairs does not fit {n} keypoints",
+            graph.types.len()
+        )));
+    }
+    let topology = Topology::new(n, device)?;
+    let (hist, _) = track.window(history_start, h, device)?;
+    let actions: Vec<Vec<[f32; 2]>> = (history_start..history_start + h + steps - 1)
+        .map(|t| {
+            track
+                .actions
+                .get(t)
+                .cloned()
+                .unwrap_or_else(|| vec![[0.0; 2]; n])
+        })
+        .collect();
+    let actions = super::tracks::frames_tensor(&actions, device)?;
+    let edge_graph = graph.to_edge_graph(model.config.prior.len(), device)?;
+    let preds = model
+        .dynamics
+        .rollout(&topology, &hist, &actions, &edge_graph, steps)?;
+    let mut means = Vec::with_capacity(steps);
+    let mut cholesky = Vec::with_capacity(steps);
+    for p in preds {
+        let m: Vec<Vec<f32>> = p.mean.squeeze(0)?.to_vec2()?;
+        let c: Vec<Vec<f32>> = p.cholesky.squeeze(0)?.to_vec2()?;
+        means.push(m.into_iter().map(|v| [v[0], v[1]]).collect());
+        cholesky.push(c.into_iter().map(|v| [v[0], v[1], v[2]]).collect());
+    }
+    Ok(Rollout {
+        first_frame: history_start + h,
+        means,
+        cholesky,
+    })
 }
 
 #[cfg(test)]

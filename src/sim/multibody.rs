@@ -405,6 +405,34 @@ pub fn run(
     schedule: Option<&ForceSchedule>,
     rng: &mut impl Rng,
 ) -> Result<Episode> {
+    run_with_switch(cfg, scene, schedule, rng, None)
+}
+
+/// The counterfactual truth: re-simulates `scene` with the forces `schedule` (an episode's
+/// recorded actions), under its own relations up to frame `from`, and under `edited` from
+/// then on, so frames `..=from` are the factual ones and the edit acts from the step
+/// `from -> from + 1`. The episode's `relations` are the edited ones.
+pub fn resimulate_edited(
+    cfg: &MultiBodyConfig,
+    scene: &Scene,
+    schedule: &ForceSchedule,
+    from: usize,
+    edited: &[Relation],
+) -> Result<Episode> {
+    relation::validate(edited, scene.positions.len())?;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut episode = run_with_switch(cfg, scene, Some(schedule), &mut rng, Some((from, edited)))?;
+    episode.relations = edited.to_vec();
+    Ok(episode)
+}
+
+fn run_with_switch(
+    cfg: &MultiBodyConfig,
+    scene: &Scene,
+    schedule: Option<&ForceSchedule>,
+    rng: &mut impl Rng,
+    switch: Option<(usize, &[Relation])>,
+) -> Result<Episode> {
     let mut world = MultiBodyWorld::new(cfg, scene)?;
     let n = cfg.num_balls.min(scene.positions.len());
     let mut states = Vec::with_capacity(cfg.num_frames);
@@ -443,6 +471,11 @@ pub fn run(
         }
         states.push(state);
         actions.push(force.clone());
+        if let Some((from, edited)) = switch {
+            if t == from {
+                world.relations = edited.to_vec();
+            }
+        }
         // The force drawn at frame t acts during the step from t + 1 to t + 2.
         world.step(&applied);
         applied.clone_from(&force);

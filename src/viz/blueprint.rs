@@ -73,6 +73,45 @@ pub fn dynamics_training() -> Blueprint {
     .with_auto_views(false)
 }
 
+/// Rollouts: frame with keypoints, inferred graph and trajectories | inferred and true graphs
+/// above errors and edge probabilities, the phase note below.
+pub fn rollout() -> Blueprint {
+    Blueprint::new(
+        Horizontal::new([
+            Vertical::new([
+                Spatial2DView::new("Frames, inferred graph, predicted vs true futures")
+                    .with_origin(paths::WORLD)
+                    .into(),
+                TextDocumentView::new("Phase")
+                    .with_origin(paths::INFO_PHASE)
+                    .into(),
+            ])
+            .with_row_shares([5.0, 1.0])
+            .into(),
+            Vertical::new([
+                Horizontal::new([
+                    GraphView::new("Inferred graph")
+                        .with_origin(paths::GRAPH_INFERRED)
+                        .into(),
+                    GraphView::new("True graph")
+                        .with_origin(paths::GRAPH_TRUE)
+                        .into(),
+                ])
+                .into(),
+                TimeSeriesView::new("Rollout error (squared, normalised units)")
+                    .with_origin("/plots/error")
+                    .into(),
+                TimeSeriesView::new("Edge-type probabilities as frames are observed")
+                    .with_origin("/plots/edge_probability")
+                    .into(),
+            ])
+            .into(),
+        ])
+        .with_column_shares([3.0, 2.0]),
+    )
+    .with_auto_views(false)
+}
+
 /// Keypoints on a video: frame with keypoints, trails and heatmaps | reconstruction from frame 0.
 pub fn keypoints() -> Blueprint {
     Blueprint::new(

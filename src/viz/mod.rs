@@ -7,4 +7,5 @@ pub mod episode;
 pub mod paths;
 pub mod perception;
 pub mod recording;
+pub mod rollout;
 pub mod style;

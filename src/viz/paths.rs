@@ -17,6 +17,19 @@
 //! /world/heatmaps                the keypoint heatmaps, coloured per keypoint (Image)
 //! /reconstruction                the Transporter's reconstruction of the frame from frame 0 (Image)
 //!
+//! /world/frame/inferred/{spring,rod}   the inferred graph over the keypoints (LineStrips2D;
+//!                                      opacity and width = confidence, label = parameter)
+//! /graph/inferred                the inferred graph (GraphNodes + GraphEdges)
+//! /world/rollout/BRANCH/predicted      predicted keypoint trajectories (LineStrips2D) and
+//!                                      `/now` the current prediction (Points2D)
+//! /world/rollout/BRANCH/uncertainty    1-sigma ellipses of the predicted Gaussians
+//! /world/rollout/BRANCH/truth          the true future trajectories
+//! /world/rollout/BRANCH/graph/{spring,rod}  the graph that drives the branch, over its predictions
+//! /plots/error/BRANCH/kp_K, /mean      per-keypoint squared error of the rollout (Scalars)
+//! /plots/edge_probability/I-J/NAME     posterior of each relation as the observation grows
+//! /info/phase                    observed window / history / rollout (TextDocument)
+//!                                (BRANCH: `factual`, `counterfactual`, `baseline`, `branch_N`)
+//!
 //! /train/loss                    training loss per step (Scalars; timeline `step`)
 //! /train/valid_loss              validation loss (Scalars)
 //! /train/sample/{source,target,reconstruction,heatmaps}  a fixed validation pair (Image)
@@ -76,4 +89,28 @@ pub const VALID_EDGE_ACCURACY: &str = "train/valid_edge_accuracy";
 /// Entity of ball `b`'s speed series.
 pub fn speed(b: usize) -> String {
     format!("{SPEED}/ball_{b}")
+}
+
+/// The inferred graph over the frame.
+pub const INFERRED_OVERLAY: &str = "world/frame/inferred";
+/// The inferred graph as a graph view.
+pub const GRAPH_INFERRED: &str = "graph/inferred";
+/// Root of the rollout branches (inside the 2D scene).
+pub const ROLLOUT: &str = "world/rollout";
+/// Which phase of the timeline a frame belongs to.
+pub const INFO_PHASE: &str = "info/phase";
+
+/// Squared error of keypoint `k` in rollout branch `branch`.
+pub fn rollout_error(branch: &str, k: usize) -> String {
+    format!("{PLOTS}/error/{branch}/kp_{k}")
+}
+
+/// Mean squared error over keypoints in rollout branch `branch`.
+pub fn rollout_error_mean(branch: &str) -> String {
+    format!("{PLOTS}/error/{branch}/mean")
+}
+
+/// Posterior probability of relation `kind` for the pair `i-j`.
+pub fn edge_probability(i: usize, j: usize, kind: crate::data::relation::RelationKind) -> String {
+    format!("{PLOTS}/edge_probability/{i}-{j}/{kind}")
 }

@@ -1,0 +1,94 @@
+//! Where an inspection command's episode comes from: a video (frames only), or a fresh
+//! simulation (frames plus the ground truth and the scene, so that counterfactuals can be
+//! re-simulated).
+
+use std::path::PathBuf;
+
+use anyhow::bail;
+use clap::Args;
+use image::RgbImage;
+
+use crate::data::episode::Episode;
+use crate::data::video::Video;
+use crate::sim::multibody::{simulate_with_scene, MultiBodyConfig, Scene};
+use crate::sim::render::{render_frame, View};
+
+/// `--video PATH` or `--simulate [--seed S] [--balls N] [--frames T]`.
+#[derive(Debug, Clone, Args)]
+pub struct SourceArgs {
+    /// Video to inspect: a frame folder, an animated GIF, or a video file (through ffmpeg).
+    #[arg(long, conflicts_with = "simulate")]
+    pub video: Option<PathBuf>,
+    /// Simulate a fresh Multi-Body episode instead (ground truth included).
+    #[arg(long)]
+    pub simulate: bool,
+    /// Seed of the simulated episode.
+    #[arg(long, default_value_t = 0, requires = "simulate")]
+    pub seed: u64,
+    /// Balls of the simulated episode.
+    #[arg(long, default_value_t = 5, requires = "simulate")]
+    pub balls: usize,
+    /// Frames of the simulated episode.
+    #[arg(long, default_value_t = 150, requires = "simulate")]
+    pub sim_frames: usize,
+    /// Frame size of the simulated episode (pixels).
+    #[arg(long, default_value_t = 110, requires = "simulate")]
+    pub size: u32,
+}
+
+/// A simulated episode's truth: what happened, the scene it started from and its world.
+pub struct SimulatedTruth {
+    pub episode: Episode,
+    pub scene: Scene,
+    pub config: MultiBodyConfig,
+    pub view: View,
+}
+
+/// An episode to inspect.
+pub struct Source {
+    pub name: String,
+    pub frames: Vec<RgbImage>,
+    pub truth: Option<SimulatedTruth>,
+}
+
+impl SourceArgs {
+    /// Opens the video or runs the simulation.
+    pub fn open(&self) -> anyhow::Result<Source> {
+        match (&self.video, self.simulate) {
+            (Some(path), _) => {
+                let video = Video::open(path)?;
+                Ok(Source {
+                    name: path.display().to_string(),
+                    frames: video.frames,
+                    truth: None,
+                })
+            }
+            (None, true) => {
+                let config = MultiBodyConfig {
+                    num_balls: self.balls,
+                    num_frames: self.sim_frames,
+                    ..Default::default()
+                };
+                let (scene, episode) = simulate_with_scene(&config, self.seed)?;
+                let view = View::new(self.size);
+                let frames = (0..episode.num_frames())
+                    .map(|t| render_frame(&episode.positions(t), episode.radius, view))
+                    .collect();
+                Ok(Source {
+                    name: format!(
+                        "simulated Multi-Body episode (seed {}, {} balls)",
+                        self.seed, self.balls
+                    ),
+                    frames,
+                    truth: Some(SimulatedTruth {
+                        episode,
+                        scene,
+                        config,
+                        view,
+                    }),
+                })
+            }
+            (None, false) => bail!("give a source: --video PATH or --simulate"),
+        }
+    }
+}

@@ -1,0 +1,284 @@
+//! `vcdn rollout` and `vcdn counterfactual` end to end, with tiny models on short simulated
+//! episodes: recordings hold the documented entities, no-op edits reproduce the factual
+//! rollout, bad edits fail with one line, failed commands leave no recording behind.
+
+mod common;
+
+use std::path::Path;
+
+use common::{assert_clean_failure, read_rrd, run_in};
+
+fn ok(out: &std::process::Output) -> String {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// A tiny checkpoint `ckpt` (3 keypoints) with inference + dynamics and baseline weights.
+fn setup() -> tempfile::TempDir {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    ok(&run_in(
+        dir,
+        &[
+            "simulate",
+            "--episodes",
+            "6",
+            "--frames",
+            "40",
+            "--balls",
+            "3",
+            "--size",
+            "32",
+            "--out",
+            "data",
+        ],
+    ));
+    ok(&run_in(
+        dir,
+        &[
+            "train",
+            "perception",
+            "--data",
+            "data",
+            "--out",
+            "ckpt",
+            "--steps",
+            "30",
+            "--batch",
+            "2",
+            "--nf",
+            "2",
+            "--image-size",
+            "16",
+            "--keypoints",
+            "3",
+            "--valid-every",
+            "0",
+            "--checkpoint-every",
+            "0",
+            "--valid-pairs",
+            "2",
+        ],
+    ));
+    for variant in ["full", "baseline"] {
+        ok(&run_in(
+            dir,
+            &[
+                "train",
+                "dynamics",
+                "--data",
+                "data",
+                "--out",
+                "ckpt",
+                "--steps",
+                "3",
+                "--batch",
+                "2",
+                "--hidden",
+                "8",
+                "--rollout",
+                "2",
+                "--min-observed",
+                "10",
+                "--valid-every",
+                "0",
+                "--checkpoint-every",
+                "0",
+                "--variant",
+                variant,
+            ],
+        ));
+    }
+    tmp
+}
+
+const SIM: [&str; 12] = [
+    "--checkpoint",
+    "ckpt",
+    "--simulate",
+    "--balls",
+    "3",
+    "--sim-frames",
+    "40",
+    "--size",
+    "32",
+    "--observe",
+    "0..20",
+    "--steps",
+];
+
+fn json(dir: &Path, name: &str) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(dir.join(name)).unwrap()).unwrap()
+}
+
+#[test]
+fn rollout_records_graphs_trajectories_errors_and_phases() {
+    let tmp = setup();
+    let dir = tmp.path();
+    let mut args = vec!["rollout"];
+    args.extend_from_slice(&SIM);
+    args.extend_from_slice(&["6", "--baseline", "--save", "r.rrd", "--json", "r.json"]);
+    let out = ok(&run_in(dir, &args));
+    assert!(
+        out.contains("| 1-0 |") && out.contains("| step | factual | baseline |"),
+        "{out}"
+    );
+    let j = json(dir, "r.json");
+    assert_eq!(j["observed"], serde_json::json!([0, 20]));
+    let branches = j["branches"].as_array().unwrap();
+    assert_eq!(branches.len(), 2);
+    for b in branches {
+        assert_eq!(b["errors"].as_array().unwrap().len(), 6, "{}", b["name"]);
+        assert_eq!(b["rollout"]["means"].as_array().unwrap().len(), 6);
+        assert_eq!(b["first_frame"], 22);
+    }
+    assert_eq!(j["inferred_graph"].as_array().unwrap().len(), 3);
+    assert_eq!(j["true_graph"].as_array().unwrap().len(), 3);
+    let rrd = read_rrd(&dir.join("r.rrd"));
+    for path in [
+        "/world/frame",
+        "/world/frame/keypoints",
+        "/graph/inferred",
+        "/graph/true",
+        "/world/rollout/factual/predicted",
+        "/world/rollout/factual/predicted/now",
+        "/world/rollout/factual/uncertainty",
+        "/world/rollout/factual/truth",
+        "/world/rollout/baseline/predicted",
+        "/plots/error/factual/mean",
+        "/plots/error/factual/kp_0",
+        "/plots/edge_probability/1-0/spring",
+        "/info/phase",
+    ] {
+        assert!(
+            rrd.entity_paths.contains(path),
+            "{path} missing: {:?}",
+            rrd.entity_paths
+        );
+    }
+    assert!(rrd.has_blueprint);
+    assert!(rrd.timelines.contains("frame"));
+}
+
+#[test]
+fn counterfactuals_reroll_from_the_same_history_and_resimulate_the_truth() {
+    let tmp = setup();
+    let dir = tmp.path();
+    // Read the inferred relation of 1-0, then "edit" it to itself: nothing may change.
+    let mut args = vec!["rollout"];
+    args.extend_from_slice(&SIM);
+    args.extend_from_slice(&["5", "--json", "r.json"]);
+    ok(&run_in(dir, &args));
+    let inferred = json(dir, "r.json")["inferred_graph"][0]["relation"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let same = format!("1-0={inferred}");
+    let mut args = vec!["counterfactual"];
+    args.extend_from_slice(&SIM);
+    args.extend_from_slice(&[
+        "5",
+        "--edit",
+        &same,
+        "--json",
+        "same.json",
+        "--save",
+        "same.rrd",
+    ]);
+    ok(&run_in(dir, &args));
+    let j = json(dir, "same.json");
+    let b = j["branches"].as_array().unwrap();
+    assert_eq!(b[0]["rollout"]["means"], b[1]["rollout"]["means"]);
+    assert_eq!(b[0]["errors"], b[1]["errors"]);
+    assert_eq!(j["resimulated_truth"], true);
+    let rrd = read_rrd(&dir.join("same.rrd"));
+    for path in [
+        "/world/rollout/factual/predicted",
+        "/world/rollout/counterfactual/predicted",
+        "/world/rollout/counterfactual/truth",
+        "/plots/error/counterfactual/mean",
+    ] {
+        assert!(rrd.entity_paths.contains(path), "{path} missing");
+    }
+    // Removing every relation changes the re-simulated truth where a relation existed.
+    let mut args = vec!["counterfactual"];
+    args.extend_from_slice(&SIM);
+    args.extend_from_slice(&[
+        "5",
+        "--edit",
+        "1-0=none",
+        "--edit",
+        "2-0=none",
+        "--edit",
+        "2-1=none",
+        "--json",
+        "none.json",
+    ]);
+    ok(&run_in(dir, &args));
+    let j = json(dir, "none.json");
+    let cf = &j["branches"][1];
+    for p in cf["graph"].as_array().unwrap() {
+        assert_eq!(p["relation"], "none");
+    }
+    let truth: serde_json::Value = json(dir, "r.json")["true_graph"].clone();
+    let any_relation = truth.as_array().unwrap().iter().any(|r| r["type"] != 0);
+    let f = &j["branches"][0];
+    if any_relation {
+        assert_ne!(
+            f["errors"], cf["errors"],
+            "the edited truth should differ from the factual one"
+        );
+    }
+}
+
+#[test]
+fn bad_edits_and_failed_commands_leave_one_line_and_no_recording() {
+    let tmp = setup();
+    let dir = tmp.path();
+    for (edit, needle) in [
+        ("1-0=glue", "unknown relation"),
+        ("1-7=spring", "out of range"),
+        ("2-2=rod", "self-pair"),
+        ("1-0=spring:rest=abc", "not a number"),
+    ] {
+        let mut args = vec!["counterfactual"];
+        args.extend_from_slice(&SIM);
+        args.extend_from_slice(&["5", "--edit", edit, "--save", "bad.rrd"]);
+        assert_clean_failure(&run_in(dir, &args), needle);
+    }
+    // The history does not fit the episode.
+    let mut args = vec!["rollout"];
+    args.extend_from_slice(&SIM[..9]);
+    args.extend_from_slice(&["--observe", "0..39", "--save", "early.rrd"]);
+    assert_clean_failure(&run_in(dir, &args), "history");
+    // A failure after the recording was opened and partly written: no baseline weights.
+    std::fs::create_dir(dir.join("nobase")).unwrap();
+    for f in [
+        "perception.safetensors",
+        "dynamics.safetensors",
+        "config.json",
+    ] {
+        std::fs::copy(dir.join("ckpt").join(f), dir.join("nobase").join(f)).unwrap();
+    }
+    let mut args = vec!["rollout"];
+    args.extend_from_slice(&SIM);
+    args[2] = "nobase";
+    args.extend_from_slice(&["5", "--baseline", "--save", "late.rrd"]);
+    assert_clean_failure(&run_in(dir, &args), "no baseline weights");
+    let leftovers: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.contains(".rrd"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+    // --help documents the edit grammar.
+    let help = ok(&run_in(dir, &["counterfactual", "--help"]));
+    assert!(
+        help.contains("I-J=RELATION[:KEY=VALUE]") && help.contains("rest=LENGTH"),
+        "{help}"
+    );
+}
