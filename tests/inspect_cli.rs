@@ -282,3 +282,116 @@ fn bad_edits_and_failed_commands_leave_one_line_and_no_recording() {
         "{help}"
     );
 }
+
+#[test]
+fn a_scripted_session_edits_rerolls_and_survives_bad_commands() {
+    let tmp = setup();
+    let dir = tmp.path();
+    std::fs::write(
+        dir.join("script.txt"),
+        "graph\nreroll 4\nset 1-0 rod\nbogus command\nset 1-9 spring\nset 1-0 spring rest=abc\nreroll\nundo\nremove 2-1\nreroll 3\nreset\nfigure fig.png\nsave session.json\nhelp\nquit\nreroll\n",
+    )
+    .unwrap();
+    let mut args = vec!["session"];
+    args.extend_from_slice(&SIM);
+    args.extend_from_slice(&["5", "--script", "script.txt", "--save", "s.rrd"]);
+    let out = ok(&run_in(dir, &args));
+    assert!(out.contains("error: unknown command 'bogus'"), "{out}");
+    assert!(out.contains("out of range"), "{out}");
+    assert!(out.contains("not a number"), "{out}");
+    assert!(out.contains("Session commands:"), "{out}");
+    let j = json(dir, "session.json");
+    let branches = j["branches"].as_array().unwrap();
+    // Three rerolls before quit (the one after quit never runs), numbered in order.
+    let names: Vec<&str> = branches
+        .iter()
+        .map(|b| b["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, vec!["branch_1", "branch_2", "branch_3"]);
+    let steps: Vec<usize> = branches
+        .iter()
+        .map(|b| b["rollout"]["means"].as_array().unwrap().len())
+        .collect();
+    assert_eq!(steps, vec![4, 4, 3]);
+    assert_eq!(branches[1]["graph"][0]["relation"], "rod");
+    assert_eq!(branches[2]["graph"][2]["relation"], "none");
+    assert_eq!(
+        j["edits"].as_array().unwrap().len(),
+        0,
+        "reset clears the edits"
+    );
+    let png = image::open(dir.join("fig.png")).unwrap();
+    assert_eq!(png.width(), 32 * 4);
+    let rrd = read_rrd(&dir.join("s.rrd"));
+    for b in ["branch_1", "branch_2", "branch_3"] {
+        assert!(
+            rrd.entity_paths
+                .contains(&format!("/world/rollout/{b}/predicted")),
+            "{b}: {:?}",
+            rrd.entity_paths
+        );
+    }
+}
+
+#[test]
+fn the_demo_writes_one_recording_with_a_rollout_and_a_counterfactual() {
+    let tmp = setup();
+    let dir = tmp.path();
+    // The demo's episode has 5 balls; a 5-keypoint tiny checkpoint runs it.
+    ok(&run_in(
+        dir,
+        &[
+            "train",
+            "perception",
+            "--data",
+            "data",
+            "--out",
+            "five",
+            "--steps",
+            "30",
+            "--batch",
+            "2",
+            "--nf",
+            "2",
+            "--image-size",
+            "16",
+            "--keypoints",
+            "5",
+            "--valid-every",
+            "0",
+            "--checkpoint-every",
+            "0",
+            "--valid-pairs",
+            "2",
+        ],
+    ));
+    for f in ["dynamics.safetensors"] {
+        std::fs::copy(dir.join("ckpt").join(f), dir.join("five").join(f)).unwrap();
+    }
+    let mut cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("five/config.json")).unwrap()).unwrap();
+    let ck: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("ckpt/config.json")).unwrap()).unwrap();
+    cfg["dynamics"] = ck["dynamics"].clone();
+    std::fs::write(
+        dir.join("five/config.json"),
+        serde_json::to_vec(&cfg).unwrap(),
+    )
+    .unwrap();
+    let out = ok(&run_in(
+        dir,
+        &["demo", "--checkpoint", "five", "--seed", "3"],
+    ));
+    assert!(out.contains("rerun recordings/demo.rrd"), "{out}");
+    assert!(out.contains("| step | factual | counterfactual |"), "{out}");
+    let rrd = read_rrd(&dir.join("recordings/demo.rrd"));
+    for path in [
+        "/world/rollout/factual/predicted",
+        "/world/rollout/counterfactual/predicted",
+        "/world/rollout/counterfactual/truth",
+        "/graph/true",
+        "/graph/inferred",
+    ] {
+        assert!(rrd.entity_paths.contains(path), "{path} missing");
+    }
+}

@@ -6,11 +6,13 @@ use clap::{Parser, Subcommand};
 pub mod bench;
 pub mod common;
 pub mod counterfactual;
+pub mod demo;
 pub mod eval;
 pub mod infer;
 pub mod keypoints;
 pub mod render;
 pub mod rollout;
+pub mod session;
 pub mod simulate;
 pub mod source;
 pub mod train;
@@ -29,6 +31,9 @@ pub struct Cli {
 /// The subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// The tour: simulate a fresh episode, run the shipped checkpoints, record the rollout and
+    /// one counterfactual in recordings/demo.rrd.
+    Demo(demo::DemoArgs),
     /// Simulate Multi-Body episodes (rapier2d) and render their frames, in the reference's
     /// dataset layout (OUT/N/fig_T.png, OUT/N.json, OUT/manifest.json).
     Simulate(simulate::SimulateArgs),
@@ -47,6 +52,8 @@ pub enum Command {
     /// Edit edges of the inferred graph and re-roll from the same history (re-simulating the
     /// truth of simulated episodes); factual and counterfactual side by side.
     Counterfactual(counterfactual::CounterfactualArgs),
+    /// An interactive counterfactual session: edit edges, re-roll, compare branches.
+    Session(session::SessionArgs),
     /// Measure a checkpoint against ground truth on a dataset folder, from pixels.
     Eval(eval::EvalArgs),
     /// Train a module (perception: Transporter keypoints), resumably.
@@ -59,6 +66,7 @@ pub enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     crate::interrupt::install();
     match cli.command {
+        Command::Demo(args) => demo::run(args),
         Command::Simulate(args) => simulate::run(args),
         Command::Render(args) => render::run(args),
         Command::View(args) => view::run(args),
@@ -66,6 +74,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Infer(args) => infer::run(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Counterfactual(args) => counterfactual::run(args),
+        Command::Session(args) => session::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Train(args) => train::run(args),
         Command::Bench(args) => bench::run(args),

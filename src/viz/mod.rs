@@ -8,4 +8,5 @@ pub mod paths;
 pub mod perception;
 pub mod recording;
 pub mod rollout;
+pub mod snapshot;
 pub mod style;
