@@ -603,3 +603,67 @@ struct Batch {
     actions: Tensor,
     future: Tensor,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::episode::Episode;
+    use crate::sim::multibody::{simulate, MultiBodyConfig};
+
+    #[test]
+    fn the_likelihood_reaches_the_inference_module_through_the_gumbel_softmax() {
+        let dev = Device::Cpu;
+        let mut architecture = CausalConfig::ball();
+        architecture.inference.hidden = 8;
+        architecture.dynamics.hidden = 8;
+        let options = DynamicsTrainOptions {
+            architecture,
+            variant: Variant::Full,
+            steps: 1,
+            batch: 2,
+            lr: 1e-3,
+            seed: 0,
+            min_observed: 10,
+            rollout: 3,
+            curriculum_every: 0,
+            kl_weight: 0.0,
+            valid_every: 0,
+            checkpoint_every: 0,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let run = DynamicsRun::new(dir.path(), options, &dev).unwrap();
+        let cfg = MultiBodyConfig {
+            num_balls: 3,
+            num_frames: 30,
+            ..Default::default()
+        };
+        let ep: Episode = simulate(&cfg, 1).unwrap();
+        let track = Track::ground_truth("0".into(), &ep);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let topology = Topology::new(3, &dev).unwrap();
+        let batch = run.batch(&[&track], 3, &mut rng, &dev).unwrap();
+        let (loss, _) = run.loss(&topology, &batch, true, &mut rng).unwrap();
+        let grads = loss.backward().unwrap();
+        let data = run.varmap.data().lock().unwrap();
+        let mut reached = 0;
+        for (name, var) in data.iter().filter(|(n, _)| n.starts_with("inference.")) {
+            let g = grads
+                .get(var)
+                .unwrap_or_else(|| panic!("no gradient for {name}"));
+            if g.abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                > 0.0
+            {
+                reached += 1;
+            }
+        }
+        assert!(
+            reached > 10,
+            "only {reached} inference tensors got a gradient"
+        );
+    }
+}
