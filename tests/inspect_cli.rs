@@ -365,9 +365,11 @@ fn the_demo_writes_one_recording_with_a_rollout_and_a_counterfactual() {
             "2",
         ],
     ));
-    for f in ["dynamics.safetensors"] {
-        std::fs::copy(dir.join("ckpt").join(f), dir.join("five").join(f)).unwrap();
-    }
+    std::fs::copy(
+        dir.join("ckpt/dynamics.safetensors"),
+        dir.join("five/dynamics.safetensors"),
+    )
+    .unwrap();
     let mut cfg: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("five/config.json")).unwrap()).unwrap();
     let ck: serde_json::Value =

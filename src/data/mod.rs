@@ -4,5 +4,6 @@
 pub mod dataset;
 pub mod edit;
 pub mod episode;
+pub mod matching;
 pub mod relation;
 pub mod video;

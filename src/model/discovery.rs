@@ -128,7 +128,7 @@ pub struct CausalSection {
     /// Linear maps from the learned edge parameter to world units per relation kind, fitted
     /// on the training data with the naming.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub param_calibration: Option<Vec<crate::eval::graph::ParamCalibration>>,
+    pub param_calibration: Option<Vec<crate::stats::ParamCalibration>>,
     #[serde(default, flatten)]
     pub record: serde_json::Map<String, serde_json::Value>,
 }

@@ -18,10 +18,10 @@ use super::checkpoint::{read_safetensors, safetensors_bytes, write_atomic, Loade
 use super::perception::{preprocess, Transporter};
 use crate::data::dataset::EpisodeEntry;
 use crate::data::episode::Episode;
+use crate::data::matching::{match_keypoints, normalised_truth};
 use crate::data::relation::{self, RelationKind};
 use crate::data::video::Video;
 use crate::error::{Error, Result};
-use crate::eval::keypoints::{match_keypoints, normalised_truth};
 
 /// Ground truth aligned to a track's keypoints.
 #[derive(Debug, Clone)]

@@ -20,7 +20,6 @@ use serde::{Deserialize, Serialize};
 use super::adam::{Adam, AdamConfig};
 use crate::data::relation::RelationKind;
 use crate::error::{Error, Result};
-use crate::eval::graph::{best_names, ParamCalibration};
 use crate::model::checkpoint::{self, safetensors_bytes, CheckpointConfig};
 use crate::model::discovery::{
     infer_graphs, sample, CausalConfig, CausalModel, CausalSection, Variant,
@@ -28,6 +27,7 @@ use crate::model::discovery::{
 use crate::model::dynamics::{gaussian_nll, gumbel_softmax, kl_to_prior, EdgeGraph};
 use crate::model::graph::{one_hot, seeded_linear_init, Topology};
 use crate::model::tracks::{frames_tensor, Track};
+use crate::stats::{best_names, ParamCalibration};
 
 /// Everything that defines a run (stored in `config.json` so that `--resume` needs nothing).
 #[derive(Debug, Clone, Serialize, Deserialize)]
