@@ -62,6 +62,9 @@ pub struct TrainDynamicsArgs {
     /// Rollout steps of the loss.
     #[arg(long, default_value_t = 20)]
     pub rollout: usize,
+    /// Ablation: keep the edge parameter out of the dynamics.
+    #[arg(long)]
+    pub no_edge_param: bool,
     /// History frames of the dynamics (2: position and velocity).
     #[arg(long, default_value_t = 2)]
     pub history: usize,
@@ -209,6 +212,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
         architecture.inference.hidden = args.hidden;
         architecture.dynamics.hidden = args.hidden;
         architecture.dynamics.history = args.history;
+        architecture.dynamics.edge_param = !args.no_edge_param;
         let options = DynamicsTrainOptions {
             architecture,
             variant: args.variant,

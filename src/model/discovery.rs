@@ -83,6 +83,7 @@ impl CausalConfig {
                 edge_types: 3,
                 history: 2,
                 steps: 2,
+                edge_param: true,
             },
             prior: vec![0.4, 0.3, 0.3],
             temperature: 0.5,
@@ -535,6 +536,33 @@ mod tests {
             .to_vec1()
             .unwrap()[0];
         assert!((v - (4.25 + 2f32.ln())).abs() < 1e-4, "{v}");
+    }
+
+    #[test]
+    fn without_the_edge_parameter_the_dynamics_ignores_it() {
+        let dev = Device::Cpu;
+        for edge_param in [true, false] {
+            let mut cfg = tiny();
+            cfg.dynamics.edge_param = edge_param;
+            let varmap = VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+            let model = CausalModel::new(cfg, Variant::Full, vb).unwrap();
+            seeded_linear_init(&varmap, 2).unwrap();
+            let topo = Topology::new(3, &dev).unwrap();
+            let hist = Tensor::randn(0f32, 0.3, (1, 3, 3, 2), &dev).unwrap();
+            let acts = Tensor::zeros((1, 3, 3, 2), DType::F32, &dev).unwrap();
+            let mean = |param: f32| {
+                let g = PairGraph {
+                    types: vec![1, 2, 1],
+                    params: vec![param; 3],
+                }
+                .to_edge_graph(3, &dev)
+                .unwrap();
+                let p = model.dynamics.step(&topo, &hist, &acts, &g).unwrap();
+                p.mean.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            };
+            assert_eq!(mean(0.1) == mean(2.0), !edge_param);
+        }
     }
 
     #[test]

@@ -32,6 +32,14 @@ pub struct DynamicsConfig {
     pub history: usize,
     /// Propagation steps.
     pub steps: usize,
+    /// Whether the edge parameter reaches the relation encoders. Off is an ablation: the
+    /// continuous parameter can otherwise carry what the edge types should.
+    #[serde(default = "default_true")]
+    pub edge_param: bool,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 /// A graph over the unordered pairs: type weights (one-hot or soft) and the edge parameter.
@@ -107,7 +115,11 @@ impl DynamicsModule {
         let vel_flat = vel.permute((0, 2, 1, 3))?.reshape((b, n, 2 * (hlen - 1)))?;
         let act_flat = (actions.permute((0, 2, 1, 3))?.reshape((b, n, 2 * hlen))? / ACTION_SCALE)?;
         let nodes = Tensor::cat(&[&last, &vel_flat, &act_flat], D::Minus1)?;
-        let param = topology.from_pairs(&graph.param)?;
+        let param = if self.config.edge_param {
+            topology.from_pairs(&graph.param)?
+        } else {
+            topology.from_pairs(&graph.param.zeros_like()?)?
+        };
         let edges = Tensor::cat(
             &[&edge_features(topology, &last, &last_vel)?, &param],
             D::Minus1,
