@@ -164,12 +164,32 @@ fn dynamics_training_names_relations_caches_keypoints_and_resumes() {
     ok(&train_dynamics(dir, "5", &["--resume"]));
     assert_eq!(config(dir)["dynamics"]["summary"]["steps_done"], 5);
 
+    // Loss curves go to a recording.
+    ok(&train_dynamics(
+        dir,
+        "7",
+        &["--resume", "--save", "curves.rrd"],
+    ));
+    let rrd = common::read_rrd(&dir.join("curves.rrd"));
+    for path in [
+        "/train/loss",
+        "/train/valid_nll",
+        "/train/valid_edge_accuracy",
+    ] {
+        assert!(
+            rrd.entity_paths.contains(path),
+            "{path}: {:?}",
+            rrd.entity_paths
+        );
+    }
+    assert!(rrd.timelines.contains("step"));
+
     // The baseline trains beside it, under its own name.
     ok(&train_dynamics(dir, "2", &["--variant", "baseline"]));
     assert!(dir.join("ckpt/baseline.safetensors").exists());
     let cfg = config(dir);
     assert_eq!(cfg["baseline"]["summary"]["steps_done"], 2);
-    assert_eq!(cfg["dynamics"]["summary"]["steps_done"], 5);
+    assert_eq!(cfg["dynamics"]["summary"]["steps_done"], 7);
 }
 
 #[test]
