@@ -240,18 +240,7 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         );
         run
     };
-    let (train_entries, valid_entries) = if dataset.valid.is_empty() {
-        let held = (dataset.train.len() / 20)
-            .max(1)
-            .min(dataset.train.len().saturating_sub(1));
-        let split = dataset.train.len() - held;
-        (
-            dataset.train[..split].to_vec(),
-            dataset.train[split..].to_vec(),
-        )
-    } else {
-        (dataset.train.clone(), dataset.valid.clone())
-    };
+    let (train_entries, valid_entries) = dataset.split();
     let size = run.options.architecture.image_size;
     eprintln!(
         "loading frames of {} training and {} validation episodes",

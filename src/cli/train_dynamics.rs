@@ -244,18 +244,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
         }
         .into(),
     );
-    let (train_entries, valid_entries) = if dataset.valid.is_empty() {
-        let held = (dataset.train.len() / 20)
-            .max(1)
-            .min(dataset.train.len().saturating_sub(1));
-        let split = dataset.train.len() - held;
-        (
-            dataset.train[..split].to_vec(),
-            dataset.train[split..].to_vec(),
-        )
-    } else {
-        (dataset.train.clone(), dataset.valid.clone())
-    };
+    let (train_entries, valid_entries) = dataset.split();
     let cache = dataset.root.join(".vcdn-cache");
     let train = tracks_with_progress(&train_entries, perception.as_deref(), &cache, &device)?;
     let valid = tracks_with_progress(&valid_entries, perception.as_deref(), &cache, &device)?;

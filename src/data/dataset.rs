@@ -59,6 +59,18 @@ impl Dataset {
         })
     }
 
+    /// Training and validation episodes; a flat dataset holds out its last 5% (at least one
+    /// episode, never all) for validation.
+    pub fn split(&self) -> (Vec<EpisodeEntry>, Vec<EpisodeEntry>) {
+        if !self.valid.is_empty() {
+            return (self.train.clone(), self.valid.clone());
+        }
+        let n = self.train.len();
+        let held = (n / 20).max(1).min(n.saturating_sub(1));
+        let (train, valid) = self.train.split_at(n - held);
+        (train.to_vec(), valid.to_vec())
+    }
+
     /// Every episode, training first.
     pub fn all(&self) -> impl Iterator<Item = &EpisodeEntry> {
         self.train.iter().chain(&self.valid)

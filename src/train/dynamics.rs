@@ -161,42 +161,12 @@ impl DynamicsRun {
         if let Some(s) = steps {
             run.options.steps = s;
         }
-        let weights = out.join(variant.file());
-        let (tensors, meta) = checkpoint::read_safetensors(&weights)?;
-        {
-            let data = run.varmap.data().lock().expect("var map lock");
-            for (name, var) in data.iter() {
-                let t = tensors
-                    .get(name)
-                    .ok_or_else(|| Error::format(&weights, format!("missing tensor {name}")))?;
-                if t.dims() != var.dims() {
-                    return Err(Error::format(
-                        &weights,
-                        format!(
-                            "tensor {name} has shape {:?}, the model needs {:?}",
-                            t.dims(),
-                            var.dims()
-                        ),
-                    ));
-                }
-                var.set(t)?;
-            }
-        }
-        let opt_path = out.join(optimizer_file(variant));
-        let (state, opt_meta) = checkpoint::read_safetensors(&opt_path)?;
-        let step: usize = opt_meta
-            .get("step")
-            .and_then(|s| s.parse().ok())
-            .ok_or_else(|| Error::format(&opt_path, "no step count"))?;
-        if meta.get("step").map(String::as_str) != Some(step.to_string().as_str()) {
-            return Err(Error::format(
-                &weights,
-                "weights and optimizer state are from different steps",
-            ));
-        }
-        run.adam
-            .load_state(&state, step)
-            .map_err(|m| Error::format(&opt_path, m))?;
+        super::resume::restore(
+            &run.varmap,
+            &mut run.adam,
+            &out.join(variant.file()),
+            &out.join(optimizer_file(variant)),
+        )?;
         run.relation_names = section.relation_names;
         run.param_calibration = section.param_calibration;
         run.record = section.record;

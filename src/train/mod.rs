@@ -5,3 +5,4 @@ pub mod adam;
 pub mod dynamics;
 pub mod frames;
 pub mod perception;
+pub mod resume;

@@ -209,46 +209,12 @@ impl PerceptionRun {
         if let Some(s) = steps {
             run.options.steps = s;
         }
-        let weights = out.join(PERCEPTION_FILE);
-        let (tensors, meta) = checkpoint::read_safetensors(&weights)?;
-        {
-            let data = run.varmap.data().lock().expect("var map lock");
-            for (name, var) in data.iter() {
-                let t = tensors
-                    .get(name)
-                    .ok_or_else(|| Error::format(&weights, format!("missing tensor {name}")))?;
-                if t.dims() != var.dims() {
-                    return Err(Error::format(
-                        &weights,
-                        format!(
-                            "tensor {name} has shape {:?}, the model needs {:?}",
-                            t.dims(),
-                            var.dims()
-                        ),
-                    ));
-                }
-                var.set(t)
-                    .map_err(|e| Error::format(&weights, crate::error::candle_message(&e)))?;
-            }
-        }
-        let opt_path = out.join(OPTIMIZER_FILE);
-        let (state, opt_meta) = checkpoint::read_safetensors(&opt_path)?;
-        let step: usize = opt_meta
-            .get("step")
-            .and_then(|s| s.parse().ok())
-            .ok_or_else(|| Error::format(&opt_path, "no step count"))?;
-        if meta.get("step").map(String::as_str) != Some(step.to_string().as_str()) {
-            return Err(Error::format(
-                &weights,
-                format!(
-                    "weights and optimizer state are from different steps ({:?} vs {step})",
-                    meta.get("step")
-                ),
-            ));
-        }
-        run.adam
-            .load_state(&state, step)
-            .map_err(|m| Error::format(&opt_path, m))?;
+        super::resume::restore(
+            &run.varmap,
+            &mut run.adam,
+            &out.join(PERCEPTION_FILE),
+            &out.join(OPTIMIZER_FILE),
+        )?;
         run.record = section.record;
         run.train_secs = run
             .record
