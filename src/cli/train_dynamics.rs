@@ -77,6 +77,10 @@ pub struct TrainDynamicsArgs {
     /// Weight of KL(posterior || prior).
     #[arg(long, default_value_t = 1.0)]
     pub kl_weight: f64,
+    /// Steps during which the dynamics sees the edge parameter as 0, so that the edge types
+    /// must carry the relations (without it one type took every pair).
+    #[arg(long, default_value_t = 0)]
+    pub param_warmup: usize,
     /// Validate every this many steps.
     #[arg(long, default_value_t = 200)]
     pub valid_every: usize,
@@ -224,6 +228,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
             rollout: args.rollout,
             curriculum_every: args.curriculum_every,
             kl_weight: args.kl_weight,
+            param_warmup: args.param_warmup,
             valid_every: args.valid_every,
             checkpoint_every: args.checkpoint_every,
         };

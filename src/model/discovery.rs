@@ -73,6 +73,7 @@ impl CausalConfig {
                 kernel: 5,
                 temporal_layers: 2,
                 steps: 2,
+                accelerations: true,
             },
             // The state is Markov in (position, velocity), so two frames suffice; a longer
             // history lets the dynamics extrapolate the last acceleration and ignore the
@@ -477,7 +478,8 @@ mod tests {
         let model = CausalModel::new(tiny(), Variant::Full, vb).unwrap();
         seeded_linear_init(&varmap, 1).unwrap();
         let need = model.min_observed_frames();
-        assert_eq!(need, 10);
+        // Two differencing frames (velocity, acceleration), then two windows of 5.
+        assert_eq!(need, 11);
         let mut rng = rand::rng();
         for n in [2usize, 3, 6] {
             let topo = Topology::new(n, &dev).unwrap();
@@ -503,7 +505,7 @@ mod tests {
         let topo = Topology::new(3, &dev).unwrap();
         let kp = Tensor::zeros((1, need - 1, 3, 2), DType::F32, &dev).unwrap();
         let err = model.posterior(&topo, &kp, &kp).unwrap_err().to_string();
-        assert!(err.contains("at least 10"), "{err}");
+        assert!(err.contains(&format!("at least {need}")), "{err}");
     }
 
     #[test]

@@ -32,13 +32,46 @@ pub struct InferenceConfig {
     pub temporal_layers: usize,
     /// Propagation steps of each graph network.
     pub steps: usize,
+    /// Whether each frame also carries accelerations (per node, relative per edge, and the
+    /// radial relative acceleration). A relation shows itself in the pair's accelerations,
+    /// which a per-frame network given only positions and velocities has to reconstruct by
+    /// differencing embeddings across frames (measured without them: edge types stayed at
+    /// chance for 4,400 steps while the rollout error fell). Off in older checkpoints.
+    #[serde(default)]
+    pub accelerations: bool,
 }
 
 impl InferenceConfig {
     /// Observed frames the module needs: one for the first velocity, then enough for every
     /// temporal window.
     pub fn min_frames(&self) -> usize {
-        1 + self.temporal_layers * (self.kernel - 1) + 1
+        self.differenced_frames() + self.temporal_layers * (self.kernel - 1) + 1
+    }
+
+    /// Frames consumed by differencing before the first feature frame (velocity, then
+    /// acceleration).
+    fn differenced_frames(&self) -> usize {
+        if self.accelerations {
+            2
+        } else {
+            1
+        }
+    }
+
+    fn node_in(&self) -> usize {
+        if self.accelerations {
+            8
+        } else {
+            6
+        }
+    }
+
+    fn edge_in(&self) -> usize {
+        if self.accelerations {
+            8
+        } else {
+            5
+        }
     }
 }
 
@@ -63,10 +96,9 @@ pub struct InferenceModule {
     param_head: Mlp,
 }
 
-/// Node features per frame: position, velocity, action.
-const NODE_IN: usize = 6;
-/// Edge features per frame: relative position, distance, relative velocity.
-const EDGE_IN: usize = 5;
+/// Accelerations (second differences of positions) are multiplied by this, the dynamics'
+/// unit of a change of velocity.
+const ACCELERATION_INPUT_SCALE: f64 = super::dynamics::ACCELERATION_SCALE;
 
 impl InferenceModule {
     pub fn new(config: InferenceConfig, vb: VarBuilder) -> Result<Self> {
@@ -80,7 +112,10 @@ impl InferenceModule {
         };
         Ok(InferenceModule {
             config,
-            frame_graph: GraphBlock::new(block(NODE_IN, EDGE_IN), vb.pp("frame_graph"))?,
+            frame_graph: GraphBlock::new(
+                block(config.node_in(), config.edge_in()),
+                vb.pp("frame_graph"),
+            )?,
             temporal: (0..config.temporal_layers)
                 .map(|l| Mlp::new(&[config.kernel * h, h], vb.pp(format!("temporal.{l}"))))
                 .collect::<Result<_>>()?,
@@ -108,14 +143,41 @@ impl InferenceModule {
         }
         let e = topology.num_edges();
         let h = self.config.hidden;
-        let tf = t - 1;
-        let pos = keypoints.narrow(1, 1, tf)?;
-        let vel = ((&pos - keypoints.narrow(1, 0, tf)?)? * VELOCITY_SCALE)?;
-        let act = (actions.narrow(1, 1, tf)? / ACTION_SCALE)?;
-        let nodes = Tensor::cat(&[&pos, &vel, &act], D::Minus1)?.reshape((b * tf, n, NODE_IN))?;
-        let pos = pos.reshape((b * tf, n, 2))?;
-        let vel = vel.reshape((b * tf, n, 2))?;
-        let edges = edge_features(topology, &pos, &vel)?;
+        let skip = self.config.differenced_frames();
+        let tf = t - skip;
+        let pos = keypoints.narrow(1, skip, tf)?;
+        let vel = ((&pos - keypoints.narrow(1, skip - 1, tf)?)? * VELOCITY_SCALE)?;
+        let act = (actions.narrow(1, skip, tf)? / ACTION_SCALE)?;
+        let (nodes, edges) = if self.config.accelerations {
+            let before = keypoints.narrow(1, 0, tf)?;
+            let prev = keypoints.narrow(1, 1, tf)?;
+            let acc = (((&pos - &prev)? - (&prev - before)?)? * ACCELERATION_INPUT_SCALE)?;
+            let nodes = Tensor::cat(&[&pos, &vel, &acc, &act], D::Minus1)?.reshape((
+                b * tf,
+                n,
+                self.config.node_in(),
+            ))?;
+            let pos = pos.reshape((b * tf, n, 2))?;
+            let vel = vel.reshape((b * tf, n, 2))?;
+            let acc = acc.reshape((b * tf, n, 2))?;
+            let edges = Tensor::cat(
+                &[
+                    &edge_features(topology, &pos, &vel)?,
+                    &acceleration_features(topology, &pos, &acc)?,
+                ],
+                D::Minus1,
+            )?;
+            (nodes, edges)
+        } else {
+            let nodes = Tensor::cat(&[&pos, &vel, &act], D::Minus1)?.reshape((
+                b * tf,
+                n,
+                self.config.node_in(),
+            ))?;
+            let pos = pos.reshape((b * tf, n, 2))?;
+            let vel = vel.reshape((b * tf, n, 2))?;
+            (nodes, edge_features(topology, &pos, &vel)?)
+        };
         let (node_h, edge_h) =
             self.frame_graph
                 .forward(topology, &nodes, &edges, &EdgeTypes::Single)?;
@@ -157,4 +219,54 @@ pub fn edge_features(topology: &Topology, pos: &Tensor, vel: &Tensor) -> Result<
     let d = (ps - pr)?;
     let dist = (d.sqr()?.sum_keepdim(D::Minus1)? + 1e-8)?.sqrt()?;
     Tensor::cat(&[&d, &dist, &(vs - vr)?], D::Minus1)
+}
+
+/// Per-edge acceleration features of one frame: sender minus receiver acceleration (2) and its
+/// component along the receiver-to-sender direction (1), where a spring or rod acts.
+/// `pos`, `acc`: `[B, N, 2]`.
+fn acceleration_features(topology: &Topology, pos: &Tensor, acc: &Tensor) -> Result<Tensor> {
+    let (pr, ps) = topology.ends(pos)?;
+    let (ar, as_) = topology.ends(acc)?;
+    let d = (ps - pr)?;
+    let dist = (d.sqr()?.sum_keepdim(D::Minus1)? + 1e-8)?.sqrt()?;
+    let rel = (as_ - ar)?;
+    let radial = (&rel * d.broadcast_div(&dist)?)?.sum_keepdim(D::Minus1)?;
+    Tensor::cat(&[&rel, &radial], D::Minus1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn older_configs_without_accelerations_keep_their_shapes() {
+        let old: InferenceConfig = serde_json::from_str(
+            r#"{"hidden": 8, "edge_types": 3, "kernel": 5, "temporal_layers": 2, "steps": 1}"#,
+        )
+        .unwrap();
+        assert!(!old.accelerations);
+        assert_eq!(old.min_frames(), 10);
+        let new = InferenceConfig {
+            accelerations: true,
+            ..old
+        };
+        assert_eq!(new.min_frames(), 11);
+        // Both run on their minimum number of frames and give one posterior per pair.
+        let dev = Device::Cpu;
+        for cfg in [old, new] {
+            let varmap = VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+            let m = InferenceModule::new(cfg, vb).unwrap();
+            let topo = Topology::new(4, &dev).unwrap();
+            let t = cfg.min_frames();
+            let kp = Tensor::randn(0f32, 0.3, (2, t, 4, 2), &dev).unwrap();
+            let post = m.forward(&topo, &kp, &kp.zeros_like().unwrap()).unwrap();
+            assert_eq!(post.logits.dims(), &[2, 6, 3]);
+            assert_eq!(post.param.dims(), &[2, 6, 1]);
+            let short = kp.narrow(1, 0, t - 1).unwrap();
+            assert!(m.forward(&topo, &short, &short).is_err());
+        }
+    }
 }

@@ -50,6 +50,13 @@ pub struct DynamicsTrainOptions {
     pub curriculum_every: usize,
     /// Weight of the KL term.
     pub kl_weight: f64,
+    /// Edge-parameter warm-up: for this many optimiser steps the dynamics sees the edge
+    /// parameter as 0, so that only the edge types can carry the relations. Trained with the
+    /// parameter from the start, one learned type took every pair and the parameter alone
+    /// encoded what each relation does (measured: 100 of 120 pairs "rod", edge accuracy at
+    /// chance, parameter |r| 0.82).
+    #[serde(default)]
+    pub param_warmup: usize,
     pub valid_every: usize,
     pub checkpoint_every: usize,
 }
@@ -299,7 +306,7 @@ impl DynamicsRun {
         let post = self
             .model
             .posterior(topology, &batch.observed, &batch.observed_actions)?;
-        let graph = match (self.model.variant, train) {
+        let mut graph = match (self.model.variant, train) {
             (Variant::Full, true) => EdgeGraph {
                 weights: gumbel_softmax(&post.logits, cfg.temperature, rng)?,
                 param: post.param.clone(),
@@ -316,6 +323,9 @@ impl DynamicsRun {
                 }
             }
         };
+        if self.adam.step < o.param_warmup {
+            graph.param = graph.param.zeros_like()?;
+        }
         let preds = self.model.dynamics.rollout(
             topology,
             &batch.history,
@@ -597,6 +607,7 @@ mod tests {
             rollout: 3,
             curriculum_every: 0,
             kl_weight: 0.0,
+            param_warmup: 0,
             valid_every: 0,
             checkpoint_every: 0,
         };
