@@ -5,16 +5,7 @@ mod common;
 
 use std::path::Path;
 
-use common::{assert_clean_failure, run_in};
-
-fn ok(out: &std::process::Output) -> String {
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
+use common::{assert_clean_failure, ok, run_in};
 
 fn simulate(dir: &Path, out: &str, episodes: &str, frames: &str, balls: &str) {
     ok(&run_in(
@@ -244,7 +235,7 @@ fn infer_prints_named_relations_and_rejects_bad_input() {
             "0..5",
         ],
     );
-    assert_clean_failure(&out, "at least 10");
+    assert_clean_failure(&out, "at least 11");
     let out = run_in(
         dir,
         &[
@@ -334,6 +325,18 @@ fn eval_measures_edges_parameters_rollouts_and_extrapolation() {
     assert_eq!(r["rollout_model"].as_array().unwrap().len(), 40);
     assert_eq!(r["rollout_baseline"].as_array().unwrap().len(), 40);
     assert_eq!(r["rollout_episodes"], 2);
+    // Per pair, the inferred parameter and the true one (the confounder scatter's data).
+    let ep = &r["per_episode"][0];
+    assert_eq!(ep["params"].as_array().unwrap().len(), 3);
+    let truth = ep["true_params"].as_array().unwrap();
+    assert_eq!(truth.len(), 3);
+    for (kind, param) in ep["truth"].as_array().unwrap().iter().zip(truth) {
+        let v = param.as_f64().unwrap();
+        assert!(
+            if kind == "none" { v == 0.0 } else { v > 0.0 },
+            "{kind} {v}"
+        );
+    }
     assert!(r["rollout_model"][39].as_f64().unwrap().is_finite());
     // Pixels through the checkpoint's perception: the keypoint error is measured.
     assert!(r["keypoint_mse_mean"].as_f64().unwrap() > 0.0);

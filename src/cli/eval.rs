@@ -223,7 +223,7 @@ fn perception(args: EvalArgs) -> anyhow::Result<()> {
             .min(video.len())
             .min(episode.num_frames());
         video.frames.truncate(frames);
-        let keypoints = detect(&loaded.model, &video, 64, &device)?.keypoints;
+        let keypoints = detect(&loaded.model, &video.frames, 64, &device)?.keypoints;
         let truth: Vec<Vec<[f64; 2]>> = (0..frames)
             .map(|t| {
                 episode

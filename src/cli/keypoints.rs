@@ -69,14 +69,14 @@ pub struct Detections {
 /// Keypoints and softmax heatmaps of every frame.
 pub fn detect(
     model: &Transporter,
-    video: &Video,
+    frames: &[image::RgbImage],
     batch: usize,
     device: &Device,
 ) -> anyhow::Result<Detections> {
-    let mut keypoints = Vec::with_capacity(video.len());
-    let mut heatmaps = Vec::with_capacity(video.len());
-    let bar = progress(video.len() as u64, "keypoints");
-    for chunk in video.frames.chunks(batch.max(1)) {
+    let mut keypoints = Vec::with_capacity(frames.len());
+    let mut heatmaps = Vec::with_capacity(frames.len());
+    let bar = progress(frames.len() as u64, "keypoints");
+    for chunk in frames.chunks(batch.max(1)) {
         let x = preprocess(chunk, model.config.image_size, device)?;
         let (kp, prob) = model.keypoint_predictor.keypoints_and_softmax(&x, false)?;
         let kp: Vec<Vec<Vec<f32>>> = kp.to_vec3()?;
@@ -104,7 +104,7 @@ pub fn run(args: KeypointsArgs) -> anyhow::Result<()> {
     let Detections {
         keypoints,
         softmax: heatmaps,
-    } = detect(model, &video, args.batch, &device)?;
+    } = detect(model, &video.frames, args.batch, &device)?;
     let to_px = |p: [f64; 2]| {
         [
             keypoint_to_image_fraction(p[0], n) * w as f64,

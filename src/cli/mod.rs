@@ -8,6 +8,7 @@ pub mod common;
 pub mod counterfactual;
 pub mod demo;
 pub mod eval;
+pub mod figure;
 pub mod infer;
 pub mod keypoints;
 pub mod render;
@@ -56,6 +57,9 @@ pub enum Command {
     Session(session::SessionArgs),
     /// Measure a checkpoint against ground truth on a dataset folder, from pixels.
     Eval(eval::EvalArgs),
+    /// Paper-style figures (PNG, SVG, GIF): keypoint panels, discovery-and-prediction
+    /// panels, counterfactual panels, evaluation curves.
+    Figure(figure::FigureArgs),
     /// Train a module (perception: Transporter keypoints), resumably.
     Train(train::TrainArgs),
     /// Measure throughput (frames per second of simulate + render + write).
@@ -76,6 +80,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Counterfactual(args) => counterfactual::run(args),
         Command::Session(args) => session::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Figure(args) => figure::run(args),
         Command::Train(args) => train::run(args),
         Command::Bench(args) => bench::run(args),
     }

@@ -388,6 +388,39 @@ impl Inspection {
         ))
     }
 
+    /// Rolls the no-inference baseline out from the history window under a graph drawn from
+    /// its prior (seeded, so figures and recordings agree).
+    pub fn baseline_rollout(&self) -> anyhow::Result<Rollout> {
+        let b = self
+            .baseline
+            .as_ref()
+            .context("the checkpoint has no baseline weights (train them with `vcdn train dynamics --variant baseline`)")?;
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+        let (k, a) = self.track.window(0, 1, &self.device)?;
+        let post = b.model.posterior(
+            &crate::model::graph::Topology::new(self.nodes(), &self.device)?,
+            &k,
+            &a,
+        )?;
+        let drawn = b.model.hard_graph(&post, &mut rng)?;
+        let types: Vec<Vec<f32>> = drawn.weights.squeeze(0)?.to_vec2()?;
+        let prior_graph = PairGraph {
+            types: types
+                .iter()
+                .map(|row| row.iter().position(|&v| v > 0.5).unwrap_or(0))
+                .collect(),
+            params: vec![0.0; types.len()],
+        };
+        Ok(rollout_track(
+            &b.model,
+            &self.track,
+            self.history.start,
+            self.steps,
+            &prior_graph,
+            &self.device,
+        )?)
+    }
+
     /// Logs the frames, keypoints, inferred graph (overlay and graph view), the true graph,
     /// the phases and the edge probabilities as the observation grows.
     pub fn log_observation(&self, rec: &rerun::RecordingStream) -> anyhow::Result<()> {
@@ -570,33 +603,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     let factual = ins.log_branch(stream, "factual", &graph, None)?;
     let mut branches = vec![factual];
     if args.baseline {
-        let b = ins
-            .baseline
-            .as_ref()
-            .context("the checkpoint has no baseline weights (train them with `vcdn train dynamics --variant baseline`)")?;
-        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
-        let post = b.model.posterior(
-            &crate::model::graph::Topology::new(ins.nodes(), &ins.device)?,
-            &ins.track.window(0, 1, &ins.device)?.0,
-            &ins.track.window(0, 1, &ins.device)?.1,
-        )?;
-        let drawn = b.model.hard_graph(&post, &mut rng)?;
-        let types: Vec<Vec<f32>> = drawn.weights.squeeze(0)?.to_vec2()?;
-        let prior_graph = PairGraph {
-            types: types
-                .iter()
-                .map(|row| row.iter().position(|&v| v > 0.5).unwrap_or(0))
-                .collect(),
-            params: vec![0.0; types.len()],
-        };
-        let rollout = rollout_track(
-            &b.model,
-            &ins.track,
-            ins.history.start,
-            ins.steps,
-            &prior_graph,
-            &ins.device,
-        )?;
+        let rollout = ins.baseline_rollout()?;
         let truth = ins.truth(&rollout, None);
         if let Some(s) = stream {
             let branch = Branch {

@@ -75,6 +75,10 @@ pub struct EpisodeResult {
     pub inferred: Vec<RelationKind>,
     /// True kind per pair (None where a keypoint follows no ball).
     pub truth: Vec<Option<RelationKind>>,
+    /// Inferred edge parameter per pair at `graph_frames` (model units).
+    pub params: Vec<f32>,
+    /// True parameter per pair (world units: rest length or rod length; 0 for none).
+    pub true_params: Vec<Option<f64>>,
     /// Final-step rollout error of the model, when the episode is long enough.
     pub rollout_final_error: Option<f64>,
 }
@@ -142,6 +146,8 @@ pub fn evaluate(
                 edge_accuracy: Vec::new(),
                 inferred: Vec::new(),
                 truth: truth.pairs.iter().map(|x| x.map(|(k, _)| k)).collect(),
+                params: Vec::new(),
+                true_params: truth.pairs.iter().map(|x| x.map(|(_, v)| v)).collect(),
                 rollout_final_error: None,
             }
         })
@@ -192,6 +198,7 @@ pub fn evaluate(
     }
     for (ep, g) in per_episode.iter_mut().zip(&graphs) {
         ep.inferred = g.types.iter().map(|&k| names[k]).collect();
+        ep.params = g.params.clone();
     }
     for kind in [RelationKind::Spring, RelationKind::Rod] {
         let (mut x, mut y) = (Vec::new(), Vec::new());

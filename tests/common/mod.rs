@@ -116,3 +116,93 @@ pub fn read_rrd(path: &Path) -> RrdContents {
     }
     out
 }
+
+/// Asserts a run succeeded and returns its stdout.
+pub fn ok(out: &std::process::Output) -> String {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// A temporary folder with `data` (6 simulated 3-ball episodes of 40 frames at 32 px) and a
+/// tiny checkpoint `ckpt` (3 keypoints) with inference + dynamics and baseline weights.
+pub fn tiny_inspection_checkpoint() -> tempfile::TempDir {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    ok(&run_in(
+        dir,
+        &[
+            "simulate",
+            "--episodes",
+            "6",
+            "--frames",
+            "40",
+            "--balls",
+            "3",
+            "--size",
+            "32",
+            "--out",
+            "data",
+        ],
+    ));
+    ok(&run_in(
+        dir,
+        &[
+            "train",
+            "perception",
+            "--data",
+            "data",
+            "--out",
+            "ckpt",
+            "--steps",
+            "30",
+            "--batch",
+            "2",
+            "--nf",
+            "2",
+            "--image-size",
+            "16",
+            "--keypoints",
+            "3",
+            "--valid-every",
+            "0",
+            "--checkpoint-every",
+            "0",
+            "--valid-pairs",
+            "2",
+        ],
+    ));
+    for variant in ["full", "baseline"] {
+        ok(&run_in(
+            dir,
+            &[
+                "train",
+                "dynamics",
+                "--data",
+                "data",
+                "--out",
+                "ckpt",
+                "--steps",
+                "3",
+                "--batch",
+                "2",
+                "--hidden",
+                "8",
+                "--rollout",
+                "2",
+                "--min-observed",
+                "10",
+                "--valid-every",
+                "0",
+                "--checkpoint-every",
+                "0",
+                "--variant",
+                variant,
+            ],
+        ));
+    }
+    tmp
+}
