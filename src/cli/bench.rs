@@ -34,6 +34,16 @@ pub enum BenchWhat {
         #[arg(long, default_value_t = 5)]
         repeats: usize,
     },
+    /// The Fabric world: physics frames/s (particles and constraints counted) and rendering
+    /// frames/s at 64 and 400 pixels, one core.
+    Cloth {
+        /// Episodes (each of its own garment) per measurement.
+        #[arg(long, default_value_t = 6)]
+        episodes: usize,
+        /// Frames per episode.
+        #[arg(long, default_value_t = 300)]
+        frames: usize,
+    },
     /// Causal discovery at the shipped sizes (5 keypoints): inferring a graph from 100 frames
     /// (perception included) and rollout steps per second, at batch 1 and batched.
     Discovery {
@@ -96,6 +106,75 @@ pub fn simulate_bench(
         }
     }
     Ok(out)
+}
+
+/// The cloth measurements of one episode.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ClothBench {
+    pub garment: String,
+    pub particles: usize,
+    pub constraints: usize,
+    pub frames: usize,
+    /// Physics alone.
+    pub sim_frames_per_sec: f64,
+    /// Rendering alone, per frame size.
+    pub render_frames_per_sec: Vec<(u32, f64)>,
+}
+
+/// Simulates `episodes` cloth episodes of `frames` frames on this thread and renders them.
+pub fn cloth_bench(episodes: usize, frames: usize) -> anyhow::Result<Vec<ClothBench>> {
+    use crate::sim::cloth::{simulate, ClothConfig};
+    use crate::sim::cloth_render::render_cloth;
+    let config = ClothConfig {
+        num_frames: frames,
+        ..Default::default()
+    };
+    let mut out = Vec::new();
+    for e in 0..episodes {
+        let start = std::time::Instant::now();
+        let ep = simulate(&config, generate::episode_seed(1, e))?;
+        let sim = start.elapsed().as_secs_f64();
+        let mut render = Vec::new();
+        for size in [64u32, 400] {
+            let start = std::time::Instant::now();
+            for t in 0..ep.num_frames() {
+                std::hint::black_box(render_cloth(&ep, t, size));
+            }
+            render.push((size, ep.num_frames() as f64 / start.elapsed().as_secs_f64()));
+        }
+        out.push(ClothBench {
+            garment: format!("{:?}", ep.garment.kind).to_lowercase(),
+            particles: ep.num_particles(),
+            constraints: ep.constraints.len(),
+            frames: ep.num_frames(),
+            sim_frames_per_sec: ep.num_frames() as f64 / sim,
+            render_frames_per_sec: render,
+        });
+    }
+    Ok(out)
+}
+
+/// Prints cloth measurements as a markdown table.
+pub fn print_cloth(results: &[ClothBench]) {
+    println!("| garment | particles | constraints | physics frames/s | render 64 px frames/s | render 400 px frames/s |");
+    println!("|---|---|---|---|---|---|");
+    for r in results {
+        let at = |s: u32| {
+            r.render_frames_per_sec
+                .iter()
+                .find(|(z, _)| *z == s)
+                .map_or(f64::NAN, |(_, v)| *v)
+        };
+        println!(
+            "| {} | {} | {} | {:.0} | {:.0} | {:.0} |",
+            r.garment,
+            r.particles,
+            r.constraints,
+            r.sim_frames_per_sec,
+            at(64),
+            at(400)
+        );
+    }
 }
 
 /// One perception measurement.
@@ -288,6 +367,13 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                     anyhow::anyhow!("--sizes: '{sizes}' is not a comma-separated list of sizes")
                 })?;
             print_simulate(&simulate_bench(episodes, frames, &sizes)?);
+        }
+        BenchWhat::Cloth { episodes, frames } => {
+            anyhow::ensure!(
+                episodes > 0 && frames > 0,
+                "give at least 1 episode of 1 frame"
+            );
+            print_cloth(&cloth_bench(episodes, frames)?);
         }
         BenchWhat::Discovery { repeats } => {
             let results = discovery_bench(repeats)?;

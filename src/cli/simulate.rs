@@ -7,8 +7,9 @@ use clap::Args;
 
 use super::common::{progress, RecordingArgs};
 use crate::data::episode::Episode;
+use crate::sim::cloth::{ClothConfig, GarmentKind};
 use crate::sim::forces::Actuated;
-use crate::sim::generate::{self, GenerateOptions};
+use crate::sim::generate::{self, ClothGenerateOptions, GenerateOptions};
 use crate::sim::multibody::MultiBodyConfig;
 use crate::sim::render::View;
 use crate::viz;
@@ -16,24 +17,36 @@ use crate::viz;
 /// Arguments of `vcdn simulate`.
 #[derive(Debug, Args)]
 pub struct SimulateArgs {
-    /// Environment to simulate (ball: the Multi-Body environment).
+    /// Environment to simulate: ball (Multi-Body) or cloth (Fabric: shirts, pants, towels).
     #[arg(long, default_value = "ball")]
     pub env: String,
     /// Number of episodes.
     #[arg(long, default_value_t = 1)]
     pub episodes: usize,
-    /// Frames per episode.
-    #[arg(long, default_value_t = 500)]
-    pub frames: usize,
+    /// Frames per episode (default: 500 for ball, 300 for cloth, as the reference).
+    #[arg(long)]
+    pub frames: Option<usize>,
     /// Balls per episode.
     #[arg(long, default_value_t = 5)]
     pub balls: usize,
     /// Dataset seed; the same arguments and seed give byte-identical files.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Frame size in pixels (square; 110 is the reference's).
-    #[arg(long, default_value_t = 110)]
-    pub size: u32,
+    /// Frame size in pixels (square; default 110 for ball, the reference's, and 64 for
+    /// cloth, the model's input).
+    #[arg(long)]
+    pub size: Option<u32>,
+    /// Cloth: garments to draw from, comma-separated.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "shirt,pants,towel"
+    )]
+    pub garments: Vec<GarmentKind>,
+    /// Cloth: a new control point is dragged every this many frames.
+    #[arg(long, default_value_t = 5)]
+    pub drag_every: usize,
     /// Output folder (must be absent or empty, unless --overwrite).
     #[arg(long)]
     pub out: PathBuf,
@@ -88,14 +101,34 @@ pub fn parse_list<const N: usize>(text: &str, what: &str) -> anyhow::Result<[f64
 }
 
 impl SimulateArgs {
-    /// The generation options these arguments describe.
+    /// The Fabric generation options these arguments describe.
+    pub fn cloth_options(&self) -> anyhow::Result<ClothGenerateOptions> {
+        let config = ClothConfig {
+            num_frames: self.frames.unwrap_or(300),
+            garments: self.garments.clone(),
+            drag_every: self.drag_every,
+            ..Default::default()
+        };
+        Ok(ClothGenerateOptions {
+            config,
+            episodes: self.episodes,
+            seed: self.seed,
+            size: self.size.unwrap_or(64),
+            valid_fraction: self.valid_fraction,
+        })
+    }
+
+    /// The Multi-Body generation options these arguments describe.
     pub fn options(&self) -> anyhow::Result<GenerateOptions> {
         if self.env != "ball" {
-            bail!("unknown environment '{}' (available: ball)", self.env);
+            bail!(
+                "unknown environment '{}' (available: ball, cloth)",
+                self.env
+            );
         }
         let mut config = MultiBodyConfig {
             num_balls: self.balls,
-            num_frames: self.frames,
+            num_frames: self.frames.unwrap_or(500),
             relation_probs: parse_list::<3>(&self.relation_probs, "--relation-probs")?,
             spring_stiffness: self.stiffness,
             spring_rest_range: parse_list::<2>(&self.rest_range, "--rest-range")?,
@@ -108,14 +141,43 @@ impl SimulateArgs {
             config,
             episodes: self.episodes,
             seed: self.seed,
-            size: self.size,
+            size: self.size.unwrap_or(110),
             valid_fraction: self.valid_fraction,
         })
     }
 }
 
+/// Runs `vcdn simulate --env cloth`.
+fn run_cloth(args: &SimulateArgs) -> anyhow::Result<()> {
+    let opts = args.cloth_options()?;
+    if args.recording.sink(None).is_some() {
+        bail!("--save/--spawn/--connect record Multi-Body episodes; for cloth, open the frames with `vcdn keypoints` or `vcdn rollout --video`");
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads.unwrap_or(0))
+        .build()
+        .context("cannot start worker threads")?;
+    let bar = progress(opts.episodes as u64, "episodes");
+    let started = std::time::Instant::now();
+    let manifest = pool
+        .install(|| generate::generate_cloth(&args.out, &opts, args.overwrite, &|| bar.inc(1)))?;
+    bar.finish_and_clear();
+    let secs = started.elapsed().as_secs_f64();
+    eprintln!(
+        "wrote {} cloth episodes ({} frames, {:.0} frames/s) to {}",
+        opts.episodes,
+        manifest.num_frames_total,
+        manifest.num_frames_total as f64 / secs.max(1e-9),
+        args.out.display()
+    );
+    Ok(())
+}
+
 /// Runs `vcdn simulate`.
 pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
+    if args.env == "cloth" {
+        return run_cloth(&args);
+    }
     let opts = args.options()?;
     opts.validate()?;
     if args.record_episode >= opts.episodes {

@@ -14,6 +14,8 @@ use image::{ImageEncoder, RgbImage};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::cloth::{self, ClothConfig};
+use super::cloth_render::render_cloth;
 use super::multibody::{self, MultiBodyConfig};
 use super::render::{self, View};
 use crate::data::episode::Episode;
@@ -31,12 +33,12 @@ pub struct GenerateOptions {
     pub valid_fraction: f64,
 }
 
-/// What was generated, written as `manifest.json`.
+/// What was generated, written as `manifest.json` (`O`: the environment's options).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Manifest {
+pub struct Manifest<O = GenerateOptions> {
     pub generator: String,
     pub env: String,
-    pub options: GenerateOptions,
+    pub options: O,
     /// Episode indices per split folder (`"."` for a flat dataset).
     pub splits: Vec<(String, Vec<usize>)>,
     pub num_frames_total: usize,
@@ -95,37 +97,76 @@ impl GenerateOptions {
     /// Checks the options.
     pub fn validate(&self) -> Result<()> {
         self.config.validate()?;
-        if self.episodes == 0 {
-            return Err(Error::invalid("at least 1 episode is needed, got 0"));
-        }
-        if self.size < 8 {
-            return Err(Error::invalid(format!(
-                "frame size must be at least 8 pixels, got {}",
-                self.size
-            )));
-        }
-        if !(0.0..1.0).contains(&self.valid_fraction) {
-            return Err(Error::invalid(format!(
-                "validation fraction must be in [0, 1), got {}",
-                self.valid_fraction
-            )));
-        }
-        Ok(())
+        validate_common(self.episodes, self.size, self.valid_fraction)
     }
 
     /// Split folder and index of every episode: the last `valid_fraction` go to `valid/`.
     pub fn splits(&self) -> Vec<(String, Vec<usize>)> {
-        if self.valid_fraction == 0.0 {
-            return vec![(".".into(), (0..self.episodes).collect())];
-        }
-        let num_valid =
-            ((self.episodes as f64 * self.valid_fraction).round() as usize).clamp(1, self.episodes);
-        let num_train = self.episodes - num_valid;
-        vec![
-            ("train".into(), (0..num_train).collect()),
-            ("valid".into(), (num_train..self.episodes).collect()),
-        ]
+        split_indices(self.episodes, self.valid_fraction)
     }
+}
+
+/// Split folder and index of each of `episodes` episodes: the last `valid_fraction` go to
+/// `valid/`, the rest to `train/`; 0 keeps them all in one flat folder (`"."`).
+pub fn split_indices(episodes: usize, valid_fraction: f64) -> Vec<(String, Vec<usize>)> {
+    if valid_fraction == 0.0 {
+        return vec![(".".into(), (0..episodes).collect())];
+    }
+    let num_valid = ((episodes as f64 * valid_fraction).round() as usize).clamp(1, episodes);
+    let num_train = episodes - num_valid;
+    vec![
+        ("train".into(), (0..num_train).collect()),
+        ("valid".into(), (num_train..episodes).collect()),
+    ]
+}
+
+/// Checks what every environment's generation needs.
+fn validate_common(episodes: usize, size: u32, valid_fraction: f64) -> Result<()> {
+    if episodes == 0 {
+        return Err(Error::invalid("at least 1 episode is needed, got 0"));
+    }
+    if size < 8 {
+        return Err(Error::invalid(format!(
+            "frame size must be at least 8 pixels, got {size}"
+        )));
+    }
+    if !(0.0..1.0).contains(&valid_fraction) {
+        return Err(Error::invalid(format!(
+            "validation fraction must be in [0, 1), got {valid_fraction}"
+        )));
+    }
+    Ok(())
+}
+
+/// Runs `write(dir, index)` for every episode of `splits` in parallel inside a staging
+/// folder for `out`, writes `manifest` beside them and moves the folder into place.
+fn generate_episodes<O: Serialize>(
+    out: &Path,
+    overwrite: bool,
+    manifest: &Manifest<O>,
+    on_episode: &(dyn Fn() + Sync),
+    write: &(dyn Fn(&Path, usize) -> Result<()> + Sync),
+) -> Result<()> {
+    let staging = StagingDir::new(out, overwrite)?;
+    let root = staging.path();
+    let jobs: Vec<(PathBuf, usize)> = manifest
+        .splits
+        .iter()
+        .flat_map(|(name, ids)| ids.iter().map(move |&i| (root.join(name), i)))
+        .collect();
+    for (name, _) in &manifest.splits {
+        let dir = root.join(name);
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    }
+    jobs.par_iter().try_for_each(|(dir, index)| -> Result<()> {
+        crate::interrupt::check()?;
+        write(dir, *index)?;
+        on_episode();
+        Ok(())
+    })?;
+    let json = serde_json::to_vec_pretty(manifest).expect("manifest serialisation");
+    write_file(&root.join("manifest.json"), &json)?;
+    staging.commit()
 }
 
 /// Generates the dataset into `out`. `on_episode` is called after each finished episode
@@ -138,35 +179,59 @@ pub fn generate(
     on_episode: &(dyn Fn() + Sync),
 ) -> Result<Manifest> {
     opts.validate()?;
-    let staging = StagingDir::new(out, overwrite)?;
     let view = View::new(opts.size);
-    let splits = opts.splits();
-    let root = staging.path();
-    let jobs: Vec<(PathBuf, usize)> = splits
-        .iter()
-        .flat_map(|(name, ids)| ids.iter().map(move |&i| (root.join(name), i)))
-        .collect();
-    for (name, _) in &splits {
-        let dir = staging.path().join(name);
-        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-    }
-    jobs.par_iter().try_for_each(|(dir, index)| -> Result<()> {
-        crate::interrupt::check()?;
-        let episode = multibody::simulate(&opts.config, episode_seed(opts.seed, *index))?;
-        write_episode(&episode, dir, *index, view)?;
-        on_episode();
-        Ok(())
-    })?;
     let manifest = Manifest {
         generator: format!("vcdn {}", env!("CARGO_PKG_VERSION")),
         env: "ball".into(),
         options: opts.clone(),
-        splits,
+        splits: opts.splits(),
         num_frames_total: opts.episodes * opts.config.num_frames,
     };
-    let json = serde_json::to_vec_pretty(&manifest).expect("manifest serialisation");
-    write_file(&staging.path().join("manifest.json"), &json)?;
-    staging.commit()?;
+    generate_episodes(out, overwrite, &manifest, on_episode, &|dir, index| {
+        let episode = multibody::simulate(&opts.config, episode_seed(opts.seed, index))?;
+        write_episode(&episode, dir, index, view)
+    })?;
+    Ok(manifest)
+}
+
+/// What to generate in the Fabric world.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClothGenerateOptions {
+    pub config: ClothConfig,
+    pub episodes: usize,
+    pub seed: u64,
+    /// Frame size in pixels (square).
+    pub size: u32,
+    pub valid_fraction: f64,
+}
+
+/// Generates a Fabric dataset into `out`: `N/fig_T.png` frames and `N.json` (particle
+/// positions, control actions, garment and stiffness), as [`generate`] does for Multi-Body.
+pub fn generate_cloth(
+    out: &Path,
+    opts: &ClothGenerateOptions,
+    overwrite: bool,
+    on_episode: &(dyn Fn() + Sync),
+) -> Result<Manifest<ClothGenerateOptions>> {
+    opts.config.validate()?;
+    validate_common(opts.episodes, opts.size, opts.valid_fraction)?;
+    let manifest = Manifest {
+        generator: format!("vcdn {}", env!("CARGO_PKG_VERSION")),
+        env: "cloth".into(),
+        options: opts.clone(),
+        splits: split_indices(opts.episodes, opts.valid_fraction),
+        num_frames_total: opts.episodes * opts.config.num_frames,
+    };
+    generate_episodes(out, overwrite, &manifest, on_episode, &|dir, index| {
+        let episode = cloth::simulate(&opts.config, episode_seed(opts.seed, index))?;
+        let frames = dir.join(index.to_string());
+        std::fs::create_dir_all(&frames).map_err(|e| Error::io(&frames, e))?;
+        for t in 0..episode.num_frames() {
+            let img = render_cloth(&episode, t, opts.size);
+            write_file(&frames.join(format!("fig_{t}.png")), &encode_png(&img))?;
+        }
+        write_file(&dir.join(format!("{index}.json")), &episode.to_json())
+    })?;
     Ok(manifest)
 }
 

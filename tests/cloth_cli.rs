@@ -1,0 +1,159 @@
+//! `vcdn simulate --env cloth` end to end: the dataset layout, the episode JSON, determinism,
+//! frame sizes, garment choice, and a perception model training and running on the frames.
+
+mod common;
+
+use common::{assert_clean_failure, ok, run_in, tree_bytes};
+
+fn simulate(dir: &std::path::Path, out: &str, extra: &[&str]) {
+    let mut args = vec![
+        "simulate",
+        "--env",
+        "cloth",
+        "--episodes",
+        "2",
+        "--frames",
+        "30",
+        "--out",
+        out,
+    ];
+    args.extend(extra);
+    ok(&run_in(dir, &args));
+}
+
+#[test]
+fn cloth_datasets_have_the_reference_layout_and_are_reproducible() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    simulate(dir, "a", &["--seed", "4"]);
+    simulate(dir, "b", &["--seed", "4", "--threads", "1"]);
+    simulate(dir, "c", &["--seed", "5"]);
+    let (a, b, c) = (
+        tree_bytes(&dir.join("a")),
+        tree_bytes(&dir.join("b")),
+        tree_bytes(&dir.join("c")),
+    );
+    assert_eq!(
+        a, b,
+        "the same seed gives the same bytes, whatever the threads"
+    );
+    assert_ne!(a, c);
+    for e in 0..2 {
+        let json: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join(format!("a/{e}.json"))).unwrap())
+                .unwrap();
+        assert_eq!(json["env"], "cloth");
+        let particles = json["rest"].as_array().unwrap().len();
+        assert!(particles > 50);
+        let positions = json["positions"].as_array().unwrap();
+        assert_eq!(positions.len(), 30);
+        assert_eq!(positions[29].as_array().unwrap().len(), particles);
+        assert_eq!(json["actions"].as_array().unwrap().len(), 30);
+        assert_eq!(json["control_points"].as_array().unwrap().len(), 8);
+        let kind = json["garment"]["kind"].as_str().unwrap();
+        assert!(["shirt", "pants", "towel"].contains(&kind), "{kind}");
+        for k in ["structural", "shear", "bending"] {
+            assert!(json["stiffness"][k].as_f64().unwrap() > 0.0);
+        }
+        for t in [0, 29] {
+            let img = image::open(dir.join(format!("a/{e}/fig_{t}.png"))).unwrap();
+            assert_eq!((img.width(), img.height()), (64, 64));
+        }
+        assert!(!dir.join(format!("a/{e}/fig_30.png")).exists());
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("a/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["env"], "cloth");
+    assert_eq!(manifest["num_frames_total"], 60);
+
+    // Larger frames and a chosen garment.
+    simulate(dir, "towels", &["--size", "160", "--garments", "towel"]);
+    for e in 0..2 {
+        let json: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join(format!("towels/{e}.json"))).unwrap())
+                .unwrap();
+        assert_eq!(json["garment"]["kind"], "towel");
+        let img = image::open(dir.join(format!("towels/{e}/fig_0.png"))).unwrap();
+        assert_eq!(img.width(), 160);
+    }
+
+    // Bad options fail with one line and leave nothing behind.
+    let out = run_in(
+        dir,
+        &[
+            "simulate", "--env", "cloth", "--frames", "0", "--out", "bad",
+        ],
+    );
+    assert_clean_failure(&out, "at least 1 frame");
+    assert!(!dir.join("bad").exists());
+    let out = run_in(
+        dir,
+        &[
+            "simulate", "--env", "cloth", "--out", "bad", "--save", "x.rrd",
+        ],
+    );
+    assert_clean_failure(&out, "multi-body");
+}
+
+#[test]
+fn perception_trains_and_detects_keypoints_on_cloth_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    ok(&run_in(
+        dir,
+        &[
+            "simulate",
+            "--env",
+            "cloth",
+            "--episodes",
+            "4",
+            "--frames",
+            "30",
+            "--out",
+            "data",
+        ],
+    ));
+    ok(&run_in(
+        dir,
+        &[
+            "train",
+            "perception",
+            "--data",
+            "data",
+            "--out",
+            "ckpt",
+            "--steps",
+            "6",
+            "--batch",
+            "2",
+            "--nf",
+            "2",
+            "--image-size",
+            "16",
+            "--keypoints",
+            "10",
+            "--valid-every",
+            "0",
+            "--checkpoint-every",
+            "0",
+            "--valid-pairs",
+            "2",
+        ],
+    ));
+    ok(&run_in(
+        dir,
+        &[
+            "keypoints",
+            "--checkpoint",
+            "ckpt",
+            "--video",
+            "data/0",
+            "--json",
+            "kp.json",
+        ],
+    ));
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("kp.json")).unwrap()).unwrap();
+    assert_eq!(json["num_keypoints"], 10);
+    assert_eq!(json["keypoints"].as_array().unwrap().len(), 30);
+}
