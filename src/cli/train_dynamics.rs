@@ -65,6 +65,10 @@ pub struct TrainDynamicsArgs {
     /// Ablation: keep the edge parameter out of the dynamics.
     #[arg(long)]
     pub no_edge_param: bool,
+    /// Upper bound of the predicted log standard deviation (units of 1/200 of the keypoint
+    /// range); lower makes the mean explain the interactions instead of the variance.
+    #[arg(long, default_value_t = crate::model::dynamics::LOG_STD_RANGE.1)]
+    pub log_std_max: f64,
     /// History frames of the dynamics (2: position and velocity).
     #[arg(long, default_value_t = 2)]
     pub history: usize,
@@ -217,6 +221,15 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
         architecture.dynamics.hidden = args.hidden;
         architecture.dynamics.history = args.history;
         architecture.dynamics.edge_param = !args.no_edge_param;
+        if !(args.log_std_max > crate::model::dynamics::LOG_STD_RANGE.0 && args.log_std_max <= 6.0)
+        {
+            anyhow::bail!(
+                "--log-std-max {}: give a bound in ({}, 6]",
+                args.log_std_max,
+                crate::model::dynamics::LOG_STD_RANGE.0
+            );
+        }
+        architecture.dynamics.log_std_max = args.log_std_max;
         let options = DynamicsTrainOptions {
             architecture,
             variant: args.variant,

@@ -85,6 +85,7 @@ impl CausalConfig {
                 history: 2,
                 steps: 2,
                 edge_param: true,
+                log_std_max: super::dynamics::LOG_STD_RANGE.1,
             },
             prior: vec![0.4, 0.3, 0.3],
             temperature: 0.5,

@@ -23,7 +23,7 @@ pub const ACCELERATION_SCALE: f64 = 200.0;
 pub const LOG_STD_RANGE: (f64, f64) = (-4.0, 3.0);
 
 /// Sizes of the dynamics module.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DynamicsConfig {
     pub hidden: usize,
     /// Edge types (type 0 sends no message).
@@ -36,10 +36,20 @@ pub struct DynamicsConfig {
     /// continuous parameter can otherwise carry what the edge types should.
     #[serde(default = "default_true")]
     pub edge_param: bool,
+    /// Upper bound of the predicted log standard deviation (units of
+    /// `1 / ACCELERATION_SCALE`). A low bound keeps the likelihood from explaining
+    /// interactions away as noise: the mean must then model them, which is what makes the
+    /// edge types matter (NRI trains with a small fixed variance for the same reason).
+    #[serde(default = "default_log_std_max")]
+    pub log_std_max: f64,
 }
 
 fn default_true() -> bool {
     true
+}
+
+fn default_log_std_max() -> f64 {
+    LOG_STD_RANGE.1
 }
 
 /// A graph over the unordered pairs: type weights (one-hot or soft) and the edge parameter.
@@ -138,7 +148,7 @@ impl DynamicsModule {
         let accel = (out.narrow(D::Minus1, 0, 2)? / ACCELERATION_SCALE)?;
         let velocity = (last_vel / VELOCITY_SCALE)?;
         let mean = ((&last + velocity)? + accel)?;
-        let (lo, hi) = LOG_STD_RANGE;
+        let (lo, hi) = (LOG_STD_RANGE.0, self.config.log_std_max);
         let half = (hi - lo) / 2.0;
         let log_diag = (((out.narrow(D::Minus1, 2, 2)? / half)?.tanh()? * half)? + (lo + half))?;
         let cholesky = Tensor::cat(&[&log_diag, &out.narrow(D::Minus1, 4, 1)?], D::Minus1)?;

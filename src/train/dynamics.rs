@@ -408,7 +408,7 @@ impl DynamicsRun {
             interrupted: false,
         };
         let mut since_save = Instant::now();
-        let mut clock = Instant::now();
+        let mut clock = super::clock::StepClock::default();
         while self.adam.step < o.steps {
             if crate::interrupt::interrupted() {
                 summary.interrupted = true;
@@ -432,9 +432,7 @@ impl DynamicsRun {
             }
             summary.last_train_loss = loss;
             summary.steps_done = self.adam.step;
-            let now = Instant::now();
-            summary.train_secs += (now - clock).as_secs_f64();
-            clock = now;
+            summary.train_secs += clock.tick();
             observer.on_step(self.adam.step, o.steps, loss);
             let done = self.adam.step == o.steps;
             let every = |n: usize| n > 0 && self.adam.step.is_multiple_of(n);
@@ -444,13 +442,13 @@ impl DynamicsRun {
                 summary.last_valid_nll = Some(nll);
                 summary.last_valid_edge_accuracy = acc;
                 observer.on_validation(self.adam.step, nll, acc);
-                clock = Instant::now();
+                clock.restart();
             }
             if every(o.checkpoint_every) || since_save.elapsed().as_secs() > 600 {
                 self.name_relations(train, device)?;
                 self.save(&summary)?;
                 since_save = Instant::now();
-                clock = Instant::now();
+                clock.restart();
             }
         }
         self.record

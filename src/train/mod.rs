@@ -2,6 +2,7 @@
 //! Reports progress through observer traits, so it never imports the viewer side.
 
 pub mod adam;
+pub mod clock;
 pub mod dynamics;
 pub mod frames;
 pub mod perception;

@@ -316,7 +316,7 @@ impl PerceptionRun {
             interrupted: false,
         };
         let mut since_save = Instant::now();
-        let mut clock = Instant::now();
+        let mut clock = super::clock::StepClock::default();
         while self.adam.step < self.options.steps {
             if crate::interrupt::interrupted() {
                 summary.interrupted = true;
@@ -348,9 +348,7 @@ impl PerceptionRun {
             }
             summary.last_train_loss = loss;
             summary.steps_done = self.adam.step;
-            let now = Instant::now();
-            summary.train_secs += (now - clock).as_secs_f64();
-            clock = now;
+            summary.train_secs += clock.tick();
             observer.on_step(self.adam.step, self.options.steps, loss);
             let done = self.adam.step == self.options.steps;
             let every = |n: usize| n > 0 && self.adam.step.is_multiple_of(n);
@@ -358,12 +356,12 @@ impl PerceptionRun {
                 let v = self.validation_loss(valid, &valid_pairs, device)?;
                 summary.last_valid_loss = Some(v);
                 observer.on_validation(self.adam.step, v, &self.model);
-                clock = Instant::now();
+                clock.restart();
             }
             if every(self.options.checkpoint_every) || since_save.elapsed().as_secs() > 600 {
                 self.save(&summary)?;
                 since_save = Instant::now();
-                clock = Instant::now();
+                clock.restart();
             }
         }
         self.save(&summary)?;
