@@ -123,7 +123,7 @@ fn perception_trains_and_detects_keypoints_on_cloth_frames() {
             "--out",
             "ckpt",
             "--steps",
-            "6",
+            "40",
             "--batch",
             "2",
             "--nf",
@@ -156,4 +156,142 @@ fn perception_trains_and_detects_keypoints_on_cloth_frames() {
         serde_json::from_slice(&std::fs::read(dir.join("kp.json")).unwrap()).unwrap();
     assert_eq!(json["num_keypoints"], 10);
     assert_eq!(json["keypoints"].as_array().unwrap().len(), 30);
+
+    // Inference + dynamics with two edge types on the detected keypoints (actions: the drag
+    // on the keypoint nearest the grip), the baseline, and the ground-truth ablation.
+    for extra in [
+        &["--prior", "0.85,0.15"][..],
+        &["--prior", "0.85,0.15", "--variant", "baseline"][..],
+    ] {
+        let mut args = vec![
+            "train",
+            "dynamics",
+            "--data",
+            "data",
+            "--out",
+            "ckpt",
+            "--steps",
+            "3",
+            "--batch",
+            "2",
+            "--hidden",
+            "8",
+            "--rollout",
+            "2",
+            "--valid-every",
+            "0",
+            "--checkpoint-every",
+            "0",
+        ];
+        args.extend(extra);
+        ok(&run_in(dir, &args));
+    }
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("ckpt/config.json")).unwrap()).unwrap();
+    assert_eq!(
+        config["dynamics"]["architecture"]["prior"]
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+    assert_eq!(
+        config["dynamics"]["architecture"]["inference"]["edge_types"],
+        2
+    );
+    ok(&run_in(
+        dir,
+        &[
+            "train",
+            "dynamics",
+            "--data",
+            "data",
+            "--out",
+            "gt",
+            "--keypoints",
+            "ground-truth",
+            "--prior",
+            "0.85,0.15",
+            "--steps",
+            "2",
+            "--batch",
+            "2",
+            "--hidden",
+            "8",
+            "--rollout",
+            "2",
+            "--valid-every",
+            "0",
+            "--checkpoint-every",
+            "0",
+        ],
+    ));
+    let gt: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("gt/config.json")).unwrap()).unwrap();
+    assert_eq!(gt["dynamics"]["num_keypoints"], 10);
+    // The whole pipeline runs on a cloth video: graph, rollout, figure.
+    let out = ok(&run_in(
+        dir,
+        &["infer", "--checkpoint", "ckpt", "--video", "data/0"],
+    ));
+    assert!(out.contains("| 9-8 |") || out.contains("| 8-9 |"), "{out}");
+    ok(&run_in(
+        dir,
+        &[
+            "rollout",
+            "--checkpoint",
+            "ckpt",
+            "--video",
+            "data/0",
+            "--observe",
+            "0..20",
+            "--steps",
+            "5",
+            "--baseline",
+            "--json",
+            "r.json",
+        ],
+    ));
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("r.json")).unwrap()).unwrap();
+    assert_eq!(r["branches"].as_array().unwrap().len(), 2);
+    ok(&run_in(
+        dir,
+        &[
+            "figure",
+            "dynamics",
+            "--checkpoint",
+            "ckpt",
+            "--video",
+            "data/0",
+            "--observe",
+            "0..20",
+            "--steps",
+            "5",
+            "--out",
+            "cloth.png",
+            "--scale",
+            "1",
+        ],
+    ));
+    assert!(image::open(dir.join("cloth.png")).is_ok());
+    // Bad prior: one line.
+    assert_clean_failure(
+        &run_in(
+            dir,
+            &[
+                "train",
+                "dynamics",
+                "--data",
+                "data",
+                "--out",
+                "bad",
+                "--keypoints",
+                "ground-truth",
+                "--prior",
+                "0.5,0.6",
+            ],
+        ),
+        "sum to 1",
+    );
 }

@@ -69,6 +69,11 @@ pub struct TrainDynamicsArgs {
     /// range); lower makes the mean explain the interactions instead of the variance.
     #[arg(long, default_value_t = crate::model::dynamics::LOG_STD_RANGE.1)]
     pub log_std_max: f64,
+    /// Prior over the edge types, comma-separated, type 0 ("no relation") first; its length
+    /// is the number of edge types (default: the Ball world's 0.4,0.3,0.3; the reference's
+    /// cloth model uses 0.85,0.15).
+    #[arg(long, value_name = "P0,P1,...")]
+    pub prior: Option<String>,
     /// History frames of the dynamics (2: position and velocity).
     #[arg(long, default_value_t = 2)]
     pub history: usize,
@@ -230,6 +235,27 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
             );
         }
         architecture.dynamics.log_std_max = args.log_std_max;
+        if let Some(text) = &args.prior {
+            let prior: Vec<f64> = text
+                .split(',')
+                .map(|v| v.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .map_err(|_| {
+                    anyhow::anyhow!(
+                        "--prior: '{text}' is not a comma-separated list of probabilities"
+                    )
+                })?;
+            let sum: f64 = prior.iter().sum();
+            if prior.len() < 2 || prior.iter().any(|&p| p <= 0.0) || (sum - 1.0).abs() > 1e-6 {
+                bail!("--prior {text}: give at least two positive probabilities that sum to 1");
+            }
+            if prior.len() > 3 {
+                bail!("--prior {text}: at most 3 edge types (none, spring, rod) can be named");
+            }
+            architecture.inference.edge_types = prior.len();
+            architecture.dynamics.edge_types = prior.len();
+            architecture.prior = prior;
+        }
         let options = DynamicsTrainOptions {
             architecture,
             variant: args.variant,
@@ -297,9 +323,15 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
     let names = run
         .relation_names
         .as_ref()
-        .map(|n| n.iter().map(|k| k.name()).collect::<Vec<_>>().join(", "));
+        .map(|n| {
+            let list = n.iter().map(|k| k.name()).collect::<Vec<_>>().join(", ");
+            format!("learned types named [{list}]")
+        })
+        .unwrap_or_else(|| {
+            "learned types unnamed (no ground-truth graph; type 0 is 'none')".into()
+        });
     eprintln!(
-        "{} at step {} of {}: train loss {:.4}, validation NLL {}, edge accuracy {}, {:.0} s of training; learned types named [{}]; checkpoint in {}",
+        "{} at step {} of {}: train loss {:.4}, validation NLL {}, edge accuracy {}, {:.0} s of training; {}; checkpoint in {}",
         if summary.interrupted { "stopped" } else { "finished" },
         summary.steps_done,
         run.options.steps,
@@ -309,7 +341,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
             .last_valid_edge_accuracy
             .map_or("-".into(), |a| format!("{:.1}%", 100.0 * a)),
         summary.train_secs,
-        names.unwrap_or_default(),
+        names,
         args.out.display()
     );
     Ok(())

@@ -16,6 +16,7 @@ use image::RgbImage;
 
 use super::checkpoint::{read_safetensors, safetensors_bytes, write_atomic, LoadedPerception};
 use super::perception::{preprocess, Transporter};
+use crate::data::cloth::{is_cloth_episode, ClothEpisode, VIEW_HALF};
 use crate::data::dataset::EpisodeEntry;
 use crate::data::episode::Episode;
 use crate::data::matching::{match_keypoints, normalised_truth};
@@ -163,6 +164,68 @@ impl Track {
         });
     }
 
+    /// The cloth ground-truth ablation: `k` particles spread over the garment (farthest-point
+    /// sampling of the rest shape) as keypoints.
+    pub fn cloth_ground_truth(name: String, episode: &ClothEpisode, k: usize) -> Self {
+        let picked = farthest_points(&episode.rest, k);
+        let keypoints = episode
+            .positions
+            .iter()
+            .map(|f| {
+                picked
+                    .iter()
+                    .map(|&p| ClothEpisode::normalised(f[p]))
+                    .collect()
+            })
+            .collect();
+        let mut track = Track::from_keypoints(name, keypoints);
+        track.attach_cloth(episode);
+        track
+    }
+
+    /// Detected keypoints of a cloth episode's frames.
+    pub fn cloth_detected(
+        name: String,
+        mut keypoints: Vec<Vec<[f32; 2]>>,
+        episode: &ClothEpisode,
+    ) -> Self {
+        keypoints.truncate(episode.num_frames());
+        let mut track = Track::from_keypoints(name, keypoints);
+        track.attach_cloth(episode);
+        track
+    }
+
+    /// Cloth actions and truth: each frame's drag acts on the keypoint nearest the grip, as
+    /// its displacement per frame in the units of the modules' velocity inputs (so that
+    /// dividing by `ACTION_SCALE` gives `VELOCITY_SCALE` x normalised displacement). There is
+    /// no true graph; the keypoints are their own reference for rollout errors.
+    fn attach_cloth(&mut self, episode: &ClothEpisode) {
+        use super::inference::{ACTION_SCALE, VELOCITY_SCALE};
+        let scale = (VELOCITY_SCALE * ACTION_SCALE) as f32 / VIEW_HALF as f32;
+        for t in 0..self.num_frames() {
+            let a = &episode.actions[t];
+            let grip = ClothEpisode::normalised(episode.positions[t][a.particle]);
+            let nearest = self.keypoints[t]
+                .iter()
+                .enumerate()
+                .min_by(|(_, p), (_, q)| {
+                    let d = |r: &[f32; 2]| (r[0] - grip[0]).powi(2) + (r[1] - grip[1]).powi(2);
+                    d(p).total_cmp(&d(q))
+                })
+                .map(|(k, _)| k);
+            if let Some(k) = nearest {
+                self.actions[t][k] = [a.delta[0] as f32 * scale, -a.delta[1] as f32 * scale];
+            }
+        }
+        let n = self.num_nodes();
+        self.truth = Some(TrackTruth {
+            ball_to_node: (0..n).collect(),
+            balls: self.keypoints.clone(),
+            pairs: vec![None; relation::num_pairs(n)],
+            keypoint_mse: 0.0,
+        });
+    }
+
     /// Frames `start..start + len` as tensors `[1, len, N, 2]`: keypoints and actions.
     pub fn window(&self, start: usize, len: usize, device: &Device) -> Result<(Tensor, Tensor)> {
         Ok((
@@ -170,6 +233,43 @@ impl Track {
             frames_tensor(&self.actions[start..start + len], device)?,
         ))
     }
+}
+
+/// Keypoints the cloth ground-truth ablation follows (the reference's cloth model has 10).
+pub const CLOTH_KEYPOINTS: usize = 10;
+
+/// `k` indices of `pts` spread out by farthest-point sampling, starting from the point
+/// nearest the centroid (deterministic).
+fn farthest_points(pts: &[[f64; 2]], k: usize) -> Vec<usize> {
+    let n = pts.len();
+    if n == 0 {
+        return Vec::new();
+    }
+    let c = pts.iter().fold([0.0, 0.0], |a, p| {
+        [a[0] + p[0] / n as f64, a[1] + p[1] / n as f64]
+    });
+    let d2 = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2);
+    let first = (0..n)
+        .min_by(|&i, &j| d2(pts[i], c).total_cmp(&d2(pts[j], c)))
+        .expect("n > 0");
+    let mut picked = vec![first];
+    let mut nearest: Vec<f64> = pts.iter().map(|p| d2(*p, pts[first])).collect();
+    while picked.len() < k.min(n) {
+        let next = (0..n)
+            .max_by(|&i, &j| nearest[i].total_cmp(&nearest[j]))
+            .expect("n > 0");
+        picked.push(next);
+        for (i, d) in nearest.iter_mut().enumerate() {
+            *d = d.min(d2(pts[i], pts[next]));
+        }
+    }
+    picked
+}
+
+/// The ground truth behind a track: a Multi-Body or a Fabric episode.
+enum EpisodeTruth {
+    Ball(Episode),
+    Cloth(ClothEpisode),
 }
 
 /// `[T][N]` points as a `[1, T, N, 2]` tensor.
@@ -239,9 +339,15 @@ pub fn load_tracks(
     device: &Device,
     on_episode: &mut dyn FnMut(),
 ) -> Result<Vec<Track>> {
-    let episodes: Vec<Episode> = entries
+    let episodes: Vec<EpisodeTruth> = entries
         .iter()
-        .map(|e| Episode::read(&e.path))
+        .map(|e| {
+            if is_cloth_episode(&e.path) {
+                ClothEpisode::read(&e.path).map(EpisodeTruth::Cloth)
+            } else {
+                Episode::read(&e.path).map(EpisodeTruth::Ball)
+            }
+        })
         .collect::<Result<_>>()?;
     let names: Vec<String> = entries.iter().map(|e| e.index.to_string()).collect();
     let Some(perception) = perception else {
@@ -249,7 +355,10 @@ pub fn load_tracks(
         return Ok(names
             .into_iter()
             .zip(&episodes)
-            .map(|(n, e)| Track::ground_truth(n, e))
+            .map(|(n, e)| match e {
+                EpisodeTruth::Ball(e) => Track::ground_truth(n, e),
+                EpisodeTruth::Cloth(e) => Track::cloth_ground_truth(n, e, CLOTH_KEYPOINTS),
+            })
             .collect());
     };
     let weights =
@@ -283,7 +392,10 @@ pub fn load_tracks(
                 kp
             }
         };
-        tracks.push(Track::detected(name, kp, episode)?);
+        tracks.push(match episode {
+            EpisodeTruth::Ball(e) => Track::detected(name, kp, e)?,
+            EpisodeTruth::Cloth(e) => Track::cloth_detected(name, kp, e),
+        });
         on_episode();
     }
     if fresh {

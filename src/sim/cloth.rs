@@ -12,38 +12,14 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+pub use crate::data::cloth::{
+    ClothAction, ClothEpisode, Constraint, ConstraintKind, Garment, GarmentKind, Stiffness,
+    VIEW_HALF,
+};
 use crate::error::{Error, Result};
 
-/// Half the side of the square the camera sees (world units).
-pub const VIEW_HALF: f64 = 50.0;
 /// Number of control points on the contour.
 pub const CONTROL_POINTS: usize = 8;
-
-/// Which garments episodes use.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum GarmentKind {
-    Shirt,
-    Pants,
-    Towel,
-}
-
-impl GarmentKind {
-    pub const ALL: [GarmentKind; 3] = [GarmentKind::Shirt, GarmentKind::Pants, GarmentKind::Towel];
-}
-
-/// A garment's outline: a union of axis-aligned rectangles minus cut-outs, in the garment's
-/// own frame (world units), with the sizes that made it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Garment {
-    pub kind: GarmentKind,
-    /// Named sizes (world units), e.g. `sleeve_length`.
-    pub sizes: Vec<(String, f64)>,
-    /// `[x0, y0, x1, y1]` rectangles whose union is the cloth.
-    pub parts: Vec<[f64; 4]>,
-    /// Rectangles cut out of the union (a shirt's neckline, the gap between trouser legs).
-    pub cuts: Vec<[f64; 4]>,
-}
 
 impl Garment {
     /// A random garment of `kind` (sizes varied per episode).
@@ -108,32 +84,6 @@ impl Garment {
         let inside = |r: &[f64; 4]| p[0] >= r[0] && p[0] <= r[2] && p[1] >= r[1] && p[1] <= r[3];
         self.parts.iter().any(inside) && !self.cuts.iter().any(inside)
     }
-}
-
-/// Constraint families, with the grid offsets that make them.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ConstraintKind {
-    Structural,
-    Shear,
-    Bending,
-}
-
-/// A distance constraint between two particles.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Constraint {
-    pub a: usize,
-    pub b: usize,
-    pub rest: f64,
-    pub kind: ConstraintKind,
-}
-
-/// Stiffness of each family (0..1 per solver iteration, as in PBD).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Stiffness {
-    pub structural: f64,
-    pub shear: f64,
-    pub bending: f64,
 }
 
 /// Options of the Fabric world.
@@ -222,54 +172,6 @@ impl ClothConfig {
             return bad("dt must be positive; damping, friction and drag non-negative".into());
         }
         Ok(())
-    }
-}
-
-/// The action of one frame: which control point is being dragged and by how much this frame.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct ClothAction {
-    /// Index into the episode's `control_points`.
-    pub control: usize,
-    /// The dragged particle.
-    pub particle: usize,
-    /// Displacement applied during this frame (world units).
-    pub delta: [f64; 2],
-}
-
-/// A simulated cloth episode, as written to `N.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ClothEpisode {
-    pub env: String,
-    pub garment: Garment,
-    pub stiffness: Stiffness,
-    pub dt_secs: f64,
-    pub spacing: f64,
-    /// Rest positions (garment frame, world units) of every particle.
-    pub rest: Vec<[f64; 2]>,
-    /// Triangles of the cloth surface (particle indices, counter-clockwise at rest).
-    pub triangles: Vec<[usize; 3]>,
-    pub constraints: Vec<Constraint>,
-    /// The 8 control points on the contour (particle indices).
-    pub control_points: Vec<usize>,
-    /// `positions[t][p]`, world units.
-    pub positions: Vec<Vec<[f32; 2]>>,
-    /// `actions[t]`: the drag acting during frame `t` (from `t` to `t + 1`).
-    pub actions: Vec<ClothAction>,
-    /// Base colour of the fabric.
-    pub color: [u8; 3],
-}
-
-impl ClothEpisode {
-    pub fn num_frames(&self) -> usize {
-        self.positions.len()
-    }
-
-    pub fn num_particles(&self) -> usize {
-        self.rest.len()
-    }
-
-    pub fn to_json(&self) -> Vec<u8> {
-        serde_json::to_vec(self).expect("cloth episode serialisation")
     }
 }
 
