@@ -90,6 +90,10 @@ pub struct TrainDynamicsArgs {
     /// must carry the relations (without it one type took every pair).
     #[arg(long, default_value_t = 0)]
     pub param_warmup: usize,
+    /// Weight of KL(average posterior || prior) over each batch: keeps one edge type from
+    /// taking every pair (0: off).
+    #[arg(long, default_value_t = 0.0)]
+    pub marginal_kl: f64,
     /// Validate every this many steps.
     #[arg(long, default_value_t = 200)]
     pub valid_every: usize,
@@ -268,6 +272,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
             curriculum_every: args.curriculum_every,
             kl_weight: args.kl_weight,
             param_warmup: args.param_warmup,
+            marginal_kl_weight: args.marginal_kl,
             valid_every: args.valid_every,
             checkpoint_every: args.checkpoint_every,
         };

@@ -221,3 +221,47 @@ pub fn kl_to_prior(logits: &Tensor, prior: &[f64]) -> Result<Tensor> {
     let log_p = Tensor::from_vec(log_p, (1, 1, prior.len()), logits.device())?;
     (q * log_q.broadcast_sub(&log_p)?)?.sum(D::Minus1)?.sum(1)
 }
+
+/// KL divergence from `prior` of the batch's average posterior over edge types (a scalar):
+/// the posterior averaged over every pair of every episode in the batch should use the types
+/// as often as the prior says. Per-pair KL alone lets one type take every pair while the
+/// continuous edge parameter encodes the relations; this term makes that collapse costly.
+pub fn marginal_kl(logits: &Tensor, prior: &[f64]) -> Result<Tensor> {
+    let k = logits.dim(D::Minus1)?;
+    let q = candle_nn::ops::softmax(logits, D::Minus1)?
+        .reshape(((), k))?
+        .mean(0)?;
+    let log_q = (q.clone() + 1e-8)?.log()?;
+    let log_p: Vec<f32> = prior.iter().map(|p| p.max(1e-12).ln() as f32).collect();
+    let log_p = Tensor::from_vec(log_p, k, logits.device())?;
+    (q * (log_q - log_p)?)?.sum_all()
+}
+
+#[cfg(test)]
+mod marginal_tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn the_marginal_kl_is_zero_at_the_prior_and_penalises_collapse() {
+        let dev = Device::Cpu;
+        let prior = [0.5, 0.25, 0.25];
+        // Two pairs whose posteriors average to the prior: zero.
+        let l = |v: [f32; 3]| v.map(|p| p.ln());
+        let at = Tensor::new(&[[l([1.0, 1e-6, 1e-6]), l([1e-6, 0.5, 0.5])]], &dev).unwrap();
+        let zero = marginal_kl(&at, &prior).unwrap().to_scalar::<f32>().unwrap();
+        assert!(zero.abs() < 1e-4, "{zero}");
+        // Every pair certain of type 1: log(1 / 0.25).
+        let collapsed = Var::from_tensor(
+            &Tensor::new(&[[[-20f32, 20.0, -20.0], [-20.0, 20.0, -20.0]]], &dev).unwrap(),
+        )
+        .unwrap();
+        let kl = marginal_kl(collapsed.as_tensor(), &prior).unwrap();
+        assert!((kl.to_scalar::<f32>().unwrap() - 4f32.ln()).abs() < 1e-3);
+        // Differentiable (candle's softmax_last_dim is not).
+        let soft = Var::from_tensor(&Tensor::new(&[[[0f32, 1.0, 0.0]]], &dev).unwrap()).unwrap();
+        let g = marginal_kl(soft.as_tensor(), &prior).unwrap().backward().unwrap();
+        let grad: Vec<f32> = g.get(&soft).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert!(grad[1] > 0.0, "pushing type 1 further costs more: {grad:?}");
+    }
+}

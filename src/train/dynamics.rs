@@ -24,7 +24,7 @@ use crate::model::checkpoint::{self, safetensors_bytes, CheckpointConfig};
 use crate::model::discovery::{
     infer_graphs, sample, CausalConfig, CausalModel, CausalSection, Variant,
 };
-use crate::model::dynamics::{gaussian_nll, gumbel_softmax, kl_to_prior, EdgeGraph};
+use crate::model::dynamics::{gaussian_nll, gumbel_softmax, kl_to_prior, marginal_kl, EdgeGraph};
 use crate::model::graph::{one_hot, seeded_linear_init, Topology};
 use crate::model::tracks::{frames_tensor, Track};
 use crate::stats::{best_names, ParamCalibration};
@@ -57,6 +57,10 @@ pub struct DynamicsTrainOptions {
     /// chance, parameter |r| 0.82).
     #[serde(default)]
     pub param_warmup: usize,
+    /// Weight of the marginal KL: the batch's average posterior against the prior (see
+    /// [`marginal_kl`]); 0 turns it off.
+    #[serde(default)]
+    pub marginal_kl_weight: f64,
     pub valid_every: usize,
     pub checkpoint_every: usize,
 }
@@ -348,6 +352,10 @@ impl DynamicsRun {
         if self.model.variant == Variant::Full {
             let kl = (kl_to_prior(&post.logits, &cfg.prior)?.mean_all()? / topology.nodes as f64)?;
             loss = (loss + (kl * o.kl_weight)?)?;
+            if o.marginal_kl_weight > 0.0 {
+                let m = marginal_kl(&post.logits, &cfg.prior)?;
+                loss = (loss + (m * o.marginal_kl_weight)?)?;
+            }
         }
         Ok((loss, nll_value))
     }
@@ -606,6 +614,7 @@ mod tests {
             curriculum_every: 0,
             kl_weight: 0.0,
             param_warmup: 0,
+            marginal_kl_weight: 0.0,
             valid_every: 0,
             checkpoint_every: 0,
         };
