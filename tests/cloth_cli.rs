@@ -275,6 +275,25 @@ fn perception_trains_and_detects_keypoints_on_cloth_frames() {
         ],
     ));
     assert!(image::open(dir.join("cloth.png")).is_ok());
+    let cf = ok(&run_in(
+        dir,
+        &[
+            "counterfactual",
+            "--checkpoint",
+            "ckpt",
+            "--video",
+            "data/0",
+            "--observe",
+            "0..20",
+            "--steps",
+            "5",
+            "--edit",
+            "1-0=none",
+            "--json",
+            "cf.json",
+        ],
+    ));
+    assert!(cf.contains("edited graph"), "{cf}");
     // Bad prior: one line.
     assert_clean_failure(
         &run_in(

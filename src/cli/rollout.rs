@@ -129,10 +129,12 @@ impl Inspection {
             bar.inc(chunk.len() as u64);
         }
         bar.finish_and_clear();
-        let track = match &source.truth {
-            Some(t) => Track::detected(source.name.clone(), keypoints, &t.episode)
+        let track = match (&source.truth, &source.cloth) {
+            (Some(t), _) => Track::detected(source.name.clone(), keypoints, &t.episode)
                 .with_context(|| format!("{k} keypoints on {} balls", t.episode.num_balls()))?,
-            None => Track::from_keypoints(source.name.clone(), keypoints),
+            // A cloth episode's frames: the drags are known, so predictions use them.
+            (None, Some(c)) => Track::cloth_detected(source.name.clone(), keypoints, c),
+            (None, None) => Track::from_keypoints(source.name.clone(), keypoints),
         };
         let observed = Track {
             keypoints: track.keypoints[observe.clone()].to_vec(),

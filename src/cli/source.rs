@@ -8,6 +8,7 @@ use anyhow::bail;
 use clap::Args;
 use image::RgbImage;
 
+use crate::data::cloth::{is_cloth_episode, ClothEpisode};
 use crate::data::episode::Episode;
 use crate::data::video::Video;
 use crate::sim::multibody::{simulate_with_scene, MultiBodyConfig, Scene};
@@ -49,6 +50,21 @@ pub struct Source {
     pub name: String,
     pub frames: Vec<RgbImage>,
     pub truth: Option<SimulatedTruth>,
+    /// For a frame folder `DIR/N` of a vcdn cloth dataset: its episode `DIR/N.json` (the
+    /// drag actions).
+    pub cloth: Option<ClothEpisode>,
+}
+
+/// The cloth episode whose frames `folder` holds (`DIR/N` beside `DIR/N.json`), if any.
+fn cloth_episode_of(folder: &std::path::Path) -> anyhow::Result<Option<ClothEpisode>> {
+    let (Some(parent), Some(name)) = (folder.parent(), folder.file_name()) else {
+        return Ok(None);
+    };
+    let json = parent.join(format!("{}.json", name.to_string_lossy()));
+    if !is_cloth_episode(&json) {
+        return Ok(None);
+    }
+    Ok(Some(ClothEpisode::read(&json)?))
 }
 
 impl SourceArgs {
@@ -57,10 +73,16 @@ impl SourceArgs {
         match (&self.video, self.simulate) {
             (Some(path), _) => {
                 let video = Video::open(path)?;
+                let cloth = if path.is_dir() {
+                    cloth_episode_of(path)?
+                } else {
+                    None
+                };
                 Ok(Source {
                     name: path.display().to_string(),
                     frames: video.frames,
                     truth: None,
+                    cloth,
                 })
             }
             (None, true) => {
@@ -80,6 +102,7 @@ impl SourceArgs {
                         self.seed, self.balls
                     ),
                     frames,
+                    cloth: None,
                     truth: Some(SimulatedTruth {
                         episode,
                         scene,

@@ -249,7 +249,10 @@ mod marginal_tests {
         // Two pairs whose posteriors average to the prior: zero.
         let l = |v: [f32; 3]| v.map(|p| p.ln());
         let at = Tensor::new(&[[l([1.0, 1e-6, 1e-6]), l([1e-6, 0.5, 0.5])]], &dev).unwrap();
-        let zero = marginal_kl(&at, &prior).unwrap().to_scalar::<f32>().unwrap();
+        let zero = marginal_kl(&at, &prior)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(zero.abs() < 1e-4, "{zero}");
         // Every pair certain of type 1: log(1 / 0.25).
         let collapsed = Var::from_tensor(
@@ -260,8 +263,17 @@ mod marginal_tests {
         assert!((kl.to_scalar::<f32>().unwrap() - 4f32.ln()).abs() < 1e-3);
         // Differentiable (candle's softmax_last_dim is not).
         let soft = Var::from_tensor(&Tensor::new(&[[[0f32, 1.0, 0.0]]], &dev).unwrap()).unwrap();
-        let g = marginal_kl(soft.as_tensor(), &prior).unwrap().backward().unwrap();
-        let grad: Vec<f32> = g.get(&soft).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let g = marginal_kl(soft.as_tensor(), &prior)
+            .unwrap()
+            .backward()
+            .unwrap();
+        let grad: Vec<f32> = g
+            .get(&soft)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         assert!(grad[1] > 0.0, "pushing type 1 further costs more: {grad:?}");
     }
 }
