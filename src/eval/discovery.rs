@@ -323,28 +323,39 @@ pub fn evaluate(
 /// The report as markdown tables.
 pub fn markdown(report: &DiscoveryReport) -> String {
     let mut s = String::new();
-    s.push_str(&format!(
-        "{} episodes, {} keypoints, keypoint MSE {:.5}\n\n",
-        report.episodes, report.nodes, report.keypoint_mse_mean
-    ));
-    s.push_str("| observed frames | episodes | edge accuracy median | q1 | q3 | mean |\n|---|---|---|---|---|---|\n");
-    for p in &report.edge_accuracy {
+    // Episodes without a true graph (the Fabric world): only prediction error is measured,
+    // against the keypoints themselves.
+    let graph_truth =
+        !report.edge_accuracy.is_empty() || report.correlation.iter().any(|c| c.pairs > 0);
+    if !graph_truth {
         s.push_str(&format!(
-            "| {} | {} | {:.1}% | {:.1}% | {:.1}% | {:.1}% |\n",
-            p.observed_frames,
-            p.episodes,
-            100.0 * p.median,
-            100.0 * p.q1,
-            100.0 * p.q3,
-            100.0 * p.mean
+            "{} episodes, {} keypoints; no ground-truth graph: prediction error only, against the keypoints' own future\n",
+            report.episodes, report.nodes
         ));
-    }
-    s.push_str("\n| relation | pairs | abs Pearson(parameter, truth) |\n|---|---|---|\n");
-    for c in &report.correlation {
+    } else {
         s.push_str(&format!(
-            "| {} | {} | {:.3} |\n",
-            c.kind, c.pairs, c.abs_pearson
+            "{} episodes, {} keypoints, keypoint MSE {:.5}\n\n",
+            report.episodes, report.nodes, report.keypoint_mse_mean
         ));
+        s.push_str("| observed frames | episodes | edge accuracy median | q1 | q3 | mean |\n|---|---|---|---|---|---|\n");
+        for p in &report.edge_accuracy {
+            s.push_str(&format!(
+                "| {} | {} | {:.1}% | {:.1}% | {:.1}% | {:.1}% |\n",
+                p.observed_frames,
+                p.episodes,
+                100.0 * p.median,
+                100.0 * p.q1,
+                100.0 * p.q3,
+                100.0 * p.mean
+            ));
+        }
+        s.push_str("\n| relation | pairs | abs Pearson(parameter, truth) |\n|---|---|---|\n");
+        for c in &report.correlation {
+            s.push_str(&format!(
+                "| {} | {} | {:.3} |\n",
+                c.kind, c.pairs, c.abs_pearson
+            ));
+        }
     }
     if !report.rollout_model.is_empty() {
         s.push_str(&format!(
