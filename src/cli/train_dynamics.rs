@@ -83,6 +83,10 @@ pub struct TrainDynamicsArgs {
     /// Fewest observed frames given to the inference module in training.
     #[arg(long, default_value_t = 20)]
     pub min_observed: usize,
+    /// Most observed frames given to the inference module in training (default: the
+    /// episode length).
+    #[arg(long)]
+    pub max_observed: Option<usize>,
     /// Weight of KL(posterior || prior).
     #[arg(long, default_value_t = 1.0)]
     pub kl_weight: f64,
@@ -268,6 +272,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
             lr: args.lr,
             seed: args.seed,
             min_observed: args.min_observed,
+            max_observed: args.max_observed,
             rollout: args.rollout,
             curriculum_every: args.curriculum_every,
             kl_weight: args.kl_weight,
@@ -297,12 +302,17 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
     let cache = dataset.root.join(".vcdn-cache");
     let train = tracks_with_progress(&train_entries, perception.as_deref(), &cache, &device)?;
     let valid = tracks_with_progress(&valid_entries, perception.as_deref(), &cache, &device)?;
-    if let Some(mse) = mean_keypoint_mse(&train) {
-        eprintln!(
+    match mean_keypoint_mse(&train) {
+        Some(mse) => eprintln!(
             "{} training and {} validation tracks (keypoint MSE against the balls {mse:.4})",
             train.len(),
             valid.len()
-        );
+        ),
+        None => eprintln!(
+            "{} training and {} validation tracks",
+            train.len(),
+            valid.len()
+        ),
     }
     let rec = match args.recording.sink(None) {
         Some(sink) => Some(Recording::open(
@@ -355,7 +365,10 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
 fn mean_keypoint_mse(tracks: &[Track]) -> Option<f64> {
     let v: Vec<f64> = tracks
         .iter()
-        .filter_map(|t| t.truth.as_ref().map(|x| x.keypoint_mse))
+        .filter_map(|t| t.truth.as_ref())
+        // Tracks with a true graph follow balls; cloth tracks are their own reference.
+        .filter(|x| x.pairs.iter().any(Option::is_some))
+        .map(|x| x.keypoint_mse)
         .collect();
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }

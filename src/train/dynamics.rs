@@ -40,6 +40,10 @@ pub struct DynamicsTrainOptions {
     pub seed: u64,
     /// Fewest observed frames drawn for the inference module.
     pub min_observed: usize,
+    /// Most observed frames drawn (None: the episode length). The inference module's cost
+    /// grows with the frames and the pairs; long cloth episodes with 10 keypoints need a cap.
+    #[serde(default)]
+    pub max_observed: Option<usize>,
     /// Rollout steps of the loss.
     pub rollout: usize,
     /// Curriculum: the rollout starts at 2 steps and grows by one every this many optimiser
@@ -265,7 +269,10 @@ impl DynamicsRun {
             .min_observed_frames()
             .max(o.min_observed)
             .min(shortest);
-        let observed = rng.random_range(min_obs..=shortest);
+        let longest = o
+            .max_observed
+            .map_or(shortest, |m| m.clamp(min_obs, shortest));
+        let observed = rng.random_range(min_obs..=longest);
         let mut parts: [Vec<Tensor>; 5] = Default::default();
         for _ in 0..o.batch {
             let track = group[rng.random_range(0..group.len())];
@@ -615,6 +622,7 @@ mod tests {
             kl_weight: 0.0,
             param_warmup: 0,
             marginal_kl_weight: 0.0,
+            max_observed: None,
             valid_every: 0,
             checkpoint_every: 0,
         };
