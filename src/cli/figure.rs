@@ -333,6 +333,10 @@ fn start(ins: &Inspection) -> (usize, Vec<[f32; 2]>, RgbImage) {
 /// The true graph over the keypoints, where the source has ground truth.
 fn true_graph(ins: &Inspection) -> Option<Vec<DrawnPair>> {
     let truth = ins.track.truth.as_ref()?;
+    // Cloth tracks carry no true graph (only their own future).
+    if truth.pairs.iter().all(Option::is_none) {
+        return None;
+    }
     let n = ins.nodes();
     Some(
         relation::pairs(n)

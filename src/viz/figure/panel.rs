@@ -250,7 +250,7 @@ impl ImagePanel {
 
     /// A graph over the keypoints `nodes`: springs as coils, rods as thick bars, each in
     /// its relation colour with opacity growing with confidence; `show_confidence` labels
-    /// each relation with its probability. Pairs in `marked` get a highlight (an edited
+    /// each relation with its probability (when at most 12 are drawn). Pairs in `marked` get a highlight (an edited
     /// edge; a removed one is marked by a dashed highlight alone).
     pub fn graph<DB: DrawingBackend>(
         &self,
@@ -271,9 +271,16 @@ impl ImagePanel {
             let dashed = p.kind == RelationKind::None;
             self.clipped(area, s, &[nodes[p.i], nodes[p.j]], halo, dashed)?;
         }
-        let amplitude = (3.0 / self.zoom()) as f32;
+        let drawn = pairs
+            .iter()
+            .filter(|p| p.kind != RelationKind::None)
+            .count();
         for p in pairs.iter().filter(|p| p.kind != RelationKind::None) {
-            let line = style::relation_polyline(p.kind, nodes[p.i], nodes[p.j], amplitude);
+            // Coils 3 logical pixels wide, narrower on short edges so they stay lines.
+            let (a, b) = (nodes[p.i], nodes[p.j]);
+            let len = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+            let amplitude = ((3.0 / self.zoom()) as f32).min(0.08 * len);
+            let line = style::relation_polyline(p.kind, a, b, amplitude);
             let alpha = 0.25 + 0.75 * p.confidence.clamp(0.0, 1.0) as f64;
             let width = if p.kind == RelationKind::Rod {
                 3.5
@@ -283,7 +290,8 @@ impl ImagePanel {
             let st = ShapeStyle::from(&rgba(style::relation_rgba(p.kind), alpha))
                 .stroke_width(s.len(width));
             self.clipped(area, s, &line, st, false)?;
-            if show_confidence {
+            // Percentages stay readable up to a dozen relations; beyond, opacity alone.
+            if show_confidence && drawn <= 12 {
                 let mid = [
                     (nodes[p.i][0] + nodes[p.j][0]) / 2.0,
                     (nodes[p.i][1] + nodes[p.j][1]) / 2.0,
