@@ -314,3 +314,53 @@ fn perception_trains_and_detects_keypoints_on_cloth_frames() {
         "sum to 1",
     );
 }
+
+#[test]
+fn the_shipped_cloth_checkpoint_runs_on_a_fresh_episode() {
+    let ckpt = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/cloth");
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    ok(&run_in(
+        dir,
+        &[
+            "simulate",
+            "--env",
+            "cloth",
+            "--episodes",
+            "1",
+            "--frames",
+            "130",
+            "--seed",
+            "99",
+            "--out",
+            "data",
+        ],
+    ));
+    let ckpt = ckpt.to_str().unwrap();
+    ok(&run_in(
+        dir,
+        &[
+            "rollout",
+            "--checkpoint",
+            ckpt,
+            "--video",
+            "data/0",
+            "--steps",
+            "20",
+            "--baseline",
+            "--json",
+            "r.json",
+            "--save",
+            "r.rrd",
+        ],
+    ));
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("r.json")).unwrap()).unwrap();
+    for b in r["branches"].as_array().unwrap() {
+        let errors = b["errors"].as_array().unwrap();
+        assert_eq!(errors.len(), 20);
+        assert!(errors.iter().all(|e| e.as_f64().unwrap().is_finite()));
+    }
+    assert_eq!(r["inferred_graph"].as_array().unwrap().len(), 45);
+    assert!(dir.join("r.rrd").exists());
+}

@@ -14,3 +14,9 @@ if [ ! -d data/ball_test150 ]; then
 fi
 vcdn eval --checkpoint checkpoints/ball --data data/ball_test150 --json "$out/eval_ball_test150.json"
 vcdn figure curves --from "$out/eval_ball_test150.json" --title "checkpoints/ball on 50 held-out episodes, from pixels" --scale 1 --out "$out/curves.png"
+# The Fabric world: keypoints and predictions of checkpoints/cloth on a held-out episode.
+if [ ! -d data/cloth_test ]; then
+  vcdn simulate --env cloth --episodes 20 --frames 150 --seed 12 --out data/cloth_test
+fi
+vcdn figure keypoints --checkpoint checkpoints/cloth --video data/cloth_test/0 --scale 1 --out "$out/cloth_keypoints.png"
+vcdn figure dynamics --checkpoint checkpoints/cloth --video data/cloth_test/0 --baseline --scale 1 --out "$out/cloth_dynamics.png"
