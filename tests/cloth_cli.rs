@@ -294,6 +294,31 @@ fn perception_trains_and_detects_keypoints_on_cloth_frames() {
         ],
     ));
     assert!(cf.contains("edited graph"), "{cf}");
+    std::fs::write(
+        dir.join("script.txt"),
+        "graph\nset 1-0 none\nreroll 4\nfigure s.png\nsave s.json\nquit\n",
+    )
+    .unwrap();
+    ok(&run_in(
+        dir,
+        &[
+            "session",
+            "--checkpoint",
+            "ckpt",
+            "--video",
+            "data/0",
+            "--observe",
+            "0..20",
+            "--steps",
+            "5",
+            "--script",
+            "script.txt",
+        ],
+    ));
+    assert!(image::open(dir.join("s.png")).is_ok());
+    let session: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("s.json")).unwrap()).unwrap();
+    assert!(session.to_string().contains("branch_1"), "{session}");
     // Bad prior: one line.
     assert_clean_failure(
         &run_in(
