@@ -388,4 +388,28 @@ fn the_shipped_cloth_checkpoint_runs_on_a_fresh_episode() {
     }
     assert_eq!(r["inferred_graph"].as_array().unwrap().len(), 45);
     assert!(dir.join("r.rrd").exists());
+    // A fresh simulated cloth episode straight from the command line.
+    ok(&run_in(
+        dir,
+        &[
+            "figure",
+            "dynamics",
+            "--checkpoint",
+            ckpt,
+            "--simulate",
+            "--env",
+            "cloth",
+            "--sim-frames",
+            "130",
+            "--size",
+            "64",
+            "--steps",
+            "10",
+            "--out",
+            "sim.png",
+            "--scale",
+            "1",
+        ],
+    ));
+    assert!(image::open(dir.join("sim.png")).is_ok());
 }

@@ -45,6 +45,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             balls: 5,
             sim_frames: 150,
             size: 110,
+            env: "ball".into(),
         },
         observe: None,
         history: None,

@@ -11,6 +11,8 @@ use image::RgbImage;
 use crate::data::cloth::{is_cloth_episode, ClothEpisode};
 use crate::data::episode::Episode;
 use crate::data::video::Video;
+use crate::sim::cloth::ClothConfig;
+use crate::sim::cloth_render::render_cloth;
 use crate::sim::multibody::{simulate_with_scene, MultiBodyConfig, Scene};
 use crate::sim::render::{render_frame, View};
 
@@ -35,6 +37,11 @@ pub struct SourceArgs {
     /// Frame size of the simulated episode (pixels).
     #[arg(long, default_value_t = 110, requires = "simulate")]
     pub size: u32,
+    /// World of the simulated episode: ball (Multi-Body, with ground truth and
+    /// re-simulated counterfactuals) or cloth (a garment dragged on a table; the drags are
+    /// the actions).
+    #[arg(long, default_value = "ball", value_parser = ["ball", "cloth"], requires = "simulate")]
+    pub env: String,
 }
 
 /// A simulated episode's truth: what happened, the scene it started from and its world.
@@ -83,6 +90,26 @@ impl SourceArgs {
                     frames: video.frames,
                     truth: None,
                     cloth,
+                })
+            }
+            (None, true) if self.env == "cloth" => {
+                let config = ClothConfig {
+                    num_frames: self.sim_frames,
+                    ..Default::default()
+                };
+                let episode = crate::sim::cloth::simulate(&config, self.seed)?;
+                let frames = (0..episode.num_frames())
+                    .map(|t| render_cloth(&episode, t, self.size))
+                    .collect();
+                Ok(Source {
+                    name: format!(
+                        "simulated cloth episode (seed {}, {:?})",
+                        self.seed, episode.garment.kind
+                    )
+                    .to_lowercase(),
+                    frames,
+                    truth: None,
+                    cloth: Some(episode),
                 })
             }
             (None, true) => {
