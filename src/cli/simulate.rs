@@ -147,29 +147,44 @@ impl SimulateArgs {
     }
 }
 
+/// Runs `generate(on_episode)` on `--threads` workers with a progress bar, and reports the
+/// throughput.
+fn generate_in_pool<O>(
+    args: &SimulateArgs,
+    episodes: usize,
+    what: &str,
+    generate: impl FnOnce(&(dyn Fn() + Sync)) -> crate::error::Result<generate::Manifest<O>> + Send,
+) -> anyhow::Result<generate::Manifest<O>>
+where
+    O: Send,
+{
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads.unwrap_or(0))
+        .build()
+        .context("cannot start worker threads")?;
+    let bar = progress(episodes as u64, "episodes");
+    let started = std::time::Instant::now();
+    let manifest = pool.install(|| generate(&|| bar.inc(1)))?;
+    bar.finish_and_clear();
+    let secs = started.elapsed().as_secs_f64();
+    eprintln!(
+        "wrote {episodes} {what} ({} frames, {:.0} frames/s) to {}",
+        manifest.num_frames_total,
+        manifest.num_frames_total as f64 / secs.max(1e-9),
+        args.out.display()
+    );
+    Ok(manifest)
+}
+
 /// Runs `vcdn simulate --env cloth`.
 fn run_cloth(args: &SimulateArgs) -> anyhow::Result<()> {
     let opts = args.cloth_options()?;
     if args.recording.sink(None).is_some() {
         bail!("--save/--spawn/--connect record Multi-Body episodes; for cloth, open the frames with `vcdn keypoints` or `vcdn rollout --video`");
     }
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(args.threads.unwrap_or(0))
-        .build()
-        .context("cannot start worker threads")?;
-    let bar = progress(opts.episodes as u64, "episodes");
-    let started = std::time::Instant::now();
-    let manifest = pool
-        .install(|| generate::generate_cloth(&args.out, &opts, args.overwrite, &|| bar.inc(1)))?;
-    bar.finish_and_clear();
-    let secs = started.elapsed().as_secs_f64();
-    eprintln!(
-        "wrote {} cloth episodes ({} frames, {:.0} frames/s) to {}",
-        opts.episodes,
-        manifest.num_frames_total,
-        manifest.num_frames_total as f64 / secs.max(1e-9),
-        args.out.display()
-    );
+    generate_in_pool(args, opts.episodes, "cloth episodes", |tick| {
+        generate::generate_cloth(&args.out, &opts, args.overwrite, tick)
+    })?;
     Ok(())
 }
 
@@ -188,23 +203,9 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         );
     }
     let sink = args.recording.sink(None);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(args.threads.unwrap_or(0))
-        .build()
-        .context("cannot start worker threads")?;
-    let bar = progress(opts.episodes as u64, "episodes");
-    let started = std::time::Instant::now();
-    let manifest =
-        pool.install(|| generate::generate(&args.out, &opts, args.overwrite, &|| bar.inc(1)))?;
-    bar.finish_and_clear();
-    let secs = started.elapsed().as_secs_f64();
-    eprintln!(
-        "wrote {} episodes ({} frames, {:.0} frames/s) to {}",
-        opts.episodes,
-        manifest.num_frames_total,
-        manifest.num_frames_total as f64 / secs.max(1e-9),
-        args.out.display()
-    );
+    let manifest = generate_in_pool(&args, opts.episodes, "episodes", |tick| {
+        generate::generate(&args.out, &opts, args.overwrite, tick)
+    })?;
     if let Some(sink) = sink {
         let (split, _) = manifest
             .splits
