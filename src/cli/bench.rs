@@ -224,6 +224,7 @@ pub fn perception_bench(repeats: usize) -> anyhow::Result<Vec<PerceptionBench>> 
         checkpoint_every: 0,
         valid_pairs: 0,
         pairs: Default::default(),
+        inv_std_warmup: None,
     };
     let dir = tempfile::tempdir()?;
     let mut run = PerceptionRun::new(dir.path(), options, &device)?;

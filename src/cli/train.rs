@@ -12,7 +12,7 @@ use crate::data::dataset::Dataset;
 use crate::model::perception::{PerceptionConfig, Transporter};
 use crate::train::frames::FrameBank;
 use crate::train::perception::{
-    fixed_pairs, Pairing, PerceptionRun, PerceptionTrainOptions, TrainObserver,
+    fixed_pairs, InvStdWarmup, Pairing, PerceptionRun, PerceptionTrainOptions, TrainObserver,
 };
 use crate::viz::{self, paths, recording::Recording};
 
@@ -82,6 +82,11 @@ pub struct TrainPerceptionArgs {
     /// same-episode (two frames of one episode).
     #[arg(long, value_enum, default_value_t = Pairing::Any)]
     pub pairs: Pairing,
+    /// Start the heatmaps broader: inv_std START at the first step of this run, growing
+    /// geometrically to --inv-std over STEPS steps (so that keypoints far from every object
+    /// still get a gradient). With --resume, the schedule starts at the resumed step.
+    #[arg(long, value_name = "START,STEPS", value_parser = parse_inv_std_warmup)]
+    pub inv_std_warmup: Option<(f64, usize)>,
     /// Continue the run saved in --out (its options are kept; --steps may extend it).
     #[arg(long)]
     pub resume: bool,
@@ -188,8 +193,26 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
     let dataset = Dataset::open(&args.data)?;
     let mut run = if args.resume {
-        let run = PerceptionRun::resume(&args.out, Some(args.steps), &device)
+        let mut run = PerceptionRun::resume(&args.out, Some(args.steps), &device)
             .with_context(|| format!("cannot resume from {}", args.out.display()))?;
+        if let Some((start, steps)) = args.inv_std_warmup {
+            run.options.inv_std_warmup = Some(InvStdWarmup {
+                start,
+                from_step: run.adam.step,
+                steps,
+            });
+        }
+        // Every command that shaped the weights stays on record.
+        let resumed = run
+            .record
+            .entry("resume_commands")
+            .or_insert_with(|| serde_json::json!([]));
+        if let Some(list) = resumed.as_array_mut() {
+            list.push(serde_json::json!({
+                "at_step": run.adam.step,
+                "command": std::env::args().collect::<Vec<_>>().join(" "),
+            }));
+        }
         eprintln!(
             "resuming {} at step {} of {}",
             args.out.display(),
@@ -228,6 +251,11 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
             checkpoint_every: args.checkpoint_every,
             valid_pairs: args.valid_pairs,
             pairs: args.pairs,
+            inv_std_warmup: args.inv_std_warmup.map(|(start, steps)| InvStdWarmup {
+                start,
+                from_step: 0,
+                steps,
+            }),
         };
         let mut run = PerceptionRun::new(&args.out, options, &device)?;
         run.record.insert(
@@ -294,6 +322,24 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         args.out.display()
     );
     Ok(())
+}
+
+fn parse_inv_std_warmup(s: &str) -> Result<(f64, usize), String> {
+    let (start, steps) = s
+        .split_once(',')
+        .ok_or_else(|| format!("expected START,STEPS (e.g. 3,1500), got {s:?}"))?;
+    let start: f64 = start
+        .trim()
+        .parse()
+        .map_err(|_| format!("START must be a number, got {start:?}"))?;
+    let steps: usize = steps
+        .trim()
+        .parse()
+        .map_err(|_| format!("STEPS must be a whole number, got {steps:?}"))?;
+    if !(start.is_finite() && start > 0.0) {
+        return Err(format!("START must be positive, got {start}"));
+    }
+    Ok((start, steps))
 }
 
 pub fn describe_data(dataset: &Dataset, frames_per_episode: Option<usize>) -> serde_json::Value {

@@ -98,6 +98,10 @@ pub struct TrainDynamicsArgs {
     /// taking every pair (0: off).
     #[arg(long, default_value_t = 0.0)]
     pub marginal_kl: f64,
+    /// Weight of the mean per-pair entropy of the edge-type posterior: with --marginal-kl
+    /// (and a small --kl-weight) it rewards confident, diverse edge types (0: off).
+    #[arg(long, default_value_t = 0.0)]
+    pub type_entropy: f64,
     /// Validate every this many steps.
     #[arg(long, default_value_t = 200)]
     pub valid_every: usize,
@@ -278,6 +282,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
             kl_weight: args.kl_weight,
             param_warmup: args.param_warmup,
             marginal_kl_weight: args.marginal_kl,
+            type_entropy_weight: args.type_entropy,
             valid_every: args.valid_every,
             checkpoint_every: args.checkpoint_every,
         };

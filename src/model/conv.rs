@@ -130,6 +130,69 @@ pub fn conv_transpose2d(
     }
 }
 
+/// Inference only: `leaky_relu(conv2d(x, w, b))` (or of `conv_transpose2d` when `transposed`)
+/// with the activation applied in place on the freshly written output, instead of two more
+/// passes and two allocations of candle element-wise ops. It has no backward.
+pub fn conv_leaky_inference(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    stride: usize,
+    padding: usize,
+    transposed: bool,
+    slope: f32,
+) -> Result<Tensor> {
+    check_tensor(x, "x")?;
+    check_tensor(w, "w")?;
+    let (x, w, b) = (x.contiguous()?, w.contiguous()?, b.contiguous()?);
+    if transposed {
+        let op = ConvT {
+            stride,
+            padding,
+            out_pad: (0, 0),
+        };
+        let geom = Geom::conv_transpose(x.dims(), w.dims(), stride, padding, op.out_pad)?;
+        check_bias(&b, geom.cz)?;
+        x.apply_op3_no_bwd(&w, &b, &LeakyAfter(op, slope))
+    } else {
+        let geom = Geom::conv(x.dims(), w.dims(), stride, padding)?;
+        check_bias(&b, geom.co)?;
+        x.apply_op3_no_bwd(&w, &b, &LeakyAfter(Conv { stride, padding }, slope))
+    }
+}
+
+/// A forward op followed by an in-place LeakyReLU of slope `.1`; no backward.
+struct LeakyAfter<O>(O, f32);
+
+impl<O: CustomOp3> CustomOp3 for LeakyAfter<O> {
+    fn name(&self) -> &'static str {
+        "fast-conv-leaky-inference"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (mut storage, shape) = self.0.cpu_fwd(s1, l1, s2, l2, s3, l3)?;
+        if let CpuStorage::F32(y) = &mut storage {
+            let slope = self.1;
+            y.par_chunks_mut(16 * 1024).for_each(|c| {
+                for v in c {
+                    if *v < 0.0 {
+                        *v *= slope;
+                    }
+                }
+            });
+        }
+        Ok((storage, shape))
+    }
+}
+
 fn check_tensor(t: &Tensor, what: &str) -> Result<()> {
     if !t.device().is_cpu() {
         bail!(
@@ -712,6 +775,10 @@ fn flip_weight(w: &[f32], [a, b, kh, kw]: [usize; 4]) -> Vec<f32> {
 
 /// `y = conv(z, w) + bias`, returns `[B, Co, Ho, Wo]`.
 fn conv_forward(g: &Geom, z: &[f32], w: &[f32], bias: Option<&[f32]>, tile: usize) -> Vec<f32> {
+    let threads = rayon::current_num_threads();
+    if g.b < threads {
+        return conv_forward_few_items(g, z, w, bias, tile, threads);
+    }
     let (k, npix) = (g.k(), g.npix());
     let par = gemm_parallelism(g.b);
     let mut y = vec![0f32; g.b * g.y_item()];
@@ -750,6 +817,56 @@ fn conv_forward(g: &Geom, z: &[f32], w: &[f32], bias: Option<&[f32]>, tile: usiz
                 }
             },
         );
+    y
+}
+
+/// [`conv_forward`] for fewer batch items than threads (batch-1 detection): the pixel tiles of
+/// each item run in parallel, each with a single-threaded GEMM, so that im2col is parallel
+/// too and no GEMM pays for thread synchronisation. Tiles are at most `tile` pixels and small
+/// enough that every thread gets one.
+fn conv_forward_few_items(
+    g: &Geom,
+    z: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    tile: usize,
+    threads: usize,
+) -> Vec<f32> {
+    let (k, npix) = (g.k(), g.npix());
+    let tile = tile.min(npix.div_ceil(threads)).max(1);
+    let mut y = vec![0f32; g.b * g.y_item()];
+    let parts: Vec<(usize, usize)> = tiles(npix, tile).collect();
+    for (yb, zb) in y.chunks_mut(g.y_item()).zip(z.chunks(g.z_item())) {
+        let done: Vec<(usize, usize, Vec<f32>)> = parts
+            .par_iter()
+            .map_init(
+                || vec![0f32; k * tile],
+                |col, &(p0, n)| {
+                    let col = &mut col[..k * n];
+                    im2col(g, zb, p0, n, col);
+                    let mut yt = vec![0f32; n * g.co];
+                    gemm_f32(
+                        (n, g.co, k),
+                        MatMut::new(&mut yt, g.co, 1),
+                        false,
+                        Mat::new(col, 1, n),
+                        Mat::new(w, 1, k),
+                        Parallelism::None,
+                    );
+                    (p0, n, yt)
+                },
+            )
+            .collect();
+        for (p0, n, yt) in done {
+            for c in 0..g.co {
+                let bv = bias.map_or(0.0, |b| b[c]);
+                let dst = &mut yb[c * npix + p0..][..n];
+                for (d, v) in dst.iter_mut().zip(yt[c..].iter().step_by(g.co)) {
+                    *d = v + bv;
+                }
+            }
+        }
+    }
     y
 }
 
@@ -1158,6 +1275,47 @@ mod tests {
         ] {
             check(c);
         }
+    }
+
+    /// Batch 1 on a pool wider than the batch takes the tile-parallel forward path
+    /// (detection on one frame); 16x16 maps split into tiles smaller than [`TILE`].
+    #[test]
+    fn batch_one_detection_layers_match_candle_in_parallel_tiles() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            for c in [
+                case(3, 16, 64, 7, 1, 3),
+                case(16, 16, 64, 5, 1, 2),
+                case(16, 32, 64, 4, 2, 1),
+                case(32, 32, 32, 3, 1, 1),
+                case(32, 64, 32, 4, 2, 1),
+                case(64, 64, 16, 3, 1, 1),
+            ] {
+                check(Case { b: 1, ..c });
+            }
+        });
+    }
+
+    #[test]
+    fn fused_inference_activation_equals_leaky_relu_of_the_conv() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1., (2, 4, 9, 9), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1., 6, &dev).unwrap();
+        let leaky = |t: Tensor| t.maximum(&(&t * 0.2).unwrap()).unwrap();
+        let c = case(4, 6, 9, 3, 2, 1);
+        let w = Tensor::randn(0f32, 0.3, (6, 4, 3, 3), &dev).unwrap();
+        let fused = conv_leaky_inference(&x, &w, &b, 2, 1, false, 0.2).unwrap();
+        let plain = leaky(conv2d(&x, &w, Some(&b), 2, 1).unwrap());
+        assert_close(&fused, &plain, "conv + leaky", &c);
+        let wt = Tensor::randn(0f32, 0.3, (4, 6, 4, 4), &dev).unwrap();
+        let fused = conv_leaky_inference(&x, &wt, &b, 2, 1, true, 0.2).unwrap();
+        let plain = leaky(conv_transpose2d(&x, &wt, Some(&b), 2, 1).unwrap());
+        assert_close(&fused, &plain, "convT + leaky", &c);
+        let wrong_bias = Tensor::zeros(5, DType::F32, &dev).unwrap();
+        assert!(conv_leaky_inference(&x, &w, &wrong_bias, 2, 1, false, 0.2).is_err());
     }
 
     #[test]

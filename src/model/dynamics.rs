@@ -237,10 +237,39 @@ pub fn marginal_kl(logits: &Tensor, prior: &[f64]) -> Result<Tensor> {
     (q * (log_q - log_p)?)?.sum_all()
 }
 
+/// Mean entropy (nats) of the per-pair posteriors over edge types (a scalar).
+///
+/// Averaged over pairs, `KL(q || p) = KL(q_mean || p) + I`, where `I` is the mutual
+/// information between a pair and its type: the per-pair KL to the prior penalises exactly
+/// the information the types should carry. Penalising the per-pair entropy instead (with
+/// the marginal KL keeping every type in use) rewards confident, diverse types.
+pub fn mean_type_entropy(logits: &Tensor) -> Result<Tensor> {
+    let log_q = candle_nn::ops::log_softmax(logits, D::Minus1)?;
+    let q = log_q.exp()?;
+    (q * log_q)?.sum(D::Minus1)?.mean_all()?.neg()
+}
+
 #[cfg(test)]
 mod marginal_tests {
     use super::*;
-    use candle_core::{Device, Var};
+    use candle_core::{DType, Device, Var};
+
+    #[test]
+    fn type_entropy_is_log_k_when_uniform_and_zero_when_certain() {
+        let dev = Device::Cpu;
+        let uniform = Tensor::zeros((2, 4, 3), DType::F32, &dev).unwrap();
+        let h = mean_type_entropy(&uniform)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!((h - 3f32.ln()).abs() < 1e-5, "{h}");
+        let certain = Tensor::new(&[[[40f32, 0., 0.], [0., 0., 40.]]], &dev).unwrap();
+        let h = mean_type_entropy(&certain)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(h.abs() < 1e-5, "{h}");
+    }
 
     #[test]
     fn the_marginal_kl_is_zero_at_the_prior_and_penalises_collapse() {

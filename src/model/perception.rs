@@ -140,6 +140,21 @@ impl Conv {
     }
 }
 
+impl Conv {
+    /// `leaky_relu(self.forward(x))` in one op, for inference (no backward).
+    pub fn forward_leaky_inference(&self, x: &Tensor) -> Result<Tensor> {
+        conv::conv_leaky_inference(
+            x,
+            &self.weight,
+            &self.bias,
+            self.stride,
+            self.padding,
+            self.transposed,
+            LEAKY_SLOPE as f32,
+        )
+    }
+}
+
 impl Module for Conv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if self.transposed {
@@ -235,7 +250,7 @@ impl ConvBlock {
             self.norm.forward_leaky(&self.conv.forward(x)?, true)
         } else {
             match &self.frozen {
-                Some(conv) => leaky_relu(&conv.forward(x)?),
+                Some(conv) => conv.forward_leaky_inference(x),
                 None => leaky_relu(&self.folded()?.forward(x)?),
             }
         }

@@ -24,7 +24,9 @@ use crate::model::checkpoint::{self, safetensors_bytes, CheckpointConfig};
 use crate::model::discovery::{
     infer_graphs, sample, CausalConfig, CausalModel, CausalSection, Variant,
 };
-use crate::model::dynamics::{gaussian_nll, gumbel_softmax, kl_to_prior, marginal_kl, EdgeGraph};
+use crate::model::dynamics::{
+    gaussian_nll, gumbel_softmax, kl_to_prior, marginal_kl, mean_type_entropy, EdgeGraph,
+};
 use crate::model::graph::{one_hot, seeded_linear_init, Topology};
 use crate::model::tracks::{frames_tensor, Track};
 use crate::stats::{best_names, ParamCalibration};
@@ -65,6 +67,10 @@ pub struct DynamicsTrainOptions {
     /// [`marginal_kl`]); 0 turns it off.
     #[serde(default)]
     pub marginal_kl_weight: f64,
+    /// Weight of the mean per-pair entropy of the edge-type posterior (see
+    /// [`mean_type_entropy`]); 0 turns it off.
+    #[serde(default)]
+    pub type_entropy_weight: f64,
     pub valid_every: usize,
     pub checkpoint_every: usize,
 }
@@ -363,6 +369,10 @@ impl DynamicsRun {
                 let m = marginal_kl(&post.logits, &cfg.prior)?;
                 loss = (loss + (m * o.marginal_kl_weight)?)?;
             }
+            if o.type_entropy_weight > 0.0 {
+                let h = mean_type_entropy(&post.logits)?;
+                loss = (loss + (h * o.type_entropy_weight)?)?;
+            }
         }
         Ok((loss, nll_value))
     }
@@ -622,6 +632,7 @@ mod tests {
             kl_weight: 0.0,
             param_warmup: 0,
             marginal_kl_weight: 0.0,
+            type_entropy_weight: 0.0,
             max_observed: None,
             valid_every: 0,
             checkpoint_every: 0,

@@ -46,6 +46,34 @@ pub struct PerceptionTrainOptions {
     /// How source and target frames are paired.
     #[serde(default)]
     pub pairs: Pairing,
+    /// Broader Gaussian heatmaps early in training (see [`InvStdWarmup`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inv_std_warmup: Option<InvStdWarmup>,
+}
+
+/// A schedule for the heatmaps' `inv_std`: it starts at `start` at step `from_step` and grows
+/// geometrically to the architecture's value over `steps` steps, then stays there.
+///
+/// Why: a keypoint whose Gaussian overlaps no ball changes nothing in the reconstruction, so it
+/// gets no gradient and stays where it is (a "dead" keypoint, typically at the image centre).
+/// A broad Gaussian reaches the balls nearby, so moving towards an uncovered ball lowers the
+/// loss; narrowing it afterwards gives the sharp keypoints of the final model.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct InvStdWarmup {
+    pub start: f64,
+    pub from_step: usize,
+    pub steps: usize,
+}
+
+impl InvStdWarmup {
+    /// The `inv_std` to train step `step` with, for the final value `target`.
+    pub fn at(&self, step: usize, target: f64) -> f64 {
+        if self.steps == 0 || step >= self.from_step + self.steps {
+            return target;
+        }
+        let t = step.saturating_sub(self.from_step) as f64 / self.steps as f64;
+        self.start * (target / self.start).powf(t)
+    }
 }
 
 /// How a training pair is drawn.
@@ -323,6 +351,11 @@ impl PerceptionRun {
                 break;
             }
             let step = self.adam.step;
+            let target_inv_std = self.options.architecture.inv_std;
+            self.model.config.inv_std = self
+                .options
+                .inv_std_warmup
+                .map_or(target_inv_std, |w| w.at(step, target_inv_std));
             let mut rng = ChaCha8Rng::seed_from_u64(
                 self.options
                     .seed
@@ -364,6 +397,7 @@ impl PerceptionRun {
                 clock.restart();
             }
         }
+        self.model.config.inv_std = self.options.architecture.inv_std;
         self.save(&summary)?;
         Ok(summary)
     }
@@ -420,6 +454,22 @@ pub fn fixed_pairs(bank: &FrameBank, n: usize, seed: u64, pairing: Pairing) -> V
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn inv_std_warmup_grows_geometrically_to_the_target() {
+        let w = InvStdWarmup {
+            start: 2.5,
+            from_step: 100,
+            steps: 200,
+        };
+        assert_eq!(w.at(0, 10.0), 2.5);
+        assert_eq!(w.at(100, 10.0), 2.5);
+        assert!((w.at(200, 10.0) - 5.0).abs() < 1e-12);
+        assert_eq!(w.at(300, 10.0), 10.0);
+        assert_eq!(w.at(10_000, 10.0), 10.0);
+        let none = InvStdWarmup { steps: 0, ..w };
+        assert_eq!(none.at(150, 10.0), 10.0);
+    }
 
     #[test]
     fn same_episode_pairs_stay_within_one_episode() {
