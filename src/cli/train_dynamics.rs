@@ -102,6 +102,11 @@ pub struct TrainDynamicsArgs {
     /// (and a small --kl-weight) it rewards confident, diverse edge types (0: off).
     #[arg(long, default_value_t = 0.0)]
     pub type_entropy: f64,
+    /// Diagnostic probe (not discovery): add this weight times the cross-entropy between the
+    /// edge-type logits and the training tracks' true relations, to measure whether the
+    /// inference module can separate them at all (0: off).
+    #[arg(long, default_value_t = 0.0)]
+    pub supervise_types: f64,
     /// Validate every this many steps.
     #[arg(long, default_value_t = 200)]
     pub valid_every: usize,
@@ -268,6 +273,9 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
             architecture.dynamics.edge_types = prior.len();
             architecture.prior = prior;
         }
+        if args.supervise_types > 0.0 && architecture.prior.len() != 3 {
+            bail!("--supervise-types needs the three edge types none, spring, rod");
+        }
         let options = DynamicsTrainOptions {
             architecture,
             variant: args.variant,
@@ -283,6 +291,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
             param_warmup: args.param_warmup,
             marginal_kl_weight: args.marginal_kl,
             type_entropy_weight: args.type_entropy,
+            supervise_types_weight: args.supervise_types,
             valid_every: args.valid_every,
             checkpoint_every: args.checkpoint_every,
         };

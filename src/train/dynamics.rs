@@ -71,6 +71,12 @@ pub struct DynamicsTrainOptions {
     /// [`mean_type_entropy`]); 0 turns it off.
     #[serde(default)]
     pub type_entropy_weight: f64,
+    /// Diagnostic probe, not unsupervised discovery: weight of a cross-entropy between the
+    /// edge-type logits and the true relations of the training tracks (type k = relation k:
+    /// none, spring, rod). It measures whether the inference module can tell the relations
+    /// apart from its inputs at all; 0 (the default) turns it off.
+    #[serde(default)]
+    pub supervise_types_weight: f64,
     pub valid_every: usize,
     pub checkpoint_every: usize,
 }
@@ -280,8 +286,18 @@ impl DynamicsRun {
             .map_or(shortest, |m| m.clamp(min_obs, shortest));
         let observed = rng.random_range(min_obs..=longest);
         let mut parts: [Vec<Tensor>; 5] = Default::default();
+        let (mut labels, mut known) = (Vec::new(), Vec::new());
         for _ in 0..o.batch {
             let track = group[rng.random_range(0..group.len())];
+            if o.supervise_types_weight > 0.0 {
+                let pairs = track.num_nodes() * track.num_nodes().saturating_sub(1) / 2;
+                let truth = track.truth.as_ref().map(|t| t.pairs.as_slice());
+                for p in 0..pairs {
+                    let kind = truth.and_then(|t| t.get(p).copied().flatten());
+                    labels.push(kind.map_or(0, |(k, _)| k.code() as u32));
+                    known.push(if kind.is_some() { 1f32 } else { 0.0 });
+                }
+            }
             let t = track.num_frames();
             let s_obs = rng.random_range(0..=t - observed);
             let s_dyn = rng.random_range(0..=t - span);
@@ -299,7 +315,17 @@ impl DynamicsRun {
             )?);
         }
         let [a, b, c, d, e] = parts.map(|p| Tensor::cat(&p, 0));
+        let type_labels = if labels.is_empty() {
+            None
+        } else {
+            let shape = (o.batch, labels.len() / o.batch);
+            Some((
+                Tensor::from_vec(labels, shape, device)?,
+                Tensor::from_vec(known, shape, device)?,
+            ))
+        };
         Ok(Batch {
+            type_labels,
             rollout,
             observed: a?,
             observed_actions: b?,
@@ -368,6 +394,15 @@ impl DynamicsRun {
             if o.marginal_kl_weight > 0.0 {
                 let m = marginal_kl(&post.logits, &cfg.prior)?;
                 loss = (loss + (m * o.marginal_kl_weight)?)?;
+            }
+            if let (Some((labels, known)), true) =
+                (&batch.type_labels, o.supervise_types_weight > 0.0)
+            {
+                let log_q = candle_nn::ops::log_softmax(&post.logits, candle_core::D::Minus1)?;
+                let picked = log_q.gather(&labels.unsqueeze(2)?, 2)?.squeeze(2)?;
+                let ce = ((picked * known)?.sum_all()?.neg()?
+                    / known.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64)?;
+                loss = (loss + (ce * o.supervise_types_weight)?)?;
             }
             if o.type_entropy_weight > 0.0 {
                 let h = mean_type_entropy(&post.logits)?;
@@ -599,6 +634,9 @@ pub fn name_and_calibrate(
 }
 
 struct Batch {
+    /// For the supervised probe: per pair the true relation `[B, P]` (u32) and whether it is
+    /// known `[B, P]` (f32 0/1).
+    type_labels: Option<(Tensor, Tensor)>,
     rollout: usize,
     observed: Tensor,
     observed_actions: Tensor,
@@ -633,6 +671,7 @@ mod tests {
             param_warmup: 0,
             marginal_kl_weight: 0.0,
             type_entropy_weight: 0.0,
+            supervise_types_weight: 0.0,
             max_observed: None,
             valid_every: 0,
             checkpoint_every: 0,
@@ -672,5 +711,71 @@ mod tests {
             reached > 10,
             "only {reached} inference tensors got a gradient"
         );
+    }
+
+    /// The supervised probe's labels are the true relation codes of the batch's tracks, in
+    /// the posterior's pair order, and its cross-entropy moves the loss.
+    #[test]
+    fn the_supervised_probe_labels_follow_the_true_relations() {
+        let dev = Device::Cpu;
+        let mut architecture = CausalConfig::ball();
+        architecture.inference.hidden = 8;
+        architecture.dynamics.hidden = 8;
+        let options = |w: f64| DynamicsTrainOptions {
+            architecture: architecture.clone(),
+            variant: Variant::Full,
+            steps: 1,
+            batch: 2,
+            lr: 1e-3,
+            seed: 0,
+            min_observed: 12,
+            rollout: 2,
+            curriculum_every: 0,
+            kl_weight: 0.0,
+            param_warmup: 0,
+            marginal_kl_weight: 0.0,
+            type_entropy_weight: 0.0,
+            supervise_types_weight: w,
+            max_observed: None,
+            valid_every: 0,
+            checkpoint_every: 0,
+        };
+        let cfg = MultiBodyConfig {
+            num_balls: 4,
+            num_frames: 30,
+            ..Default::default()
+        };
+        let ep: Episode = simulate(&cfg, 2).unwrap();
+        let track = Track::ground_truth("0".into(), &ep);
+        let truth: Vec<u32> = track
+            .truth
+            .as_ref()
+            .unwrap()
+            .pairs
+            .iter()
+            .map(|p| p.unwrap().0.code() as u32)
+            .collect();
+        let topology = Topology::new(4, &dev).unwrap();
+        let mut losses = Vec::new();
+        for w in [0.0, 100.0] {
+            let dir = tempfile::tempdir().unwrap();
+            let run = DynamicsRun::new(dir.path(), options(w), &dev).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            let batch = run.batch(&[&track], 2, &mut rng, &dev).unwrap();
+            match &batch.type_labels {
+                None => assert_eq!(w, 0.0),
+                Some((labels, known)) => {
+                    let labels = labels.to_vec2::<u32>().unwrap();
+                    assert_eq!(labels, vec![truth.clone(), truth.clone()]);
+                    let known = known.to_vec2::<f32>().unwrap();
+                    assert!(known.iter().flatten().all(|&k| k == 1.0));
+                }
+            }
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            let (loss, _) = run.loss(&topology, &batch, false, &mut rng).unwrap();
+            losses.push(loss.to_scalar::<f32>().unwrap());
+        }
+        // Same seed, same weights: only the probe's term differs (cross-entropy > 0).
+        assert!(losses[1] > losses[0] + 1.0, "{losses:?}");
     }
 }
