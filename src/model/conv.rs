@@ -807,17 +807,24 @@ fn conv_forward(g: &Geom, z: &[f32], w: &[f32], bias: Option<&[f32]>, tile: usiz
                         Mat::new(w, 1, k),
                         par,
                     );
-                    for c in 0..g.co {
-                        let bv = bias.map_or(0.0, |b| b[c]);
-                        let dst = &mut yb[c * npix + p0..][..n];
-                        for (d, v) in dst.iter_mut().zip(yt[c..].iter().step_by(g.co)) {
-                            *d = v + bv;
-                        }
-                    }
+                    write_tile(yb, yt, g.co, npix, p0, bias);
                 }
             },
         );
     y
+}
+
+/// Writes a compact transposed output tile `yt: [n x co]` (pixels `p0..p0 + n`) into one
+/// item's `yb: [co, npix]`, adding the bias.
+fn write_tile(yb: &mut [f32], yt: &[f32], co: usize, npix: usize, p0: usize, bias: Option<&[f32]>) {
+    let n = yt.len() / co;
+    for c in 0..co {
+        let bv = bias.map_or(0.0, |b| b[c]);
+        let dst = &mut yb[c * npix + p0..][..n];
+        for (d, v) in dst.iter_mut().zip(yt[c..].iter().step_by(co)) {
+            *d = v + bv;
+        }
+    }
 }
 
 /// [`conv_forward`] for fewer batch items than threads (batch-1 detection): the pixel tiles of
@@ -837,7 +844,7 @@ fn conv_forward_few_items(
     let mut y = vec![0f32; g.b * g.y_item()];
     let parts: Vec<(usize, usize)> = tiles(npix, tile).collect();
     for (yb, zb) in y.chunks_mut(g.y_item()).zip(z.chunks(g.z_item())) {
-        let done: Vec<(usize, usize, Vec<f32>)> = parts
+        let done: Vec<(usize, Vec<f32>)> = parts
             .par_iter()
             .map_init(
                 || vec![0f32; k * tile],
@@ -853,18 +860,12 @@ fn conv_forward_few_items(
                         Mat::new(w, 1, k),
                         Parallelism::None,
                     );
-                    (p0, n, yt)
+                    (p0, yt)
                 },
             )
             .collect();
-        for (p0, n, yt) in done {
-            for c in 0..g.co {
-                let bv = bias.map_or(0.0, |b| b[c]);
-                let dst = &mut yb[c * npix + p0..][..n];
-                for (d, v) in dst.iter_mut().zip(yt[c..].iter().step_by(g.co)) {
-                    *d = v + bv;
-                }
-            }
+        for (p0, yt) in done {
+            write_tile(yb, &yt, g.co, npix, p0, bias);
         }
     }
     y
