@@ -225,6 +225,8 @@ pub fn perception_bench(repeats: usize) -> anyhow::Result<Vec<PerceptionBench>> 
         valid_pairs: 0,
         pairs: Default::default(),
         inv_std_warmup: None,
+        consistency: 0.0,
+        revive_dead: false,
     };
     let dir = tempfile::tempdir()?;
     let mut run = PerceptionRun::new(dir.path(), options, &device)?;

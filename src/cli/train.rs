@@ -87,6 +87,18 @@ pub struct TrainPerceptionArgs {
     /// still get a gradient). With --resume, the schedule starts at the resumed step.
     #[arg(long, value_name = "START,STEPS", value_parser = parse_inv_std_warmup)]
     pub inv_std_warmup: Option<(f64, usize)>,
+    /// Weight of a temporal keypoint-consistency term added to the reference loss: half of
+    /// each batch's targets are the frame after another item's target, and the keypoints of
+    /// the two are pulled together (so that a keypoint follows one ball instead of hopping
+    /// between look-alikes). 0 trains with the reference loss alone. With --resume, replaces
+    /// the run's weight.
+    #[arg(long)]
+    pub consistency: Option<f64>,
+    /// At every validation, restart each dead keypoint (one that stays at one spot over the
+    /// validation frames) as a perturbed copy of the live keypoint that hops most, so that it
+    /// can take over one of the objects that keypoint covers. With --resume, switches it on.
+    #[arg(long)]
+    pub revive_dead: bool,
     /// Continue the run saved in --out (its options are kept; --steps may extend it).
     #[arg(long)]
     pub resume: bool,
@@ -187,6 +199,14 @@ impl TrainObserver for Observer {
             self.error.get_or_insert(e);
         }
     }
+
+    fn on_note(&mut self, line: &str) {
+        if self.bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            self.bar.println(line);
+        }
+    }
 }
 
 fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
@@ -201,6 +221,12 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
                 from_step: run.adam.step,
                 steps,
             });
+        }
+        if let Some(w) = args.consistency {
+            run.options.consistency = w;
+        }
+        if args.revive_dead {
+            run.options.revive_dead = true;
         }
         // Every command that shaped the weights stays on record.
         let resumed = run
@@ -256,6 +282,8 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
                 from_step: 0,
                 steps,
             }),
+            consistency: args.consistency.unwrap_or(0.0),
+            revive_dead: args.revive_dead,
         };
         let mut run = PerceptionRun::new(&args.out, options, &device)?;
         run.record.insert(

@@ -49,6 +49,13 @@ pub struct PerceptionTrainOptions {
     /// Broader Gaussian heatmaps early in training (see [`InvStdWarmup`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub inv_std_warmup: Option<InvStdWarmup>,
+    /// Weight of the temporal keypoint-consistency term (0: the reference loss alone; see
+    /// [`consistency_loss`]).
+    #[serde(default)]
+    pub consistency: f64,
+    /// Restart dead keypoints at every validation (see [`PerceptionRun::revive_dead_keypoints`]).
+    #[serde(default)]
+    pub revive_dead: bool,
 }
 
 /// A schedule for the heatmaps' `inv_std`: it starts at `start` at step `from_step` and grows
@@ -120,6 +127,71 @@ pub trait TrainObserver {
     fn on_step(&mut self, _step: usize, _total: usize, _loss: f64) {}
     /// After every validation, with the model to inspect.
     fn on_validation(&mut self, _step: usize, _valid_loss: f64, _model: &Transporter) {}
+    /// A line worth telling the user (a restarted keypoint, ...).
+    fn on_note(&mut self, _line: &str) {}
+}
+
+/// How each keypoint behaves over probe pairs of neighbouring frames (evaluation mode).
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeypointUsage {
+    /// Per keypoint, the root-mean-square deviation of its position from its mean over the
+    /// probe frames (normalised units; a keypoint that never leaves one spot is near 0).
+    pub spread: Vec<f64>,
+    /// Per keypoint, the mean squared jump between neighbouring frames (hops between objects
+    /// make it large).
+    pub hops: Vec<f64>,
+}
+
+/// Below this spread a keypoint counts as dead: the balls of the Ball world range over most
+/// of the image (spread ~0.3-0.5), a dead keypoint sits at the image centre (~0.01-0.03).
+pub const DEAD_SPREAD: f64 = 0.1;
+
+impl KeypointUsage {
+    /// From keypoints `[2P, K, 2]` of P (frame, next frame) pairs, interleaved.
+    pub fn measure(keypoints: &Tensor) -> candle_core::Result<Self> {
+        let (n, k, _) = keypoints.dims3()?;
+        let kp: Vec<Vec<Vec<f32>>> = keypoints.to_vec3()?;
+        let mut spread = vec![0.0; k];
+        let mut hops = vec![0.0; k];
+        for j in 0..k {
+            let mean = |c: usize| kp.iter().map(|f| f[j][c] as f64).sum::<f64>() / n as f64;
+            let (mx, my) = (mean(0), mean(1));
+            let var = kp
+                .iter()
+                .map(|f| (f[j][0] as f64 - mx).powi(2) + (f[j][1] as f64 - my).powi(2))
+                .sum::<f64>()
+                / n as f64;
+            spread[j] = var.sqrt();
+            let pairs = n / 2;
+            hops[j] = (0..pairs)
+                .map(|p| {
+                    let (a, b) = (&kp[2 * p][j], &kp[2 * p + 1][j]);
+                    ((a[0] - b[0]) as f64).powi(2) + ((a[1] - b[1]) as f64).powi(2)
+                })
+                .sum::<f64>()
+                / pairs.max(1) as f64;
+        }
+        Ok(KeypointUsage { spread, hops })
+    }
+
+    /// `(dead, donor)` pairs: each dead keypoint with the live keypoint to restart it from,
+    /// live keypoints taken in order of most hops (the one most likely covering two objects).
+    pub fn restarts(&self) -> Vec<(usize, usize)> {
+        let dead: Vec<usize> = (0..self.spread.len())
+            .filter(|&j| self.spread[j] < DEAD_SPREAD)
+            .collect();
+        let mut live: Vec<usize> = (0..self.spread.len())
+            .filter(|&j| self.spread[j] >= DEAD_SPREAD)
+            .collect();
+        live.sort_by(|&a, &b| self.hops[b].total_cmp(&self.hops[a]));
+        if live.is_empty() {
+            return Vec::new();
+        }
+        dead.iter()
+            .enumerate()
+            .map(|(i, &d)| (d, live[i % live.len()]))
+            .collect()
+    }
 }
 
 /// Parameters that receive gradients (BatchNorm running statistics do not).
@@ -318,6 +390,90 @@ impl PerceptionRun {
         Ok(total / pairs.len().max(1) as f64)
     }
 
+    /// Restarts every dead keypoint (spread under [`DEAD_SPREAD`] over 64 probe pairs of the
+    /// validation frames) as a perturbed copy of a live one: its row of the 1x1 heatmap head
+    /// takes the donor's weights and bias plus 5% noise. Returns one line per restart, and
+    /// keeps them in the run's record.
+    ///
+    /// Why: a dead keypoint's Gaussian covers no object, so the reconstruction gives it no
+    /// gradient and it stays dead for good (a dead cluster in k-means, a dead code in a
+    /// VQ-VAE). The copy starts on the donor's objects; the two then compete for them, and the
+    /// uncovered object a hopping donor leaves behind pulls one of them over.
+    pub fn revive_dead_keypoints(
+        &mut self,
+        bank: &FrameBank,
+        device: &Device,
+    ) -> Result<Vec<String>> {
+        let e = |e: candle_core::Error| Error::invalid(format!("keypoint restart: {e}"));
+        let mut rng = ChaCha8Rng::seed_from_u64(self.options.seed ^ 0xDEAD ^ self.adam.step as u64);
+        let mut ids = Vec::with_capacity(128);
+        for _ in 0..64 {
+            let (start, len) = bank.episodes[rng.random_range(0..bank.episodes.len())];
+            if len < 2 {
+                continue;
+            }
+            let f = start + rng.random_range(0..len - 1);
+            ids.extend([f, f + 1]);
+        }
+        if ids.is_empty() {
+            return Ok(Vec::new());
+        }
+        let mut keypoints = Vec::new();
+        for chunk in ids.chunks(32) {
+            let x = bank.batch(chunk, device).map_err(e)?;
+            keypoints.push(
+                self.model
+                    .keypoint_predictor
+                    .keypoints_and_softmax(&x, false)
+                    .map_err(e)?
+                    .0,
+            );
+        }
+        let keypoints = Tensor::cat(&keypoints, 0).map_err(e)?;
+        let usage = KeypointUsage::measure(&keypoints).map_err(e)?;
+        let restarts = usage.restarts();
+        if restarts.is_empty() {
+            return Ok(Vec::new());
+        }
+        let data = self.varmap.data().lock().expect("var map lock");
+        let head = |what: &str| {
+            data.get(&format!("keypoint_predictor.model.15.{what}"))
+                .cloned()
+                .ok_or_else(|| Error::invalid(format!("keypoint restart: no head {what}")))
+        };
+        let (weight, bias) = (head("weight")?, head("bias")?);
+        let mut w: Vec<Vec<f32>> = weight
+            .as_tensor()
+            .flatten_from(1)
+            .map_err(e)?
+            .to_vec2()
+            .map_err(e)?;
+        let mut b: Vec<f32> = bias.as_tensor().to_vec1().map_err(e)?;
+        restart_head_rows(&mut w, &mut b, &restarts, &mut rng);
+        let mut lines = Vec::new();
+        for &(dead, donor) in &restarts {
+            lines.push(format!(
+                "step {}: keypoint {dead} was dead (spread {:.3}); restarted from keypoint {donor} (spread {:.3}, hops {:.4})",
+                self.adam.step, usage.spread[dead], usage.spread[donor], usage.hops[donor]
+            ));
+        }
+        let flat: Vec<f32> = w.into_iter().flatten().collect();
+        weight
+            .set(&Tensor::from_vec(flat, weight.shape(), device).map_err(e)?)
+            .map_err(e)?;
+        bias.set(&Tensor::from_vec(b, bias.shape(), device).map_err(e)?)
+            .map_err(e)?;
+        drop(data);
+        let list = self
+            .record
+            .entry("keypoint_restarts")
+            .or_insert_with(|| serde_json::json!([]));
+        if let Some(list) = list.as_array_mut() {
+            list.extend(lines.iter().map(|l| serde_json::Value::from(l.as_str())));
+        }
+        Ok(lines)
+    }
+
     /// Trains until `options.steps`, `Ctrl-C`, or an error; checkpoints as configured.
     pub fn train(
         &mut self,
@@ -328,6 +484,18 @@ impl PerceptionRun {
     ) -> Result<RunSummary> {
         if train.is_empty() {
             return Err(Error::invalid("no training frames"));
+        }
+        let c = self.options.consistency;
+        if !(c.is_finite() && c >= 0.0) {
+            return Err(Error::invalid(format!(
+                "the consistency weight must be a non-negative number, not {c}"
+            )));
+        }
+        if c > 0.0 && self.options.batch % 2 != 0 {
+            return Err(Error::invalid(format!(
+                "the consistency term pairs batch items: the batch must be even, not {}",
+                self.options.batch
+            )));
         }
         let e = |e: candle_core::Error| Error::invalid(format!("training step: {e}"));
         let valid_pairs = fixed_pairs(
@@ -362,18 +530,31 @@ impl PerceptionRun {
                     .wrapping_mul(0x9E37_79B9)
                     .wrapping_add(step as u64),
             );
-            let (src, tgt): (Vec<usize>, Vec<usize>) = (0..self.options.batch)
+            let (mut src, mut tgt): (Vec<usize>, Vec<usize>) = (0..self.options.batch)
                 .map(|_| self.options.pairs.draw(train, &mut rng))
                 .unzip();
+            let consistency = self.options.consistency;
+            if consistency > 0.0 {
+                pair_neighbouring_targets(train, &mut src, &mut tgt, self.options.pairs, &mut rng);
+            }
             let (s, t) = (
                 train.batch(&src, device).map_err(e)?,
                 train.batch(&tgt, device).map_err(e)?,
             );
             let rec = self.model.reconstruct(&s, &t, true).map_err(e)?;
-            let loss = Transporter::loss(&rec.output, &t).map_err(e)?;
-            let grads = loss.backward().map_err(e)?;
+            let reconstruction = Transporter::loss(&rec.output, &t).map_err(e)?;
+            let total = if consistency > 0.0 {
+                (&reconstruction
+                    + (consistency_loss(&rec.target_keypoints).map_err(e)? * consistency)
+                        .map_err(e)?)
+                .map_err(e)?
+            } else {
+                reconstruction.clone()
+            };
+            let grads = total.backward().map_err(e)?;
             self.adam.step(&grads).map_err(e)?;
-            let loss = loss.to_scalar::<f32>().map_err(e)? as f64;
+            // The reported loss is the reference's, comparable with the validation loss.
+            let loss = reconstruction.to_scalar::<f32>().map_err(e)? as f64;
             if !loss.is_finite() {
                 return Err(Error::invalid(format!(
                     "training diverged at step {step}: loss {loss}"
@@ -384,11 +565,17 @@ impl PerceptionRun {
             summary.train_secs += clock.tick();
             observer.on_step(self.adam.step, self.options.steps, loss);
             let done = self.adam.step == self.options.steps;
-            let every = |n: usize| n > 0 && self.adam.step.is_multiple_of(n);
+            let at = self.adam.step;
+            let every = |n: usize| n > 0 && at.is_multiple_of(n);
             if (every(self.options.valid_every) || done) && !valid_pairs.is_empty() {
                 let v = self.validation_loss(valid, &valid_pairs, device)?;
                 summary.last_valid_loss = Some(v);
                 observer.on_validation(self.adam.step, v, &self.model);
+                if self.options.revive_dead && !done {
+                    for line in self.revive_dead_keypoints(valid, device)? {
+                        observer.on_note(&line);
+                    }
+                }
                 clock.restart();
             }
             if every(self.options.checkpoint_every) || since_save.elapsed().as_secs() > 600 {
@@ -437,6 +624,65 @@ fn seeded_init(varmap: &VarMap, seed: u64) -> Result<()> {
     Ok(())
 }
 
+/// Copies row `donor` of the heatmap head (`weight` rows, `bias`) into row `dead` for each
+/// `(dead, donor)`, with uniform noise of 5% of the row's RMS so that the two can diverge.
+pub fn restart_head_rows(
+    weight: &mut [Vec<f32>],
+    bias: &mut [f32],
+    restarts: &[(usize, usize)],
+    rng: &mut impl Rng,
+) {
+    for &(dead, donor) in restarts {
+        let row = weight[donor].clone();
+        let scale = (row.iter().map(|v| v * v).sum::<f32>() / row.len().max(1) as f32).sqrt();
+        weight[dead] = row
+            .iter()
+            .map(|v| v + 0.05 * scale * rng.random_range(-1.0f32..1.0))
+            .collect();
+        bias[dead] = bias[donor];
+    }
+}
+
+/// Mean squared distance between the keypoints of consecutive batch items `2i` and `2i + 1`
+/// (`[B, K, 2]`, B even), whose targets are neighbouring frames of one episode.
+///
+/// Why: the reconstruction loss only asks that every moving object be covered by *some*
+/// keypoint in each frame, so a keypoint may hop between similar-looking balls from frame to
+/// frame at no cost, and keypoint-to-ball tracking fails. Between neighbouring frames a ball
+/// moves a few hundredths of the image, while a hop to another ball moves a keypoint by tenths:
+/// this term makes hops expensive and leaves true motion almost free.
+pub fn consistency_loss(keypoints: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, k, c) = keypoints.dims3()?;
+    let paired = keypoints.reshape((b / 2, 2, k, c))?;
+    let diff = (paired.narrow(1, 0, 1)? - paired.narrow(1, 1, 1)?)?;
+    diff.sqr()?.mean_all()
+}
+
+/// Makes the target of every odd batch item the frame after (or, at an episode's end, before)
+/// the target of the item before it, for [`consistency_loss`]. With same-episode pairing the
+/// odd item's source is redrawn from that episode.
+pub fn pair_neighbouring_targets(
+    bank: &FrameBank,
+    src: &mut [usize],
+    tgt: &mut [usize],
+    pairing: Pairing,
+    rng: &mut impl Rng,
+) {
+    for i in (1..tgt.len()).step_by(2) {
+        let frame = tgt[i - 1];
+        let e = bank.episodes.partition_point(|&(start, _)| start <= frame) - 1;
+        let (start, len) = bank.episodes[e];
+        tgt[i] = if frame + 1 < start + len {
+            frame + 1
+        } else {
+            frame.saturating_sub(1).max(start)
+        };
+        if pairing == Pairing::SameEpisode {
+            src[i] = start + rng.random_range(0..len);
+        }
+    }
+}
+
 fn random_frame(bank: &FrameBank, rng: &mut impl Rng) -> usize {
     let (start, len) = bank.episodes[rng.random_range(0..bank.episodes.len())];
     start + rng.random_range(0..len)
@@ -469,6 +715,141 @@ mod tests {
         assert_eq!(w.at(10_000, 10.0), 10.0);
         let none = InvStdWarmup { steps: 0, ..w };
         assert_eq!(none.at(150, 10.0), 10.0);
+    }
+
+    #[test]
+    fn neighbouring_targets_stay_in_their_episode_and_differ_by_one_frame() {
+        let bank = FrameBank {
+            size: 1,
+            frames: vec![vec![0; 3]; 10],
+            episodes: vec![(0, 3), (3, 7)],
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let episode = |i: usize| usize::from(i >= 3);
+        for pairing in [Pairing::Any, Pairing::SameEpisode] {
+            for _ in 0..100 {
+                let (mut src, mut tgt): (Vec<usize>, Vec<usize>) =
+                    (0..6).map(|_| pairing.draw(&bank, &mut rng)).unzip();
+                pair_neighbouring_targets(&bank, &mut src, &mut tgt, pairing, &mut rng);
+                for i in (1..6).step_by(2) {
+                    assert_eq!(tgt[i].abs_diff(tgt[i - 1]), 1, "{tgt:?}");
+                    assert_eq!(episode(tgt[i]), episode(tgt[i - 1]));
+                    if pairing == Pairing::SameEpisode {
+                        assert_eq!(episode(src[i]), episode(tgt[i]));
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn dead_keypoints_are_restarted_from_the_most_hopping_live_one() {
+        let dev = Device::Cpu;
+        // Three keypoints over 3 pairs: 0 tracks smoothly, 1 hops, 2 sits at the centre.
+        let frames: [[[f32; 2]; 3]; 6] = [
+            [[-0.5, -0.5], [0.6, 0.6], [0.0, 0.01]],
+            [[-0.48, -0.5], [-0.6, 0.2], [0.0, 0.0]],
+            [[0.1, 0.3], [0.5, -0.5], [0.01, 0.0]],
+            [[0.12, 0.3], [0.0, 0.7], [0.0, 0.0]],
+            [[0.5, 0.6], [-0.4, -0.4], [0.0, 0.0]],
+            [[0.5, 0.62], [0.4, 0.5], [0.0, 0.01]],
+        ];
+        let kp = Tensor::new(&frames, &dev).unwrap();
+        let usage = KeypointUsage::measure(&kp).unwrap();
+        assert!(usage.spread[2] < DEAD_SPREAD && usage.spread[0] > DEAD_SPREAD);
+        assert!(usage.hops[1] > 10.0 * usage.hops[0], "{usage:?}");
+        assert_eq!(usage.restarts(), vec![(2, 1)]);
+        let all_alive = KeypointUsage {
+            spread: vec![0.3, 0.4],
+            hops: vec![0.1, 0.2],
+        };
+        assert!(all_alive.restarts().is_empty());
+    }
+
+    #[test]
+    fn a_restarted_head_row_is_a_perturbed_copy_of_its_donor() {
+        let mut w = vec![vec![0.0f32; 4], vec![1.0, -2.0, 0.5, 3.0], vec![9.0; 4]];
+        let mut b = vec![0.0f32, 0.7, -1.0];
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        restart_head_rows(&mut w, &mut b, &[(0, 1)], &mut rng);
+        let rms = (14.25f32 / 4.0).sqrt();
+        assert!(w[0] != w[1], "no noise: the copy could never diverge");
+        for (a, d) in w[0].iter().zip(&w[1]) {
+            assert!((a - d).abs() <= 0.05 * rms + 1e-6, "{a} vs {d}");
+        }
+        assert_eq!(b[0], 0.7);
+        assert_eq!(w[2], vec![9.0; 4], "a row that was not restarted changed");
+        assert_eq!(b[2], -1.0);
+    }
+
+    #[test]
+    fn without_a_live_keypoint_nothing_is_restarted() {
+        // A freshly initialised network's keypoints barely move: all count as dead, and
+        // there is no donor, so the run's head stays as it is.
+        let dev = Device::Cpu;
+        let options = PerceptionTrainOptions {
+            architecture: PerceptionConfig {
+                num_keypoints: 3,
+                nf: 4,
+                inv_std: 10.0,
+                image_size: 32,
+            },
+            steps: 1,
+            batch: 2,
+            lr: 1e-3,
+            seed: 0,
+            valid_every: 0,
+            checkpoint_every: 0,
+            valid_pairs: 0,
+            pairs: Pairing::Any,
+            inv_std_warmup: None,
+            consistency: 0.0,
+            revive_dead: true,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let mut run = PerceptionRun::new(dir.path(), options, &dev).unwrap();
+        let head = |run: &PerceptionRun| -> Vec<f32> {
+            run.varmap.data().lock().unwrap()["keypoint_predictor.model.15.weight"]
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        let before = head(&run);
+        let bank = FrameBank {
+            size: 32,
+            frames: (0..8u8).map(|f| vec![f * 30; 3 * 32 * 32]).collect(),
+            episodes: vec![(0, 8)],
+        };
+        let lines = run.revive_dead_keypoints(&bank, &dev).unwrap();
+        assert!(lines.is_empty(), "{lines:?}");
+        assert_eq!(head(&run), before);
+        assert!(!run.record.contains_key("keypoint_restarts"));
+    }
+
+    #[test]
+    fn consistency_loss_is_zero_for_still_keypoints_and_grows_with_hops() {
+        let dev = Device::Cpu;
+        // Two pairs of two keypoints: the first pair still, the second hops by (0.3, 0.4).
+        let kp = Tensor::new(
+            &[
+                [[0.1f32, 0.2], [0.5, 0.5]],
+                [[0.1, 0.2], [0.5, 0.5]],
+                [[0.0, 0.0], [0.2, 0.2]],
+                [[0.3, 0.4], [0.2, 0.2]],
+            ],
+            &dev,
+        )
+        .unwrap();
+        let l = consistency_loss(&kp).unwrap().to_scalar::<f32>().unwrap();
+        // Squared differences 0.09 and 0.16 over 2 pairs x 2 keypoints x 2 coordinates.
+        assert!((l - 0.25 / 8.0).abs() < 1e-6, "{l}");
+        let still = consistency_loss(&kp.narrow(0, 0, 2).unwrap())
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(still, 0.0);
     }
 
     #[test]
