@@ -227,6 +227,7 @@ pub fn perception_bench(repeats: usize) -> anyhow::Result<Vec<PerceptionBench>> 
         inv_std_warmup: None,
         consistency: 0.0,
         revive_dead: false,
+        appearance: 0.0,
     };
     let dir = tempfile::tempdir()?;
     let mut run = PerceptionRun::new(dir.path(), options, &device)?;

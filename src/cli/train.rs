@@ -99,6 +99,12 @@ pub struct TrainPerceptionArgs {
     /// can take over one of the objects that keypoint covers. With --resume, switches it on.
     #[arg(long)]
     pub revive_dead: bool,
+    /// Weight of a keypoint-appearance term: source and target are also painted from their
+    /// keypoints alone, one colour per keypoint shared by the batch, so that each keypoint
+    /// keeps to one object (for worlds of uniformly coloured objects such as Ball). 0 trains
+    /// without it. With --resume, replaces the run's weight.
+    #[arg(long)]
+    pub appearance: Option<f64>,
     /// Continue the run saved in --out (its options are kept; --steps may extend it).
     #[arg(long)]
     pub resume: bool,
@@ -228,6 +234,9 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         if args.revive_dead {
             run.options.revive_dead = true;
         }
+        if let Some(w) = args.appearance {
+            run.options.appearance = w;
+        }
         // Every command that shaped the weights stays on record.
         let resumed = run
             .record
@@ -284,6 +293,7 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
             }),
             consistency: args.consistency.unwrap_or(0.0),
             revive_dead: args.revive_dead,
+            appearance: args.appearance.unwrap_or(0.0),
         };
         let mut run = PerceptionRun::new(&args.out, options, &device)?;
         run.record.insert(

@@ -89,6 +89,26 @@ impl PerceptionConfig {
 
 const BN_EPS: f64 = 1e-5;
 const BN_MOMENTUM: f64 = 0.1;
+
+thread_local! {
+    /// The momentum of running-statistics updates made on this thread.
+    static MOMENTUM_NOW: std::cell::Cell<f64> = const { std::cell::Cell::new(BN_MOMENTUM) };
+}
+
+/// Runs `f` with every training-mode BatchNorm on this thread updating its running statistics
+/// at `momentum` instead of 0.1 (`1.0` replaces them with the batch's). Used to re-estimate the
+/// statistics as exact averages over many batches (see
+/// `train::perception::PerceptionRun::recalibrate_batch_norm`).
+pub fn with_batch_norm_momentum<T>(momentum: f64, f: impl FnOnce() -> T) -> T {
+    struct Restore(f64);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            MOMENTUM_NOW.with(|m| m.set(self.0));
+        }
+    }
+    let _restore = Restore(MOMENTUM_NOW.with(|m| m.replace(momentum)));
+    f()
+}
 const LEAKY_SLOPE: f64 = 0.2;
 
 /// `max(x, 0.2 x)`.
@@ -209,8 +229,9 @@ impl Norm {
         }
         let (y, mean, var) =
             norm::batch_norm_leaky_train(x, &self.gamma, &self.beta, BN_EPS, LEAKY_SLOPE)?;
+        let momentum = MOMENTUM_NOW.with(|m| m.get());
         for (running, batch) in [(&self.running_mean, mean), (&self.running_var, var)] {
-            let updated = ((running.as_tensor() * (1.0 - BN_MOMENTUM))? + (batch * BN_MOMENTUM)?)?;
+            let updated = ((running.as_tensor() * (1.0 - momentum))? + (batch * momentum)?)?;
             running.set(&updated)?;
         }
         Ok(y)

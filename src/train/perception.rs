@@ -24,7 +24,7 @@ use crate::error::{Error, Result};
 use crate::model::checkpoint::{
     self, safetensors_bytes, CheckpointConfig, PerceptionSection, PERCEPTION_FILE,
 };
-use crate::model::perception::{PerceptionConfig, Transporter};
+use crate::model::perception::{with_batch_norm_momentum, PerceptionConfig, Transporter};
 
 /// File name of the optimizer state inside a checkpoint folder.
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
@@ -56,6 +56,9 @@ pub struct PerceptionTrainOptions {
     /// Restart dead keypoints at every validation (see [`PerceptionRun::revive_dead_keypoints`]).
     #[serde(default)]
     pub revive_dead: bool,
+    /// Weight of the keypoint-appearance term (0: off; see [`appearance_loss`]).
+    #[serde(default)]
+    pub appearance: f64,
 }
 
 /// A schedule for the heatmaps' `inv_std`: it starts at `start` at step `from_step` and grows
@@ -141,6 +144,9 @@ pub struct KeypointUsage {
     /// make it large).
     pub hops: Vec<f64>,
 }
+
+/// Training batches averaged by [`PerceptionRun::recalibrate_batch_norm`].
+pub const RECALIBRATION_BATCHES: usize = 32;
 
 /// Below this spread a keypoint counts as dead: the balls of the Ball world range over most
 /// of the image (spread ~0.3-0.5), a dead keypoint sits at the image centre (~0.01-0.03).
@@ -474,6 +480,41 @@ impl PerceptionRun {
         Ok(lines)
     }
 
+    /// Re-estimates every BatchNorm's running statistics at the current weights as the exact
+    /// average over [`RECALIBRATION_BATCHES`] training batches (drawn from the run seed and the
+    /// step, so a resumed run gets the same statistics as an uninterrupted one).
+    ///
+    /// Why: training normalises with batch statistics, so the running statistics matter only
+    /// in evaluation mode, and with momentum 0.1 they average the last few dozen steps'
+    /// weights. While the weights still move fast they lag: measured on a fresh Ball run at
+    /// step 1,572, keypoints in evaluation mode scored MSE 0.22 against 0.12 with batch
+    /// statistics, and 0.12 again after this re-estimate; its validation loss jumped between
+    /// 0.02 and 0.07 from one validation to the next. The weights are untouched, so training
+    /// itself is unchanged.
+    pub fn recalibrate_batch_norm(&self, bank: &FrameBank, device: &Device) -> Result<()> {
+        let e = |e: candle_core::Error| Error::invalid(format!("BatchNorm re-estimate: {e}"));
+        if bank.is_empty() {
+            return Ok(());
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            self.options.seed ^ 0xB47C_4A0B ^ (self.adam.step as u64).wrapping_mul(0x9E37_79B9),
+        );
+        for i in 0..RECALIBRATION_BATCHES {
+            let (src, tgt): (Vec<usize>, Vec<usize>) = (0..self.options.batch.max(2))
+                .map(|_| self.options.pairs.draw(bank, &mut rng))
+                .unzip();
+            let (s, t) = (
+                bank.batch(&src, device).map_err(e)?,
+                bank.batch(&tgt, device).map_err(e)?,
+            );
+            with_batch_norm_momentum(1.0 / (i + 1) as f64, || {
+                self.model.reconstruct(&s.detach(), &t.detach(), true)
+            })
+            .map_err(e)?;
+        }
+        Ok(())
+    }
+
     /// Trains until `options.steps`, `Ctrl-C`, or an error; checkpoints as configured.
     pub fn train(
         &mut self,
@@ -513,6 +554,7 @@ impl PerceptionRun {
         };
         let mut since_save = Instant::now();
         let mut clock = super::clock::StepClock::default();
+        let mut recalibrated_at = None;
         while self.adam.step < self.options.steps {
             if crate::interrupt::interrupted() {
                 summary.interrupted = true;
@@ -543,14 +585,18 @@ impl PerceptionRun {
             );
             let rec = self.model.reconstruct(&s, &t, true).map_err(e)?;
             let reconstruction = Transporter::loss(&rec.output, &t).map_err(e)?;
-            let total = if consistency > 0.0 {
-                (&reconstruction
-                    + (consistency_loss(&rec.target_keypoints).map_err(e)? * consistency)
-                        .map_err(e)?)
-                .map_err(e)?
-            } else {
-                reconstruction.clone()
-            };
+            let mut total = reconstruction.clone();
+            if consistency > 0.0 {
+                let c = consistency_loss(&rec.target_keypoints).map_err(e)?;
+                total = (total + (c * consistency).map_err(e)?).map_err(e)?;
+            }
+            if self.options.appearance > 0.0 {
+                let keypoints =
+                    Tensor::cat(&[&rec.source_keypoints, &rec.target_keypoints], 0).map_err(e)?;
+                let images = Tensor::cat(&[&s, &t], 0).map_err(e)?;
+                let a = appearance_loss(&keypoints, &images, self.model.config.inv_std)?;
+                total = (total + (a * self.options.appearance).map_err(e)?).map_err(e)?;
+            }
             let grads = total.backward().map_err(e)?;
             self.adam.step(&grads).map_err(e)?;
             // The reported loss is the reference's, comparable with the validation loss.
@@ -567,7 +613,14 @@ impl PerceptionRun {
             let done = self.adam.step == self.options.steps;
             let at = self.adam.step;
             let every = |n: usize| n > 0 && at.is_multiple_of(n);
-            if (every(self.options.valid_every) || done) && !valid_pairs.is_empty() {
+            let validate = (every(self.options.valid_every) || done) && !valid_pairs.is_empty();
+            let checkpoint =
+                every(self.options.checkpoint_every) || since_save.elapsed().as_secs() > 600;
+            if validate || checkpoint {
+                self.recalibrate_batch_norm(train, device)?;
+                recalibrated_at = Some(self.adam.step);
+            }
+            if validate {
                 let v = self.validation_loss(valid, &valid_pairs, device)?;
                 summary.last_valid_loss = Some(v);
                 observer.on_validation(self.adam.step, v, &self.model);
@@ -578,13 +631,16 @@ impl PerceptionRun {
                 }
                 clock.restart();
             }
-            if every(self.options.checkpoint_every) || since_save.elapsed().as_secs() > 600 {
+            if checkpoint {
                 self.save(&summary)?;
                 since_save = Instant::now();
                 clock.restart();
             }
         }
         self.model.config.inv_std = self.options.architecture.inv_std;
+        if recalibrated_at != Some(self.adam.step) {
+            self.recalibrate_batch_norm(train, device)?;
+        }
         self.save(&summary)?;
         Ok(summary)
     }
@@ -641,6 +697,133 @@ pub fn restart_head_rows(
             .collect();
         bias[dead] = bias[donor];
     }
+}
+
+/// `10 * MSE` of the images `[B, 3, S, S]` painted from their keypoints `[B, K, 2]` alone: a
+/// background colour and one colour per keypoint, shared by the whole batch, blended by each
+/// keypoint's Gaussian (`inv_std`, at image resolution): `bg * (1 - sum_k G_k) + sum_k c_k G_k`.
+/// The colours are the least-squares fit to the batch (closed form, held constant), so the
+/// gradient only moves keypoints.
+///
+/// Why: the Transporter's own loss sums the keypoints' heatmaps and carries features along,
+/// so it cannot tell which keypoint covers which object; a keypoint may follow one ball in one
+/// frame and another in the next. Here keypoint `k` paints one colour in every frame of the
+/// batch (frames of different episodes): it pays for every frame in which it sits on an
+/// object of another colour, so each keypoint settles on one object, as a tracker must. The
+/// objects of the Ball world are uniformly coloured disks; for textured scenes the term is a
+/// weaker hint and is left off.
+pub fn appearance_loss(keypoints: &Tensor, images: &Tensor, inv_std: f64) -> Result<Tensor> {
+    let e = |e: candle_core::Error| Error::invalid(format!("appearance term: {e}"));
+    let (b, k, _) = keypoints.dims3().map_err(e)?;
+    let (_, c, h, w) = images.dims4().map_err(e)?;
+    let device = images.device();
+    let (xs, ys) = crate::model::perception::position_grid(h, device).map_err(e)?;
+    let mu_x = keypoints.narrow(2, 0, 1).map_err(e)?; // [B, K, 1]
+    let mu_y = keypoints.narrow(2, 1, 1).map_err(e)?;
+    let dx = xs
+        .reshape((1, 1, h * w))
+        .map_err(e)?
+        .broadcast_sub(&mu_x)
+        .map_err(e)?;
+    let dy = ys
+        .reshape((1, 1, h * w))
+        .map_err(e)?
+        .broadcast_sub(&mu_y)
+        .map_err(e)?;
+    let g = ((dx.sqr().map_err(e)? + dy.sqr().map_err(e)?).map_err(e)? * -(inv_std * inv_std))
+        .map_err(e)?
+        .exp()
+        .map_err(e)?; // [B, K, HW]
+    let background = g.sum_keepdim(1).map_err(e)?.affine(-1.0, 1.0).map_err(e)?;
+    let basis = Tensor::cat(&[&background, &g], 1).map_err(e)?; // [B, K+1, HW]
+    let target = images.reshape((b, c, h * w)).map_err(e)?;
+    // Normal equations of the shared colours, summed over the batch (constants).
+    let detached = basis.detach();
+    let gram: Vec<Vec<f32>> = detached
+        .matmul(&detached.transpose(1, 2).map_err(e)?)
+        .map_err(e)?
+        .sum(0)
+        .map_err(e)?
+        .to_vec2()
+        .map_err(e)?;
+    let rhs: Vec<Vec<f32>> = detached
+        .matmul(&target.transpose(1, 2).map_err(e)?.contiguous().map_err(e)?)
+        .map_err(e)?
+        .sum(0)
+        .map_err(e)?
+        .to_vec2()
+        .map_err(e)?;
+    let colours = solve_ridge(&gram, &rhs); // [K+1][C]
+    let flat: Vec<f32> = (0..c)
+        .flat_map(|ch| colours.iter().map(move |row| row[ch] as f32))
+        .collect();
+    let colours = Tensor::from_vec(flat, (1, c, k + 1), device)
+        .map_err(e)?
+        .broadcast_as((b, c, k + 1))
+        .map_err(e)?
+        .contiguous()
+        .map_err(e)?;
+    let painted = colours.matmul(&basis).map_err(e)?; // [B, C, HW]
+    ((painted - target)
+        .map_err(e)?
+        .sqr()
+        .map_err(e)?
+        .mean_all()
+        .map_err(e)?
+        * 10.0)
+        .map_err(e)
+}
+
+/// Solves `(A + r I) X = B` for symmetric positive semi-definite `A` (`n x n`) and `B`
+/// (`n x m`) by Gaussian elimination with partial pivoting, `r = 1e-6 * trace(A) / n + 1e-9`
+/// keeping it regular when a keypoint's Gaussian is empty.
+fn solve_ridge(a: &[Vec<f32>], b: &[Vec<f32>]) -> Vec<Vec<f64>> {
+    let n = a.len();
+    let m = b.first().map_or(0, Vec::len);
+    let trace: f64 = (0..n).map(|i| a[i][i] as f64).sum();
+    let ridge = 1e-6 * trace / n.max(1) as f64 + 1e-9;
+    let mut aug: Vec<Vec<f64>> = (0..n)
+        .map(|i| {
+            let mut row: Vec<f64> = a[i].iter().map(|&v| v as f64).collect();
+            row[i] += ridge;
+            row.extend(b[i].iter().map(|&v| v as f64));
+            row
+        })
+        .collect();
+    for col in 0..n {
+        let pivot = (col..n)
+            .max_by(|&i, &j| aug[i][col].abs().total_cmp(&aug[j][col].abs()))
+            .unwrap_or(col);
+        aug.swap(col, pivot);
+        let p = aug[col][col];
+        if p.abs() < 1e-300 {
+            continue;
+        }
+        for row in 0..n {
+            if row != col {
+                let f = aug[row][col] / p;
+                if f != 0.0 {
+                    for j in col..n + m {
+                        aug[row][j] -= f * aug[col][j];
+                    }
+                }
+            }
+        }
+    }
+    (0..n)
+        .map(|i| {
+            let p = aug[i][i];
+            (0..m)
+                .map(|j| {
+                    if p.abs() < 1e-300 {
+                        0.0
+                    } else {
+                        aug[i][n + j] / p
+                    }
+                })
+                .collect()
+        })
+        .collect()
 }
 
 /// Mean squared distance between the keypoints of consecutive batch items `2i` and `2i + 1`
@@ -805,6 +988,7 @@ mod tests {
             inv_std_warmup: None,
             consistency: 0.0,
             revive_dead: true,
+            appearance: 0.0,
         };
         let dir = tempfile::tempdir().unwrap();
         let mut run = PerceptionRun::new(dir.path(), options, &dev).unwrap();
@@ -826,6 +1010,170 @@ mod tests {
         assert!(lines.is_empty(), "{lines:?}");
         assert_eq!(head(&run), before);
         assert!(!run.record.contains_key("keypoint_restarts"));
+    }
+
+    #[test]
+    fn batch_norm_recalibration_forgets_the_old_statistics_and_fits_the_weights() {
+        let dev = Device::Cpu;
+        let options = PerceptionTrainOptions {
+            architecture: PerceptionConfig {
+                num_keypoints: 3,
+                nf: 4,
+                inv_std: 10.0,
+                image_size: 32,
+            },
+            steps: 1,
+            batch: 4,
+            lr: 1e-3,
+            seed: 2,
+            valid_every: 0,
+            checkpoint_every: 0,
+            valid_pairs: 0,
+            pairs: Pairing::Any,
+            inv_std_warmup: None,
+            consistency: 0.0,
+            revive_dead: false,
+            appearance: 0.0,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let run = PerceptionRun::new(dir.path(), options, &dev).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let bank = FrameBank {
+            size: 32,
+            frames: (0..12)
+                .map(|_| (0..3 * 32 * 32).map(|_| rng.random::<u8>()).collect())
+                .collect(),
+            episodes: vec![(0, 6), (6, 6)],
+        };
+        let stats = |run: &PerceptionRun| -> Vec<f32> {
+            let data = run.varmap.data().lock().unwrap();
+            let mut names: Vec<&String> = data.keys().filter(|k| k.contains("running_")).collect();
+            names.sort();
+            names
+                .iter()
+                .flat_map(|k| data[*k].as_tensor().to_vec1::<f32>().unwrap())
+                .collect()
+        };
+        let spoil = |run: &PerceptionRun, mean: f32, var: f32| {
+            let data = run.varmap.data().lock().unwrap();
+            for (k, v) in data.iter() {
+                let value = if k.ends_with("running_mean") {
+                    mean
+                } else {
+                    var
+                };
+                if k.contains("running_") {
+                    v.set(&Tensor::full(value, v.shape(), &dev).unwrap())
+                        .unwrap();
+                }
+            }
+        };
+        let eval_loss = |run: &PerceptionRun| -> f32 {
+            let (s, t) = (
+                bank.batch(&[0, 1, 2, 3], &dev).unwrap(),
+                bank.batch(&[6, 7, 8, 9], &dev).unwrap(),
+            );
+            let rec = run.model.reconstruct(&s, &t, false).unwrap();
+            Transporter::loss(&rec.output, &t)
+                .unwrap()
+                .to_scalar()
+                .unwrap()
+        };
+        spoil(&run, 5.0, 0.01);
+        let spoiled = eval_loss(&run);
+        run.recalibrate_batch_norm(&bank, &dev).unwrap();
+        let first = stats(&run);
+        let fitted = eval_loss(&run);
+        spoil(&run, -3.0, 40.0);
+        run.recalibrate_batch_norm(&bank, &dev).unwrap();
+        assert_eq!(
+            stats(&run),
+            first,
+            "the re-estimate depends on the old statistics"
+        );
+        assert!(first.iter().all(|v| v.is_finite()));
+        assert!(
+            fitted < spoiled,
+            "loss {fitted} after, {spoiled} with spoilt statistics"
+        );
+    }
+
+    #[test]
+    fn ridge_solve_recovers_a_known_solution() {
+        let a = vec![
+            vec![4.0f32, 1.0, 0.0],
+            vec![1.0, 3.0, 1.0],
+            vec![0.0, 1.0, 2.0],
+        ];
+        let x = [[1.0f64, -2.0], [0.5, 3.0], [-1.0, 0.25]];
+        let b: Vec<Vec<f32>> = (0..3)
+            .map(|i| {
+                (0..2)
+                    .map(|j| (0..3).map(|k| a[i][k] as f64 * x[k][j]).sum::<f64>() as f32)
+                    .collect()
+            })
+            .collect();
+        let got = solve_ridge(&a, &b);
+        for i in 0..3 {
+            for j in 0..2 {
+                assert!((got[i][j] - x[i][j]).abs() < 1e-4, "{got:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_appearance_term_prefers_keypoints_that_keep_their_object() {
+        // Two frames of a white image with a red and a blue 3x3 dot that swap places; keypoints
+        // that follow the dots score lower than keypoints that stay at the same places (and so
+        // swap objects between the frames).
+        let dev = Device::Cpu;
+        let size = 16;
+        let (red, blue) = ([1.0f32, -1.0, -1.0], [-1.0f32, -1.0, 1.0]);
+        let at = |p: f32| ((p + 1.0) / 2.0 * (size - 1) as f32).round() as usize;
+        let paint = |dots: &[([f32; 2], [f32; 3])]| -> Vec<f32> {
+            let mut img = vec![1.0f32; 3 * size * size];
+            for (pos, col) in dots {
+                let (cx, cy) = (at(pos[0]), at(pos[1]));
+                for (ch, v) in col.iter().enumerate() {
+                    for y in cy - 1..=cy + 1 {
+                        for x in cx - 1..=cx + 1 {
+                            img[ch * size * size + y * size + x] = *v;
+                        }
+                    }
+                }
+            }
+            img
+        };
+        let (p, q) = ([-0.6f32, 0.0], [0.6f32, 0.0]);
+        let frames = [paint(&[(p, red), (q, blue)]), paint(&[(q, red), (p, blue)])];
+        let images = Tensor::from_vec(frames.concat(), (2, 3, size, size), &dev).unwrap();
+        let kp = |a: [[f32; 2]; 2], b: [[f32; 2]; 2]| Tensor::new(&[a, b], &dev).unwrap();
+        let following = kp([p, q], [q, p]);
+        let staying = kp([p, q], [p, q]);
+        let loss = |k: &Tensor| {
+            appearance_loss(k, &images, 5.0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        let (follow, stay) = (loss(&following), loss(&staying));
+        assert!(follow < 0.7 * stay, "following {follow}, staying {stay}");
+        // And it has a gradient towards the objects.
+        let var = candle_core::Var::from_tensor(&staying).unwrap();
+        let grads = appearance_loss(var.as_tensor(), &images, 5.0)
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g = grads.get(var.as_tensor()).unwrap();
+        assert!(
+            g.abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                > 0.0
+        );
     }
 
     #[test]
