@@ -480,3 +480,58 @@ fn the_reference_checkpoint_scores_as_published_on_its_demos() {
         "reference checkpoint keypoint MSE {mse}"
     );
 }
+
+#[test]
+fn identity_terms_train_and_are_kept_on_record() {
+    let dir = tempfile::tempdir().unwrap();
+    tiny_data(dir.path());
+    let out = train(
+        dir.path(),
+        "ck",
+        "4",
+        &["--consistency", "1", "--appearance", "0.5", "--revive-dead"],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("ck/config.json")).unwrap())
+            .unwrap();
+    let training = &config["perception"]["training"];
+    assert_eq!(training["consistency"], 1.0);
+    assert_eq!(training["appearance"], 0.5);
+    assert_eq!(training["revive_dead"], true);
+    let loaded =
+        vcdn::model::checkpoint::load_perception(&dir.path().join("ck"), &candle_core::Device::Cpu)
+            .unwrap();
+    assert_eq!(loaded.config.num_keypoints, 3);
+    // The consistency term pairs batch items, so an odd batch is refused up front.
+    let mut args = vec![
+        "train",
+        "perception",
+        "--data",
+        "data",
+        "--out",
+        "odd",
+        "--steps",
+        "2",
+        "--batch",
+        "3",
+        "--nf",
+        "2",
+        "--image-size",
+        "16",
+        "--keypoints",
+        "3",
+        "--consistency",
+        "1",
+    ];
+    let out = run_in(dir.path(), &args);
+    assert_clean_failure(&out, "batch must be even");
+    assert!(!dir.path().join("odd/perception.safetensors").exists());
+    args.truncate(args.len() - 2);
+    args.push("--consistency=-1");
+    assert_clean_failure(&run_in(dir.path(), &args), "non-negative");
+}

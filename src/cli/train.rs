@@ -306,6 +306,7 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         );
         run
     };
+    run.options.validate()?;
     let (train_entries, valid_entries) = dataset.split();
     let size = run.options.architecture.image_size;
     eprintln!(

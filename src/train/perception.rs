@@ -61,6 +61,29 @@ pub struct PerceptionTrainOptions {
     pub appearance: f64,
 }
 
+impl PerceptionTrainOptions {
+    /// Checks the loss weights against each other and the batch.
+    pub fn validate(&self) -> Result<()> {
+        for (name, w) in [
+            ("consistency", self.consistency),
+            ("appearance", self.appearance),
+        ] {
+            if !(w.is_finite() && w >= 0.0) {
+                return Err(Error::invalid(format!(
+                    "the {name} weight must be a non-negative number, not {w}"
+                )));
+            }
+        }
+        if self.consistency > 0.0 && self.batch % 2 != 0 {
+            return Err(Error::invalid(format!(
+                "the consistency term pairs batch items: the batch must be even, not {}",
+                self.batch
+            )));
+        }
+        Ok(())
+    }
+}
+
 /// A schedule for the heatmaps' `inv_std`: it starts at `start` at step `from_step` and grows
 /// geometrically to the architecture's value over `steps` steps, then stays there.
 ///
@@ -526,18 +549,7 @@ impl PerceptionRun {
         if train.is_empty() {
             return Err(Error::invalid("no training frames"));
         }
-        let c = self.options.consistency;
-        if !(c.is_finite() && c >= 0.0) {
-            return Err(Error::invalid(format!(
-                "the consistency weight must be a non-negative number, not {c}"
-            )));
-        }
-        if c > 0.0 && self.options.batch % 2 != 0 {
-            return Err(Error::invalid(format!(
-                "the consistency term pairs batch items: the batch must be even, not {}",
-                self.options.batch
-            )));
-        }
+        self.options.validate()?;
         let e = |e: candle_core::Error| Error::invalid(format!("training step: {e}"));
         let valid_pairs = fixed_pairs(
             valid,
