@@ -166,61 +166,118 @@ pub struct KeypointUsage {
     /// Per keypoint, the mean squared jump between neighbouring frames (hops between objects
     /// make it large).
     pub hops: Vec<f64>,
+    /// `positions[t][k]`, the probe keypoints.
+    pub positions: Vec<Vec<[f64; 2]>>,
+}
+
+/// Why a keypoint is restarted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Restart {
+    Dead,
+    /// Follows the given lower-numbered keypoint.
+    Duplicate(usize),
 }
 
 /// Training batches averaged by [`PerceptionRun::recalibrate_batch_norm`].
 pub const RECALIBRATION_BATCHES: usize = 32;
 
 /// Below this spread a keypoint counts as dead: the balls of the Ball world range over most
-/// of the image (spread ~0.3-0.5), a dead keypoint sits at the image centre (~0.01-0.03).
+/// of the image (spread ~0.3-0.5), a dead keypoint sits at the image centre (~0.01-0.05).
 pub const DEAD_SPREAD: f64 = 0.1;
+
+/// Two keypoints closer than this on average (normalised units; a ball's radius is ~0.075)
+/// follow the same object.
+pub const DUPLICATE_DISTANCE: f64 = 0.05;
 
 impl KeypointUsage {
     /// From keypoints `[2P, K, 2]` of P (frame, next frame) pairs, interleaved.
     pub fn measure(keypoints: &Tensor) -> candle_core::Result<Self> {
         let (n, k, _) = keypoints.dims3()?;
         let kp: Vec<Vec<Vec<f32>>> = keypoints.to_vec3()?;
+        let positions: Vec<Vec<[f64; 2]>> = kp
+            .iter()
+            .map(|f| f.iter().map(|p| [p[0] as f64, p[1] as f64]).collect())
+            .collect();
         let mut spread = vec![0.0; k];
         let mut hops = vec![0.0; k];
         for j in 0..k {
-            let mean = |c: usize| kp.iter().map(|f| f[j][c] as f64).sum::<f64>() / n as f64;
+            let mean = |c: usize| positions.iter().map(|f| f[j][c]).sum::<f64>() / n as f64;
             let (mx, my) = (mean(0), mean(1));
-            let var = kp
+            let var = positions
                 .iter()
-                .map(|f| (f[j][0] as f64 - mx).powi(2) + (f[j][1] as f64 - my).powi(2))
+                .map(|f| (f[j][0] - mx).powi(2) + (f[j][1] - my).powi(2))
                 .sum::<f64>()
                 / n as f64;
             spread[j] = var.sqrt();
             let pairs = n / 2;
             hops[j] = (0..pairs)
                 .map(|p| {
-                    let (a, b) = (&kp[2 * p][j], &kp[2 * p + 1][j]);
-                    ((a[0] - b[0]) as f64).powi(2) + ((a[1] - b[1]) as f64).powi(2)
+                    let (a, b) = (positions[2 * p][j], positions[2 * p + 1][j]);
+                    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)
                 })
                 .sum::<f64>()
                 / pairs.max(1) as f64;
         }
-        Ok(KeypointUsage { spread, hops })
+        Ok(KeypointUsage {
+            spread,
+            hops,
+            positions,
+        })
     }
 
-    /// `(dead, donor)` pairs: each dead keypoint with the live keypoint to restart it from,
-    /// live keypoints taken in order of most hops (the one most likely covering two objects).
-    pub fn restarts(&self) -> Vec<(usize, usize)> {
-        let dead: Vec<usize> = (0..self.spread.len())
-            .filter(|&j| self.spread[j] < DEAD_SPREAD)
-            .collect();
-        let mut live: Vec<usize> = (0..self.spread.len())
-            .filter(|&j| self.spread[j] >= DEAD_SPREAD)
-            .collect();
-        live.sort_by(|&a, &b| self.hops[b].total_cmp(&self.hops[a]));
-        if live.is_empty() {
+    /// Mean distance between keypoints `a` and `b` over the probe frames.
+    pub fn distance(&self, a: usize, b: usize) -> f64 {
+        let n = self.positions.len().max(1) as f64;
+        self.positions
+            .iter()
+            .map(|f| ((f[a][0] - f[b][0]).powi(2) + (f[a][1] - f[b][1]).powi(2)).sqrt())
+            .sum::<f64>()
+            / n
+    }
+
+    /// The keypoints to restart: dead ones, and each live one that duplicates a live
+    /// lower-numbered one; none while every keypoint is dead (a network that has not started
+    /// to learn).
+    pub fn restarts(&self) -> Vec<(usize, Restart)> {
+        let k = self.spread.len();
+        let live = |j: usize| self.spread[j] >= DEAD_SPREAD;
+        // Before any keypoint moves, nothing has been learnt to restart from.
+        if !(0..k).any(live) {
             return Vec::new();
         }
-        dead.iter()
-            .enumerate()
-            .map(|(i, &d)| (d, live[i % live.len()]))
+        (0..k)
+            .filter_map(|j| {
+                if !live(j) {
+                    return Some((j, Restart::Dead));
+                }
+                (0..j)
+                    .find(|&i| live(i) && self.distance(i, j) < DUPLICATE_DISTANCE)
+                    .map(|i| (j, Restart::Duplicate(i)))
+            })
             .collect()
     }
+}
+
+/// A heatmap-head row (weights, bias) that detects features like `seed` (the detector's
+/// features at poorly reconstructed places) against the average feature `mean`: the logit
+/// gap between the two is 10, so the softmax concentrates on such places. `i` and a little
+/// noise from `rng` set restarted keypoints of one call apart.
+pub fn seeded_head_row(
+    seed: &[f32],
+    mean: &[f32],
+    rng: &mut impl Rng,
+    i: usize,
+) -> (Vec<f32>, f32) {
+    let dir: Vec<f32> = seed.iter().zip(mean).map(|(s, m)| s - m).collect();
+    let norm2 = dir.iter().map(|v| v * v).sum::<f32>().max(1e-12);
+    let scale = 10.0 / norm2;
+    let jitter = 0.02 * (1 + i) as f32;
+    let row: Vec<f32> = dir
+        .iter()
+        .map(|v| v * scale * (1.0 + jitter * rng.random_range(-1.0f32..1.0)))
+        .collect();
+    let bias = -row.iter().zip(mean).map(|(w, m)| w * m).sum::<f32>();
+    (row, bias)
 }
 
 /// Parameters that receive gradients (BatchNorm running statistics do not).
@@ -420,14 +477,18 @@ impl PerceptionRun {
     }
 
     /// Restarts every dead keypoint (spread under [`DEAD_SPREAD`] over 64 probe pairs of the
-    /// validation frames) as a perturbed copy of a live one: its row of the 1x1 heatmap head
-    /// takes the donor's weights and bias plus 5% noise. Returns one line per restart, and
-    /// keeps them in the run's record.
+    /// validation frames) and every duplicate (a keypoint that stays within [`DUPLICATE_DISTANCE`]
+    /// of a lower-numbered one) on the object the model reconstructs worst: its row of the 1x1
+    /// heatmap head becomes a detector of the detector features found at each probe target's
+    /// worst-reconstructed cell. One keypoint per call. Returns a line per restart and keeps
+    /// them in the run's record.
     ///
     /// Why: a dead keypoint's Gaussian covers no object, so the reconstruction gives it no
-    /// gradient and it stays dead for good (a dead cluster in k-means, a dead code in a
-    /// VQ-VAE). The copy starts on the donor's objects; the two then compete for them, and the
-    /// uncovered object a hopping donor leaves behind pulls one of them over.
+    /// gradient and it stays dead for good (a dead cluster in k-means); two keypoints on one
+    /// object get the same gradient and stay together. Meanwhile some object is covered by no
+    /// keypoint, and it is where the reconstruction fails (measured on Ball: the pale violet
+    /// ball, uncovered for 1,000 steps while two keypoints shared the blue one). Seeding at the
+    /// worst-fitted point is k-means++'s cure.
     pub fn revive_dead_keypoints(
         &mut self,
         bank: &FrameBank,
@@ -447,23 +508,67 @@ impl PerceptionRun {
         if ids.is_empty() {
             return Ok(Vec::new());
         }
+        let detector = &self.model.keypoint_predictor;
         let mut keypoints = Vec::new();
+        let mut seeds: Vec<Vec<f32>> = Vec::new();
+        let mut means: Vec<Vec<f32>> = Vec::new();
         for chunk in ids.chunks(32) {
             let x = bank.batch(chunk, device).map_err(e)?;
-            keypoints.push(
-                self.model
-                    .keypoint_predictor
-                    .keypoints_and_softmax(&x, false)
-                    .map_err(e)?
-                    .0,
-            );
+            keypoints.push(detector.keypoints_and_softmax(&x, false).map_err(e)?.0);
+            // Pairs (frame, next frame) reconstruct each other: the error is where the moving
+            // objects are not covered.
+            let n = chunk.len() / 2 * 2;
+            if n == 0 {
+                continue;
+            }
+            let order: Vec<u32> = (0..n as u32).map(|i| i ^ 1).collect();
+            let src = x.narrow(0, 0, n).map_err(e)?;
+            let other = src
+                .index_select(&Tensor::new(order.as_slice(), device).map_err(e)?, 0)
+                .map_err(e)?;
+            let rec = self.model.reconstruct(&other, &src, false).map_err(e)?;
+            let features = detector.encoder.forward_t(&src, false).map_err(e)?; // [n, F, h, w]
+            let (_, f, h, w) = features.dims4().map_err(e)?;
+            let cell = self.options.architecture.image_size / h;
+            let error = (rec.output - &src)
+                .map_err(e)?
+                .sqr()
+                .map_err(e)?
+                .sum_keepdim(1)
+                .map_err(e)?
+                .avg_pool2d(cell)
+                .map_err(e)?
+                .reshape((n, h * w))
+                .map_err(e)?;
+            let worst: Vec<u32> = error.argmax(1).map_err(e)?.to_vec1().map_err(e)?;
+            let features: Vec<Vec<Vec<f32>>> = features
+                .reshape((n, f, h * w))
+                .map_err(e)?
+                .to_vec3()
+                .map_err(e)?;
+            for (img, &at) in features.iter().zip(&worst) {
+                seeds.push(img.iter().map(|ch| ch[at as usize]).collect());
+                means.push(
+                    img.iter()
+                        .map(|ch| ch.iter().sum::<f32>() / ch.len() as f32)
+                        .collect(),
+                );
+            }
         }
         let keypoints = Tensor::cat(&keypoints, 0).map_err(e)?;
         let usage = KeypointUsage::measure(&keypoints).map_err(e)?;
-        let restarts = usage.restarts();
-        if restarts.is_empty() {
+        // One at a time: the worst-reconstructed object is one object, and two keypoints
+        // seeded on it would be duplicates again. The next validation takes the next one.
+        let restarts: Vec<(usize, Restart)> = usage.restarts().into_iter().take(1).collect();
+        if restarts.is_empty() || seeds.is_empty() {
             return Ok(Vec::new());
         }
+        let average = |rows: &[Vec<f32>]| -> Vec<f32> {
+            (0..rows[0].len())
+                .map(|j| rows.iter().map(|r| r[j]).sum::<f32>() / rows.len() as f32)
+                .collect()
+        };
+        let (seed, mean) = (average(&seeds), average(&means));
         let data = self.varmap.data().lock().expect("var map lock");
         let head = |what: &str| {
             data.get(&format!("keypoint_predictor.model.15.{what}"))
@@ -471,26 +576,35 @@ impl PerceptionRun {
                 .ok_or_else(|| Error::invalid(format!("keypoint restart: no head {what}")))
         };
         let (weight, bias) = (head("weight")?, head("bias")?);
-        let mut w: Vec<Vec<f32>> = weight
+        let mut wv: Vec<Vec<f32>> = weight
             .as_tensor()
             .flatten_from(1)
             .map_err(e)?
             .to_vec2()
             .map_err(e)?;
-        let mut b: Vec<f32> = bias.as_tensor().to_vec1().map_err(e)?;
-        restart_head_rows(&mut w, &mut b, &restarts, &mut rng);
+        let mut bv: Vec<f32> = bias.as_tensor().to_vec1().map_err(e)?;
         let mut lines = Vec::new();
-        for &(dead, donor) in &restarts {
+        for (i, &(k, why)) in restarts.iter().enumerate() {
+            let (row, b) = seeded_head_row(&seed, &mean, &mut rng, i);
+            wv[k] = row;
+            bv[k] = b;
+            let why = match why {
+                Restart::Dead => format!("dead (spread {:.3})", usage.spread[k]),
+                Restart::Duplicate(of) => format!(
+                    "a duplicate of keypoint {of} (mean distance {:.3})",
+                    usage.distance(k, of)
+                ),
+            };
             lines.push(format!(
-                "step {}: keypoint {dead} was dead (spread {:.3}); restarted from keypoint {donor} (spread {:.3}, hops {:.4})",
-                self.adam.step, usage.spread[dead], usage.spread[donor], usage.hops[donor]
+                "step {}: keypoint {k} was {why}; restarted on the worst-reconstructed object",
+                self.adam.step
             ));
         }
-        let flat: Vec<f32> = w.into_iter().flatten().collect();
+        let flat: Vec<f32> = wv.into_iter().flatten().collect();
         weight
             .set(&Tensor::from_vec(flat, weight.shape(), device).map_err(e)?)
             .map_err(e)?;
-        bias.set(&Tensor::from_vec(b, bias.shape(), device).map_err(e)?)
+        bias.set(&Tensor::from_vec(bv, bias.shape(), device).map_err(e)?)
             .map_err(e)?;
         drop(data);
         let list = self
@@ -606,7 +720,11 @@ impl PerceptionRun {
                 let keypoints =
                     Tensor::cat(&[&rec.source_keypoints, &rec.target_keypoints], 0).map_err(e)?;
                 let images = Tensor::cat(&[&s, &t], 0).map_err(e)?;
-                let a = appearance_loss(&keypoints, &images, self.model.config.inv_std)?;
+                // At the final width even while the reconstruction's Gaussians are broadened:
+                // broad paint blurs neighbouring balls' colours together and barely tells one
+                // identity from another (measured on true positions: a swap of identities
+                // costs 4% more at inv_std 2.5, 69% more at 10).
+                let a = appearance_loss(&keypoints, &images, self.options.architecture.inv_std)?;
                 total = (total + (a * self.options.appearance).map_err(e)?).map_err(e)?;
             }
             let grads = total.backward().map_err(e)?;
@@ -690,25 +808,6 @@ fn seeded_init(varmap: &VarMap, seed: u64) -> Result<()> {
         var.set(&t).map_err(Error::from)?;
     }
     Ok(())
-}
-
-/// Copies row `donor` of the heatmap head (`weight` rows, `bias`) into row `dead` for each
-/// `(dead, donor)`, with uniform noise of 5% of the row's RMS so that the two can diverge.
-pub fn restart_head_rows(
-    weight: &mut [Vec<f32>],
-    bias: &mut [f32],
-    restarts: &[(usize, usize)],
-    rng: &mut impl Rng,
-) {
-    for &(dead, donor) in restarts {
-        let row = weight[donor].clone();
-        let scale = (row.iter().map(|v| v * v).sum::<f32>() / row.len().max(1) as f32).sqrt();
-        weight[dead] = row
-            .iter()
-            .map(|v| v + 0.05 * scale * rng.random_range(-1.0f32..1.0))
-            .collect();
-        bias[dead] = bias[donor];
-    }
 }
 
 /// `10 * MSE` of the images `[B, 3, S, S]` painted from their keypoints `[B, K, 2]` alone: a
@@ -938,43 +1037,41 @@ mod tests {
     }
 
     #[test]
-    fn dead_keypoints_are_restarted_from_the_most_hopping_live_one() {
+    fn dead_and_duplicate_keypoints_are_restarted() {
         let dev = Device::Cpu;
-        // Three keypoints over 3 pairs: 0 tracks smoothly, 1 hops, 2 sits at the centre.
-        let frames: [[[f32; 2]; 3]; 6] = [
-            [[-0.5, -0.5], [0.6, 0.6], [0.0, 0.01]],
-            [[-0.48, -0.5], [-0.6, 0.2], [0.0, 0.0]],
-            [[0.1, 0.3], [0.5, -0.5], [0.01, 0.0]],
-            [[0.12, 0.3], [0.0, 0.7], [0.0, 0.0]],
-            [[0.5, 0.6], [-0.4, -0.4], [0.0, 0.0]],
-            [[0.5, 0.62], [0.4, 0.5], [0.0, 0.01]],
+        // Four keypoints over 3 pairs: 0 tracks smoothly, 1 hops, 2 sits at the centre, 3
+        // follows keypoint 0 within 0.01.
+        let frames: [[[f32; 2]; 4]; 6] = [
+            [[-0.5, -0.5], [0.6, 0.6], [0.0, 0.01], [-0.49, -0.5]],
+            [[-0.48, -0.5], [-0.6, 0.2], [0.0, 0.0], [-0.47, -0.5]],
+            [[0.1, 0.3], [0.5, -0.5], [0.01, 0.0], [0.1, 0.31]],
+            [[0.12, 0.3], [0.0, 0.7], [0.0, 0.0], [0.12, 0.29]],
+            [[0.5, 0.6], [-0.4, -0.4], [0.0, 0.0], [0.51, 0.6]],
+            [[0.5, 0.62], [0.4, 0.5], [0.0, 0.01], [0.5, 0.61]],
         ];
         let kp = Tensor::new(&frames, &dev).unwrap();
         let usage = KeypointUsage::measure(&kp).unwrap();
         assert!(usage.spread[2] < DEAD_SPREAD && usage.spread[0] > DEAD_SPREAD);
         assert!(usage.hops[1] > 10.0 * usage.hops[0], "{usage:?}");
-        assert_eq!(usage.restarts(), vec![(2, 1)]);
-        let all_alive = KeypointUsage {
-            spread: vec![0.3, 0.4],
-            hops: vec![0.1, 0.2],
-        };
-        assert!(all_alive.restarts().is_empty());
+        assert!(usage.distance(0, 3) < 0.02 && usage.distance(0, 1) > 0.5);
+        assert_eq!(
+            usage.restarts(),
+            vec![(2, Restart::Dead), (3, Restart::Duplicate(0))]
+        );
+        let all_apart = KeypointUsage::measure(&kp.narrow(1, 0, 2).unwrap()).unwrap();
+        assert!(all_apart.restarts().is_empty());
     }
 
     #[test]
-    fn a_restarted_head_row_is_a_perturbed_copy_of_its_donor() {
-        let mut w = vec![vec![0.0f32; 4], vec![1.0, -2.0, 0.5, 3.0], vec![9.0; 4]];
-        let mut b = vec![0.0f32, 0.7, -1.0];
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        restart_head_rows(&mut w, &mut b, &[(0, 1)], &mut rng);
-        let rms = (14.25f32 / 4.0).sqrt();
-        assert!(w[0] != w[1], "no noise: the copy could never diverge");
-        for (a, d) in w[0].iter().zip(&w[1]) {
-            assert!((a - d).abs() <= 0.05 * rms + 1e-6, "{a} vs {d}");
-        }
-        assert_eq!(b[0], 0.7);
-        assert_eq!(w[2], vec![9.0; 4], "a row that was not restarted changed");
-        assert_eq!(b[2], -1.0);
+    fn a_seeded_head_row_prefers_the_seed_features_by_a_logit_gap_of_ten() {
+        let seed = [1.0f32, 0.0, 2.0, -1.0];
+        let mean = [0.5f32, 0.5, 0.5, 0.5];
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let (row, bias) = seeded_head_row(&seed, &mean, &mut rng, 0);
+        let logit = |f: &[f32]| row.iter().zip(f).map(|(w, v)| w * v).sum::<f32>() + bias;
+        assert!(logit(&mean).abs() < 0.3, "{}", logit(&mean));
+        let gap = logit(&seed) - logit(&mean);
+        assert!((gap - 10.0).abs() < 0.3, "gap {gap}");
     }
 
     #[test]
