@@ -74,7 +74,7 @@ impl PerceptionTrainOptions {
                 )));
             }
         }
-        if self.consistency > 0.0 && self.batch % 2 != 0 {
+        if self.consistency > 0.0 && !self.batch.is_multiple_of(2) {
             return Err(Error::invalid(format!(
                 "the consistency term pairs batch items: the batch must be even, not {}",
                 self.batch
@@ -515,13 +515,15 @@ impl PerceptionRun {
         for chunk in ids.chunks(32) {
             let x = bank.batch(chunk, device).map_err(e)?;
             keypoints.push(detector.keypoints_and_softmax(&x, false).map_err(e)?.0);
-            // Pairs (frame, next frame) reconstruct each other: the error is where the moving
-            // objects are not covered.
+            // Each frame is reconstructed from a frame of another probe pair (mostly another
+            // episode, as in training), so an object no keypoint covers is missing at its own
+            // place in full: there the error is largest. (Between neighbouring frames it would
+            // move by a pixel or two and its error could hide behind small offsets elsewhere.)
             let n = chunk.len() / 2 * 2;
-            if n == 0 {
+            if n < 4 {
                 continue;
             }
-            let order: Vec<u32> = (0..n as u32).map(|i| i ^ 1).collect();
+            let order: Vec<u32> = (0..n as u32).map(|i| (i + 2) % n as u32).collect();
             let src = x.narrow(0, 0, n).map_err(e)?;
             let other = src
                 .index_select(&Tensor::new(order.as_slice(), device).map_err(e)?, 0)
@@ -530,16 +532,18 @@ impl PerceptionRun {
             let features = detector.encoder.forward_t(&src, false).map_err(e)?; // [n, F, h, w]
             let (_, f, h, w) = features.dims4().map_err(e)?;
             let cell = self.options.architecture.image_size / h;
-            let error = (rec.output - &src)
-                .map_err(e)?
-                .sqr()
-                .map_err(e)?
-                .sum_keepdim(1)
-                .map_err(e)?
-                .avg_pool2d(cell)
-                .map_err(e)?
-                .reshape((n, h * w))
-                .map_err(e)?;
+            // Weighted by how far the frame is from a white background (`1 - v` per channel,
+            // 0 on white), so the worst cell is an object missing from the reconstruction,
+            // not the ghost of the other frame's uncovered object on empty background.
+            let error = ((rec.output - &src).map_err(e)?.sqr().map_err(e)?
+                * src.affine(-1.0, 1.0).map_err(e)?)
+            .map_err(e)?
+            .sum_keepdim(1)
+            .map_err(e)?
+            .avg_pool2d(cell)
+            .map_err(e)?
+            .reshape((n, h * w))
+            .map_err(e)?;
             let worst: Vec<u32> = error.argmax(1).map_err(e)?.to_vec1().map_err(e)?;
             let features: Vec<Vec<Vec<f32>>> = features
                 .reshape((n, f, h * w))
@@ -910,12 +914,13 @@ fn solve_ridge(a: &[Vec<f32>], b: &[Vec<f32>]) -> Vec<Vec<f64>> {
         if p.abs() < 1e-300 {
             continue;
         }
-        for row in 0..n {
-            if row != col {
-                let f = aug[row][col] / p;
+        let pivot_row = aug[col].clone();
+        for (r, row) in aug.iter_mut().enumerate() {
+            if r != col {
+                let f = row[col] / p;
                 if f != 0.0 {
-                    for j in col..n + m {
-                        aug[row][j] -= f * aug[col][j];
+                    for (v, pv) in row.iter_mut().zip(&pivot_row).skip(col) {
+                        *v -= f * pv;
                     }
                 }
             }
