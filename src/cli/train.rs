@@ -94,9 +94,9 @@ pub struct TrainPerceptionArgs {
     /// the run's weight.
     #[arg(long)]
     pub consistency: Option<f64>,
-    /// At every validation, restart each dead keypoint (one that stays at one spot over the
-    /// validation frames) as a perturbed copy of the live keypoint that hops most, so that it
-    /// can take over one of the objects that keypoint covers. With --resume, switches it on.
+    /// At every validation, restart one keypoint that is dead (stays at one spot over the
+    /// validation frames) or follows another one, as a detector of the object the model
+    /// reconstructs worst (an object no keypoint covers). With --resume, switches it on.
     #[arg(long)]
     pub revive_dead: bool,
     /// Weight of a keypoint-appearance term: source and target are also painted from their

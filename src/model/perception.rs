@@ -89,6 +89,7 @@ impl PerceptionConfig {
 
 const BN_EPS: f64 = 1e-5;
 const BN_MOMENTUM: f64 = 0.1;
+const LEAKY_SLOPE: f64 = 0.2;
 
 thread_local! {
     /// The momentum of running-statistics updates made on this thread.
@@ -109,7 +110,6 @@ pub fn with_batch_norm_momentum<T>(momentum: f64, f: impl FnOnce() -> T) -> T {
     let _restore = Restore(MOMENTUM_NOW.with(|m| m.replace(momentum)));
     f()
 }
-const LEAKY_SLOPE: f64 = 0.2;
 
 /// `max(x, 0.2 x)`.
 pub fn leaky_relu(x: &Tensor) -> Result<Tensor> {

@@ -512,23 +512,24 @@ impl PerceptionRun {
         let mut keypoints = Vec::new();
         let mut seeds: Vec<Vec<f32>> = Vec::new();
         let mut means: Vec<Vec<f32>> = Vec::new();
+        // Chunks hold whole (frame, next frame) pairs: `ids` comes in pairs, 32 is even.
         for chunk in ids.chunks(32) {
-            let x = bank.batch(chunk, device).map_err(e)?;
-            keypoints.push(detector.keypoints_and_softmax(&x, false).map_err(e)?.0);
             // Each frame is reconstructed from a frame of another probe pair (mostly another
             // episode, as in training), so an object no keypoint covers is missing at its own
             // place in full: there the error is largest. (Between neighbouring frames it would
             // move by a pixel or two and its error could hide behind small offsets elsewhere.)
-            let n = chunk.len() / 2 * 2;
+            let n = chunk.len();
             if n < 4 {
                 continue;
             }
+            let src = bank.batch(chunk, device).map_err(e)?;
             let order: Vec<u32> = (0..n as u32).map(|i| (i + 2) % n as u32).collect();
-            let src = x.narrow(0, 0, n).map_err(e)?;
             let other = src
                 .index_select(&Tensor::new(order.as_slice(), device).map_err(e)?, 0)
                 .map_err(e)?;
             let rec = self.model.reconstruct(&other, &src, false).map_err(e)?;
+            // The target keypoints are the probe frames' own keypoints.
+            keypoints.push(rec.target_keypoints.clone());
             let features = detector.encoder.forward_t(&src, false).map_err(e)?; // [n, F, h, w]
             let (_, f, h, w) = features.dims4().map_err(e)?;
             let cell = self.options.architecture.image_size / h;
@@ -559,12 +560,15 @@ impl PerceptionRun {
                 );
             }
         }
+        if keypoints.is_empty() {
+            return Ok(Vec::new());
+        }
         let keypoints = Tensor::cat(&keypoints, 0).map_err(e)?;
         let usage = KeypointUsage::measure(&keypoints).map_err(e)?;
         // One at a time: the worst-reconstructed object is one object, and two keypoints
         // seeded on it would be duplicates again. The next validation takes the next one.
         let restarts: Vec<(usize, Restart)> = usage.restarts().into_iter().take(1).collect();
-        if restarts.is_empty() || seeds.is_empty() {
+        if restarts.is_empty() {
             return Ok(Vec::new());
         }
         let average = |rows: &[Vec<f32>]| -> Vec<f32> {
@@ -1000,6 +1004,30 @@ pub fn fixed_pairs(bank: &FrameBank, n: usize, seed: u64, pairing: Pairing) -> V
 mod tests {
     use super::*;
 
+    /// Options for a 3-keypoint, nf-4, 32-px Transporter with every extra term off.
+    fn tiny_options(batch: usize, seed: u64) -> PerceptionTrainOptions {
+        PerceptionTrainOptions {
+            architecture: PerceptionConfig {
+                num_keypoints: 3,
+                nf: 4,
+                inv_std: 10.0,
+                image_size: 32,
+            },
+            steps: 1,
+            batch,
+            lr: 1e-3,
+            seed,
+            valid_every: 0,
+            checkpoint_every: 0,
+            valid_pairs: 0,
+            pairs: Pairing::Any,
+            inv_std_warmup: None,
+            consistency: 0.0,
+            revive_dead: false,
+            appearance: 0.0,
+        }
+    }
+
     #[test]
     fn inv_std_warmup_grows_geometrically_to_the_target() {
         let w = InvStdWarmup {
@@ -1081,28 +1109,12 @@ mod tests {
 
     #[test]
     fn without_a_live_keypoint_nothing_is_restarted() {
-        // A freshly initialised network's keypoints barely move: all count as dead, and
-        // there is no donor, so the run's head stays as it is.
+        // A freshly initialised network's keypoints barely move: all count as dead, nothing
+        // has been learnt to restart from, so the run's head stays as it is.
         let dev = Device::Cpu;
         let options = PerceptionTrainOptions {
-            architecture: PerceptionConfig {
-                num_keypoints: 3,
-                nf: 4,
-                inv_std: 10.0,
-                image_size: 32,
-            },
-            steps: 1,
-            batch: 2,
-            lr: 1e-3,
-            seed: 0,
-            valid_every: 0,
-            checkpoint_every: 0,
-            valid_pairs: 0,
-            pairs: Pairing::Any,
-            inv_std_warmup: None,
-            consistency: 0.0,
             revive_dead: true,
-            appearance: 0.0,
+            ..tiny_options(2, 0)
         };
         let dir = tempfile::tempdir().unwrap();
         let mut run = PerceptionRun::new(dir.path(), options, &dev).unwrap();
@@ -1129,26 +1141,7 @@ mod tests {
     #[test]
     fn batch_norm_recalibration_forgets_the_old_statistics_and_fits_the_weights() {
         let dev = Device::Cpu;
-        let options = PerceptionTrainOptions {
-            architecture: PerceptionConfig {
-                num_keypoints: 3,
-                nf: 4,
-                inv_std: 10.0,
-                image_size: 32,
-            },
-            steps: 1,
-            batch: 4,
-            lr: 1e-3,
-            seed: 2,
-            valid_every: 0,
-            checkpoint_every: 0,
-            valid_pairs: 0,
-            pairs: Pairing::Any,
-            inv_std_warmup: None,
-            consistency: 0.0,
-            revive_dead: false,
-            appearance: 0.0,
-        };
+        let options = tiny_options(4, 2);
         let dir = tempfile::tempdir().unwrap();
         let run = PerceptionRun::new(dir.path(), options, &dev).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(9);
