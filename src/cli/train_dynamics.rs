@@ -13,6 +13,7 @@ use super::train::describe_data;
 use crate::data::dataset::{Dataset, EpisodeEntry};
 use crate::model::checkpoint::{load_perception, PERCEPTION_FILE};
 use crate::model::discovery::{CausalConfig, Variant};
+use crate::model::dynamics::RelationForm;
 use crate::model::tracks::{load_tracks, Track};
 use crate::train::dynamics::{DynamicsObserver, DynamicsRun, DynamicsTrainOptions};
 use crate::viz::{self, paths, recording::Recording};
@@ -59,9 +60,25 @@ pub struct TrainDynamicsArgs {
     /// Width of every graph network.
     #[arg(long, default_value_t = 64)]
     pub hidden: usize,
-    /// Rollout steps of the loss.
-    #[arg(long, default_value_t = 20)]
+    /// Rollout steps of the loss. One step (the default) is what made the Ball edge types
+    /// discoverable here: over 5 or 20 steps the error compounding from the velocity
+    /// dominates the likelihood and the relations barely move it (see the README).
+    #[arg(long, default_value_t = 1)]
     pub rollout: usize,
+    /// How edges act in the dynamics: central (a learned restoring force along the line
+    /// between two keypoints, from the stretch against the edge parameter) or message (an
+    /// interaction network with learned messages, as the cloth checkpoint).
+    #[arg(long, value_enum, default_value_t = RelationForm::Central)]
+    pub relations: RelationForm,
+    /// The edge parameter as a length: the pair's mean observed distance plus a learned
+    /// offset of at most this much, in keypoint units (default with --relations central:
+    /// 0.3, 24 world units; 0, or the default with message: unbounded).
+    #[arg(long)]
+    pub param_offset: Option<f64>,
+    /// Half-width in frames of a moving average over the keypoints the inference module
+    /// observes (0: none); detected keypoints jitter.
+    #[arg(long, default_value_t = 0)]
+    pub smoothing: usize,
     /// Ablation: keep the edge parameter out of the dynamics.
     #[arg(long)]
     pub no_edge_param: bool,
@@ -107,6 +124,11 @@ pub struct TrainDynamicsArgs {
     /// inference module can separate them at all (0: off).
     #[arg(long, default_value_t = 0.0)]
     pub supervise_types: f64,
+    /// With detected keypoints: the dynamics trains on the true positions of the balls the
+    /// keypoints follow, while the inference module observes the detected keypoints (the
+    /// simulated positions are used, never the graph). Kept on --resume once set.
+    #[arg(long)]
+    pub targets_from_truth: bool,
     /// Validate every this many steps.
     #[arg(long, default_value_t = 200)]
     pub valid_every: usize,
@@ -217,8 +239,9 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
     let dataset = Dataset::open(&args.data)?;
     let perception = perception_path(args.keypoints, args.perception.as_deref(), &args.out)?;
     let mut run = if args.resume {
-        let run = DynamicsRun::resume(&args.out, args.variant, Some(args.steps), &device)
+        let mut run = DynamicsRun::resume(&args.out, args.variant, Some(args.steps), &device)
             .with_context(|| format!("cannot resume from {}", args.out.display()))?;
+        run.options.targets_from_truth |= args.targets_from_truth;
         eprintln!(
             "resuming {} ({}) at step {} of {}",
             args.out.display(),
@@ -243,6 +266,17 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
         architecture.dynamics.hidden = args.hidden;
         architecture.dynamics.history = args.history;
         architecture.dynamics.edge_param = !args.no_edge_param;
+        architecture.dynamics.relations = args.relations;
+        architecture.inference.smoothing = args.smoothing;
+        architecture.inference.param_offset = match (args.param_offset, args.relations) {
+            (Some(o), _) if !(o.is_finite() && o >= 0.0) => {
+                bail!("--param-offset {o}: give a length of at least 0 (0: unbounded)")
+            }
+            (Some(0.0), _) => None,
+            (Some(o), _) => Some(o),
+            (None, RelationForm::Central) => Some(0.3),
+            (None, RelationForm::Message) => None,
+        };
         if !(args.log_std_max > crate::model::dynamics::LOG_STD_RANGE.0 && args.log_std_max <= 6.0)
         {
             anyhow::bail!(
@@ -292,6 +326,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
             marginal_kl_weight: args.marginal_kl,
             type_entropy_weight: args.type_entropy,
             supervise_types_weight: args.supervise_types,
+            targets_from_truth: args.targets_from_truth,
             valid_every: args.valid_every,
             checkpoint_every: args.checkpoint_every,
         };

@@ -13,7 +13,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::checkpoint::{read_safetensors, CheckpointConfig, CONFIG_FILE};
-use super::dynamics::{hard_types, DynamicsConfig, DynamicsModule, EdgeGraph};
+use super::dynamics::{hard_types, DynamicsConfig, DynamicsModule, EdgeGraph, RelationForm};
 use super::graph::{one_hot, Topology};
 use super::inference::{EdgePosterior, InferenceConfig, InferenceModule};
 use crate::data::relation::RelationKind;
@@ -74,6 +74,8 @@ impl CausalConfig {
                 temporal_layers: 2,
                 steps: 2,
                 accelerations: true,
+                param_offset: Some(0.3),
+                smoothing: 0,
             },
             // The state is Markov in (position, velocity), so two frames suffice; a longer
             // history lets the dynamics extrapolate the last acceleration and ignore the
@@ -86,6 +88,7 @@ impl CausalConfig {
                 steps: 2,
                 edge_param: true,
                 log_std_max: super::dynamics::LOG_STD_RANGE.1,
+                relations: RelationForm::Central,
             },
             prior: vec![0.4, 0.3, 0.3],
             temperature: 0.5,
@@ -461,6 +464,7 @@ mod tests {
     use super::*;
     use crate::model::dynamics::{gaussian_nll, Prediction};
     use crate::model::graph::seeded_linear_init;
+    use candle_core::IndexOp;
     use candle_nn::VarMap;
 
     fn tiny() -> CausalConfig {
@@ -565,6 +569,71 @@ mod tests {
                 p.mean.flatten_all().unwrap().to_vec1::<f32>().unwrap()
             };
             assert_eq!(mean(0.1) == mean(2.0), !edge_param);
+        }
+    }
+
+    /// Central forces: changing a pair's parameter changes only that pair's force, which is
+    /// equal and opposite on its two keypoints and along the line between them; a pair of
+    /// type 0 ignores its parameter; the parameter stays inside its range.
+    #[test]
+    fn central_forces_are_equal_opposite_and_along_the_pair() {
+        let dev = Device::Cpu;
+        let mut cfg = tiny();
+        cfg.dynamics.relations = RelationForm::Central;
+        cfg.inference.param_offset = Some(0.5);
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let model = CausalModel::new(cfg, Variant::Full, vb).unwrap();
+        seeded_linear_init(&varmap, 4).unwrap();
+        let topo = Topology::new(3, &dev).unwrap();
+        let hist = Tensor::randn(0f32, 0.3, (1, 3, 3, 2), &dev).unwrap();
+        let acts = Tensor::randn(0f32, 300.0, (1, 3, 3, 2), &dev).unwrap();
+        let mean = |types: Vec<usize>, params: Vec<f32>| {
+            let g = PairGraph { types, params }.to_edge_graph(3, &dev).unwrap();
+            let p = model.dynamics.step(&topo, &hist, &acts, &g).unwrap();
+            p.mean.squeeze(0).unwrap().to_vec2::<f32>().unwrap()
+        };
+        // Pair 0 is (1, 0); node 2 takes part only in pairs of type 0.
+        let a = mean(vec![2, 0, 0], vec![0.2, 0.5, 0.5]);
+        let b = mean(vec![2, 0, 0], vec![1.1, 0.5, 0.5]);
+        let diff: Vec<[f32; 2]> = (0..3)
+            .map(|i| [b[i][0] - a[i][0], b[i][1] - a[i][1]])
+            .collect();
+        assert!(diff[0][0].abs() + diff[0][1].abs() > 1e-6, "{diff:?}");
+        for c in 0..2 {
+            assert!((diff[0][c] + diff[1][c]).abs() < 1e-6, "{diff:?}");
+            assert_eq!(diff[2][c], 0.0);
+        }
+        let last: Vec<Vec<f32>> = hist.i((0, 2)).unwrap().to_vec2().unwrap();
+        let (dx, dy) = (last[1][0] - last[0][0], last[1][1] - last[0][1]);
+        let sine =
+            (diff[0][0] * dy - diff[0][1] * dx) / (diff[0][0].hypot(diff[0][1]) * dx.hypot(dy));
+        assert!(
+            sine.abs() < 1e-3,
+            "the force is not along the pair: sine {sine}"
+        );
+        // Type 0 ignores the parameter.
+        assert_eq!(
+            mean(vec![0, 1, 2], vec![0.2, 0.5, 0.5]),
+            mean(vec![0, 1, 2], vec![1.9, 0.5, 0.5])
+        );
+        // The inferred parameter lies within the offset of the pair's mean distance.
+        let kp = Tensor::randn(0f32, 0.5, (2, 20, 3, 2), &dev).unwrap();
+        let post = model
+            .posterior(&topo, &kp, &kp.zeros_like().unwrap())
+            .unwrap();
+        let params: Vec<Vec<Vec<f32>>> = post.param.to_vec3().unwrap();
+        for (b, episode_params) in params.iter().enumerate() {
+            let episode: Vec<Vec<Vec<f32>>> = kp.i(b).unwrap().to_vec3().unwrap();
+            for (p, (i, j)) in [(1, 0), (2, 0), (2, 1)].into_iter().enumerate() {
+                let mean: f32 = episode
+                    .iter()
+                    .map(|f| (f[i][0] - f[j][0]).hypot(f[i][1] - f[j][1]))
+                    .sum::<f32>()
+                    / episode.len() as f32;
+                let offset = episode_params[p][0] - mean;
+                assert!(offset.abs() < 0.5, "{offset}");
+            }
         }
     }
 

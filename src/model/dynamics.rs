@@ -2,9 +2,15 @@
 //! the next keypoint positions, each with a 2-D Gaussian (mean and Cholesky factor of its
 //! covariance) as in the reference; rollouts feed the predicted means back in.
 //!
-//! One graph network with a relation encoder per edge type (type 0, "no relation", sends
-//! nothing) propagates over the graph; a decoder predicts each node's change of velocity (in
-//! units of [`ACCELERATION_SCALE`]) and the covariance factor of the error.
+//! Two forms of relation, both with one relation encoder per edge type (type 0, "no
+//! relation", sends nothing), chosen by [`RelationForm`]:
+//! - `message`: an interaction network propagates learned message vectors into node
+//!   embeddings; a decoder predicts each node's change of velocity (in units of
+//!   [`ACCELERATION_SCALE`]) and the covariance factor of the error;
+//! - `central`: each relation encoder gives the magnitude of a force along the line between
+//!   the two keypoints, equal and opposite on its two ends, from the stretch `d - L` against
+//!   the edge parameter `L`; a node decoder adds what acts on one keypoint alone (actions,
+//!   the boundary) and gives the covariance.
 
 use candle_core::{IndexOp, Result, Tensor, D};
 use candle_nn::VarBuilder;
@@ -21,6 +27,28 @@ pub const ACCELERATION_SCALE: f64 = 200.0;
 /// with room for a large variance, early diverging rollouts make "predict huge uncertainty"
 /// a trap where the mean gets no gradient (measured: the loss stalled at the bound).
 pub const LOG_STD_RANGE: (f64, f64) = (-4.0, 3.0);
+
+/// How an edge acts on its two keypoints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum RelationForm {
+    /// Interaction network: learned message vectors, propagated `steps` times.
+    #[default]
+    Message,
+    /// Central forces: per edge type, a restoring force along the line between the two
+    /// keypoints, the stretch `d - L` times a learned non-negative stiffness of the
+    /// stretch's size, the radial relative velocity and the centripetal term (never `d` or
+    /// `L` alone). Why: with a free message, one edge type plus the
+    /// continuous parameter can imitate every relation (measured: one type took every pair,
+    /// edge accuracy at chance). A force of `d - L` cannot imitate "no relation" (for a
+    /// moving pair `d - L` is not constant) and one law cannot be both a spring's linear
+    /// pull and a rod's stiff, dead-zoned one, so the edge types have to carry the relation.
+    Central,
+}
+
+/// The stretch `d - L` (keypoint units) enters the force encoders multiplied by this: a
+/// rod's slack of 5 world units is about 0.06 keypoint units.
+const STRETCH_SCALE: f64 = 10.0;
 
 /// Sizes of the dynamics module.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -42,6 +70,9 @@ pub struct DynamicsConfig {
     /// edge types matter (NRI trains with a small fixed variance for the same reason).
     #[serde(default = "default_log_std_max")]
     pub log_std_max: f64,
+    /// How edges act (older checkpoints: `message`).
+    #[serde(default)]
+    pub relations: RelationForm,
 }
 
 fn default_true() -> bool {
@@ -75,31 +106,58 @@ pub struct Prediction {
 #[derive(Debug, Clone)]
 pub struct DynamicsModule {
     pub config: DynamicsConfig,
-    graph: GraphBlock,
-    decoder: Mlp,
+    body: Body,
 }
 
-/// Per-edge input: relative position, distance, relative velocity, edge parameter.
+/// The learned parts of each [`RelationForm`].
+#[derive(Debug, Clone)]
+enum Body {
+    Message {
+        graph: GraphBlock,
+        decoder: Mlp,
+    },
+    Central {
+        /// Per node: keypoint state and actions to its own change of velocity and the
+        /// covariance factor. It never sees the graph (given the edge types it took part in,
+        /// it learned their typical effect and made the forces matter less).
+        node_decoder: Mlp,
+        /// Per active edge type (1..K): edge features to a force magnitude.
+        force_encoders: Vec<Mlp>,
+    },
+}
+
+/// Per-edge input of the message form: relative position, distance, relative velocity,
+/// edge parameter.
 const EDGE_IN: usize = 6;
+/// Per-edge input of the central form: stretch, radial relative velocity, centripetal term.
+const CENTRAL_IN: usize = 3;
 
 impl DynamicsModule {
     pub fn new(config: DynamicsConfig, vb: VarBuilder) -> Result<Self> {
         let h = config.hidden;
         let node_in = 2 + 2 * (config.history - 1) + 2 * config.history;
-        Ok(DynamicsModule {
-            config,
-            graph: GraphBlock::new(
-                GraphBlockConfig {
-                    node_in,
-                    edge_in: EDGE_IN,
-                    hidden: h,
-                    edge_types: config.edge_types,
-                    steps: config.steps,
-                },
-                vb.pp("graph"),
-            )?,
-            decoder: Mlp::new(&[h, h, 5], vb.pp("decoder"))?,
-        })
+        let body = match config.relations {
+            RelationForm::Message => Body::Message {
+                graph: GraphBlock::new(
+                    GraphBlockConfig {
+                        node_in,
+                        edge_in: EDGE_IN,
+                        hidden: h,
+                        edge_types: config.edge_types,
+                        steps: config.steps,
+                    },
+                    vb.pp("graph"),
+                )?,
+                decoder: Mlp::new(&[h, h, 5], vb.pp("decoder"))?,
+            },
+            RelationForm::Central => Body::Central {
+                node_decoder: Mlp::new(&[node_in, h, h, 5], vb.pp("node_decoder"))?,
+                force_encoders: (1..config.edge_types)
+                    .map(|k| Mlp::new(&[CENTRAL_IN, h, h, 1], vb.pp(format!("force_encoder.{k}"))))
+                    .collect::<Result<_>>()?,
+            },
+        };
+        Ok(DynamicsModule { config, body })
     }
 
     /// The next step from `history` `[B, H, N, 2]` and the actions of those frames
@@ -130,21 +188,60 @@ impl DynamicsModule {
         } else {
             topology.from_pairs(&graph.param.zeros_like()?)?
         };
-        let edges = Tensor::cat(
-            &[&edge_features(topology, &last, &last_vel)?, &param],
-            D::Minus1,
-        )?;
         let weights = topology.from_pairs(&graph.weights)?;
-        let (h, _) = self.graph.forward(
-            topology,
-            &nodes,
-            &edges,
-            &EdgeTypes::Weighted {
-                weights: &weights,
-                silent_first: true,
-            },
-        )?;
-        let out = self.decoder.forward(&h)?;
+        let out = match &self.body {
+            Body::Message {
+                graph: block,
+                decoder,
+            } => {
+                let edges = Tensor::cat(
+                    &[&edge_features(topology, &last, &last_vel)?, &param],
+                    D::Minus1,
+                )?;
+                let (h, _) = block.forward(
+                    topology,
+                    &nodes,
+                    &edges,
+                    &EdgeTypes::Weighted {
+                        weights: &weights,
+                        silent_first: true,
+                    },
+                )?;
+                decoder.forward(&h)?
+            }
+            Body::Central {
+                node_decoder,
+                force_encoders,
+            } => {
+                let own = node_decoder.forward(&nodes)?;
+                let (features, unit) =
+                    central_features(topology, &last, &(&last_vel / VELOCITY_SCALE)?, &param)?;
+                let mut magnitude: Option<Tensor> = None;
+                // A restoring force: the stretch times a non-negative stiffness that may depend
+                // on the stretch's size and the motion, so that at the rest length nothing acts.
+                let stretch = features.narrow(D::Minus1, 0, 1)?;
+                let law_in = Tensor::cat(
+                    &[&stretch.abs()?, &features.narrow(D::Minus1, 1, 2)?],
+                    D::Minus1,
+                )?;
+                for (i, encoder) in force_encoders.iter().enumerate() {
+                    let stiffness = softplus(&encoder.forward(&law_in)?)?;
+                    let term = (stiffness * &stretch)?.broadcast_mul(&weights.narrow(
+                        D::Minus1,
+                        i + 1,
+                        1,
+                    )?)?;
+                    magnitude = Some(match magnitude {
+                        Some(m) => (m + term)?,
+                        None => term,
+                    });
+                }
+                let magnitude = magnitude.expect("at least two edge types");
+                let force = topology.sum_at_receivers(&unit.broadcast_mul(&magnitude)?)?;
+                let accel = (own.narrow(D::Minus1, 0, 2)? + force)?;
+                Tensor::cat(&[&accel, &own.narrow(D::Minus1, 2, 3)?], D::Minus1)?
+            }
+        };
         let accel = (out.narrow(D::Minus1, 0, 2)? / ACCELERATION_SCALE)?;
         let velocity = (last_vel / VELOCITY_SCALE)?;
         let mean = ((&last + velocity)? + accel)?;
@@ -177,6 +274,41 @@ impl DynamicsModule {
         }
         Ok(out)
     }
+}
+
+/// Edge features of the central form `[B, E, 3]` and the unit vectors from each edge's
+/// receiver to its sender `[B, E, 2]`, from positions and per-frame velocities `[B, N, 2]` and
+/// the per-edge parameter `[B, E, 1]`. Every feature is symmetric in the two ends, so the two
+/// directions of a pair get the same magnitude and the forces are equal and opposite.
+fn central_features(
+    topology: &Topology,
+    pos: &Tensor,
+    vel: &Tensor,
+    length: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let (pr, ps) = topology.ends(pos)?;
+    let (vr, vs) = topology.ends(vel)?;
+    let d = (ps - pr)?;
+    let dist = (d.sqr()?.sum_keepdim(D::Minus1)? + 1e-8)?.sqrt()?;
+    let unit = d.broadcast_div(&dist)?;
+    let rel = (vs - vr)?;
+    let radial = (&rel * &unit)?.sum_keepdim(D::Minus1)?;
+    let tangential_sq = (rel.sqr()?.sum_keepdim(D::Minus1)? - radial.sqr()?)?.relu()?;
+    let centripetal = (tangential_sq / &dist)?;
+    let features = Tensor::cat(
+        &[
+            &((dist - length)? * STRETCH_SCALE)?,
+            &(radial * VELOCITY_SCALE)?,
+            &(centripetal * ACCELERATION_SCALE)?,
+        ],
+        D::Minus1,
+    )?;
+    Ok((features, unit))
+}
+
+/// `ln(1 + e^x)`, computed stably as `max(x, 0) + ln(1 + e^-|x|)`.
+fn softplus(x: &Tensor) -> Result<Tensor> {
+    x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
 }
 
 /// Negative log-likelihood `[B, N]` of `truth` `[B, N, 2]` under `prediction` (constant

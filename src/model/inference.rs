@@ -21,7 +21,7 @@ pub const VELOCITY_SCALE: f64 = 20.0;
 pub const ACTION_SCALE: f64 = 1000.0;
 
 /// Sizes of the inference module.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct InferenceConfig {
     pub hidden: usize,
     /// Edge types, type 0 being "no relation".
@@ -39,6 +39,26 @@ pub struct InferenceConfig {
     /// chance for 4,400 steps while the rollout error fell). Off in older checkpoints.
     #[serde(default)]
     pub accelerations: bool,
+    /// When set, the edge parameter is a length: the pair's mean distance over the observed
+    /// frames plus a learned offset of at most this much (keypoint units). Why: a free
+    /// parameter can sit far from any distance the pair takes, where a force law of the
+    /// stretch `d - L` is free to vanish, and one active edge type then imitates "no
+    /// relation" (measured: every pair took one type). Near the observed distances the law
+    /// is pinned down by the springs and rods that live there. None: unbounded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub param_offset: Option<f64>,
+    /// Half-width (frames) of a moving average over the observed keypoints before any
+    /// differencing (0: none; the ends repeat the first and last frame). Detected keypoints
+    /// jitter: their second differences carry noise as large as the true accelerations
+    /// (measured on the shipped Ball perception: median 0.69 against 0.57, in units of
+    /// 1/200 of the keypoint range per frame squared), and averaging 2w + 1 frames divides
+    /// white noise by sqrt(2w + 1).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub smoothing: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 impl InferenceConfig {
@@ -143,6 +163,8 @@ impl InferenceModule {
         }
         let e = topology.num_edges();
         let h = self.config.hidden;
+        let smoothed = moving_average(keypoints, self.config.smoothing)?;
+        let keypoints = &smoothed;
         let skip = self.config.differenced_frames();
         let tf = t - skip;
         let pos = keypoints.narrow(1, skip, tf)?;
@@ -204,9 +226,13 @@ impl InferenceModule {
         let (_, param_m) =
             self.param_graph
                 .forward(topology, &node_summary, &edge_summary, &EdgeTypes::Single)?;
-        let param = self
+        let mut param = self
             .param_head
             .forward(&topology.at_pairs(&topology.symmetrise(&param_m)?)?)?;
+        if let Some(offset) = self.config.param_offset {
+            let mean_distance = topology.at_pairs(&mean_distances(topology, keypoints)?)?;
+            param = (mean_distance + (param.tanh()? * offset)?)?;
+        }
         Ok(EdgePosterior { logits, param })
     }
 }
@@ -219,6 +245,30 @@ pub fn edge_features(topology: &Topology, pos: &Tensor, vel: &Tensor) -> Result<
     let d = (ps - pr)?;
     let dist = (d.sqr()?.sum_keepdim(D::Minus1)? + 1e-8)?.sqrt()?;
     Tensor::cat(&[&d, &dist, &(vs - vr)?], D::Minus1)
+}
+
+/// The moving average of `frames` `[B, T, ...]` over `2 w + 1` frames along dimension 1, the
+/// first and last frame repeated beyond the ends (`w = 0`: unchanged).
+pub fn moving_average(frames: &Tensor, w: usize) -> Result<Tensor> {
+    if w == 0 {
+        return Ok(frames.clone());
+    }
+    let t = frames.dim(1)?;
+    let padded = frames.pad_with_same(1, w, w)?;
+    let mut sum = padded.narrow(1, 0, t)?;
+    for k in 1..=2 * w {
+        sum = (sum + padded.narrow(1, k, t)?)?;
+    }
+    sum / (2 * w + 1) as f64
+}
+
+/// Each directed edge's distance averaged over the frames of `keypoints` `[B, T, N, 2]`:
+/// `[B, E, 1]`.
+fn mean_distances(topology: &Topology, keypoints: &Tensor) -> Result<Tensor> {
+    let (b, t, n, _) = keypoints.dims4()?;
+    let (pr, ps) = topology.ends(&keypoints.reshape((b * t, n, 2))?)?;
+    let dist = ((ps - pr)?.sqr()?.sum_keepdim(D::Minus1)? + 1e-8)?.sqrt()?;
+    dist.reshape((b, t, topology.num_edges(), 1))?.mean(1)
 }
 
 /// Per-edge acceleration features of one frame: sender minus receiver acceleration (2) and its
@@ -241,6 +291,36 @@ mod tests {
     use candle_nn::VarMap;
 
     #[test]
+    fn the_moving_average_keeps_lines_inside_and_repeats_the_ends() {
+        let dev = Device::Cpu;
+        // x = t, y = 10 - 2t over 8 frames, one keypoint.
+        let v: Vec<f32> = (0..8)
+            .flat_map(|t| [t as f32, 10.0 - 2.0 * t as f32])
+            .collect();
+        let frames = Tensor::from_vec(v.clone(), (1, 8, 1, 2), &dev).unwrap();
+        let out: Vec<f32> = moving_average(&frames, 2)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(out.len(), v.len());
+        for t in 2..6 {
+            assert!((out[2 * t] - v[2 * t]).abs() < 1e-5);
+            assert!((out[2 * t + 1] - v[2 * t + 1]).abs() < 1e-5);
+        }
+        // Frame 0 averages 0, 0, 0, 1, 2.
+        assert!((out[0] - 0.6).abs() < 1e-5, "{}", out[0]);
+        let same: Vec<f32> = moving_average(&frames, 0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(same, v);
+    }
+
+    #[test]
     fn older_configs_without_accelerations_keep_their_shapes() {
         let old: InferenceConfig = serde_json::from_str(
             r#"{"hidden": 8, "edge_types": 3, "kernel": 5, "temporal_layers": 2, "steps": 1}"#,
@@ -248,6 +328,7 @@ mod tests {
         .unwrap();
         assert!(!old.accelerations);
         assert_eq!(old.min_frames(), 10);
+        assert_eq!(old.param_offset, None);
         let new = InferenceConfig {
             accelerations: true,
             ..old

@@ -58,6 +58,23 @@ impl Track {
         self.keypoints.first().map_or(0, Vec::len)
     }
 
+    /// Frames `range` with each keypoint at the true position of the ball it follows (a
+    /// keypoint that follows no ball keeps its own position); `None` without ground truth.
+    pub fn truth_at_nodes(&self, range: std::ops::Range<usize>) -> Option<Vec<Vec<[f32; 2]>>> {
+        let truth = self.truth.as_ref()?;
+        Some(
+            range
+                .map(|t| {
+                    let mut frame = self.keypoints[t].clone();
+                    for (b, &node) in truth.ball_to_node.iter().enumerate() {
+                        frame[node] = truth.balls[t][b];
+                    }
+                    frame
+                })
+                .collect(),
+        )
+    }
+
     /// A track without ground truth (a plain video), no actions.
     pub fn from_keypoints(name: String, keypoints: Vec<Vec<[f32; 2]>>) -> Self {
         let actions = keypoints.iter().map(|f| vec![[0.0; 2]; f.len()]).collect();
@@ -407,4 +424,45 @@ pub fn load_tracks(
         write_atomic(&cache, &safetensors_bytes(&cached, meta)?)?;
     }
     Ok(tracks)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::multibody::{simulate, MultiBodyConfig};
+
+    /// Detected keypoints in another order than the balls, and off by a few hundredths: the
+    /// truth at each node is the position of the ball that node follows.
+    #[test]
+    fn truth_at_nodes_follows_the_matching() {
+        let cfg = MultiBodyConfig {
+            num_balls: 3,
+            num_frames: 12,
+            ..Default::default()
+        };
+        let episode = simulate(&cfg, 4).unwrap();
+        let truth = Track::ground_truth("t".into(), &episode);
+        let order = [2usize, 0, 1];
+        let detected: Vec<Vec<[f32; 2]>> = truth
+            .keypoints
+            .iter()
+            .map(|f| {
+                order
+                    .iter()
+                    .map(|&b| [f[b][0] + 0.02, f[b][1] - 0.01])
+                    .collect()
+            })
+            .collect();
+        let track = Track::detected("d".into(), detected, &episode).unwrap();
+        let at_nodes = track.truth_at_nodes(3..7).unwrap();
+        assert_eq!(at_nodes.len(), 4);
+        for (k, frame) in at_nodes.iter().enumerate() {
+            for (node, &ball) in order.iter().enumerate() {
+                assert_eq!(frame[node], truth.keypoints[3 + k][ball]);
+            }
+        }
+        assert!(Track::from_keypoints("v".into(), track.keypoints.clone())
+            .truth_at_nodes(0..2)
+            .is_none());
+    }
 }

@@ -77,6 +77,14 @@ pub struct DynamicsTrainOptions {
     /// apart from its inputs at all; 0 (the default) turns it off.
     #[serde(default)]
     pub supervise_types_weight: f64,
+    /// The dynamics windows (history and future) read the true positions of the balls the
+    /// keypoints follow, while the inference module still observes the detected keypoints:
+    /// the inference learns to read relations through perception noise, and the likelihood
+    /// is not swamped by the noise of second differences of detected keypoints (measured:
+    /// trained on true positions alone, edge accuracy fell from 60% to 32% on detected
+    /// ones). It uses simulated positions, never the graph.
+    #[serde(default)]
+    pub targets_from_truth: bool,
     pub valid_every: usize,
     pub checkpoint_every: usize,
 }
@@ -304,15 +312,20 @@ impl DynamicsRun {
             let (k, a) = track.window(s_obs, observed, device)?;
             parts[0].push(k);
             parts[1].push(a);
-            parts[2].push(frames_tensor(&track.keypoints[s_dyn..s_dyn + h], device)?);
+            let truth = if o.targets_from_truth {
+                track.truth_at_nodes(s_dyn..s_dyn + span)
+            } else {
+                None
+            };
+            let frames = truth
+                .as_deref()
+                .unwrap_or(&track.keypoints[s_dyn..s_dyn + span]);
+            parts[2].push(frames_tensor(&frames[..h], device)?);
             parts[3].push(frames_tensor(
                 &track.actions[s_dyn..s_dyn + span - 1],
                 device,
             )?);
-            parts[4].push(frames_tensor(
-                &track.keypoints[s_dyn + h..s_dyn + span],
-                device,
-            )?);
+            parts[4].push(frames_tensor(&frames[h..], device)?);
         }
         let [a, b, c, d, e] = parts.map(|p| Tensor::cat(&p, 0));
         let type_labels = if labels.is_empty() {
@@ -651,30 +664,85 @@ mod tests {
     use crate::data::episode::Episode;
     use crate::sim::multibody::{simulate, MultiBodyConfig};
 
-    #[test]
-    fn the_likelihood_reaches_the_inference_module_through_the_gumbel_softmax() {
-        let dev = Device::Cpu;
+    /// Options of a tiny model (width 8), every extra term off.
+    fn tiny_options() -> DynamicsTrainOptions {
         let mut architecture = CausalConfig::ball();
         architecture.inference.hidden = 8;
         architecture.dynamics.hidden = 8;
-        let options = DynamicsTrainOptions {
+        DynamicsTrainOptions {
             architecture,
             variant: Variant::Full,
             steps: 1,
             batch: 2,
             lr: 1e-3,
             seed: 0,
-            min_observed: 10,
-            rollout: 3,
+            min_observed: 12,
+            rollout: 2,
             curriculum_every: 0,
             kl_weight: 0.0,
             param_warmup: 0,
             marginal_kl_weight: 0.0,
             type_entropy_weight: 0.0,
             supervise_types_weight: 0.0,
+            targets_from_truth: false,
             max_observed: None,
             valid_every: 0,
             checkpoint_every: 0,
+        }
+    }
+
+    /// With `targets_from_truth`, the inference module observes the detected keypoints and
+    /// the dynamics windows hold the true positions of the balls they follow.
+    #[test]
+    fn truth_targets_replace_only_the_dynamics_windows() {
+        let dev = Device::Cpu;
+        let cfg = MultiBodyConfig {
+            num_balls: 3,
+            num_frames: 30,
+            ..Default::default()
+        };
+        let ep: Episode = simulate(&cfg, 3).unwrap();
+        let truth = Track::ground_truth("t".into(), &ep);
+        let shifted: Vec<Vec<[f32; 2]>> = truth
+            .keypoints
+            .iter()
+            .map(|f| f.iter().map(|p| [p[0] + 0.03, p[1]]).collect())
+            .collect();
+        let detected = Track::detected("d".into(), shifted, &ep).unwrap();
+        let mut means = Vec::new();
+        for from_truth in [false, true] {
+            let options = DynamicsTrainOptions {
+                targets_from_truth: from_truth,
+                ..tiny_options()
+            };
+            let dir = tempfile::tempdir().unwrap();
+            let run = DynamicsRun::new(dir.path(), options, &dev).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            let b = run.batch(&[&detected], 2, &mut rng, &dev).unwrap();
+            let mean_x = |t: &Tensor| {
+                t.narrow(3, 0, 1)
+                    .unwrap()
+                    .mean_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            };
+            means.push([mean_x(&b.observed), mean_x(&b.history), mean_x(&b.future)]);
+        }
+        // Same draws: the observed windows agree, the dynamics windows lose the 0.03 shift.
+        assert_eq!(means[0][0], means[1][0]);
+        for w in 1..3 {
+            assert!((means[0][w] - means[1][w] - 0.03).abs() < 1e-5, "{means:?}");
+        }
+    }
+
+    #[test]
+    fn the_likelihood_reaches_the_inference_module_through_the_gumbel_softmax() {
+        let dev = Device::Cpu;
+        let options = DynamicsTrainOptions {
+            min_observed: 10,
+            rollout: 3,
+            ..tiny_options()
         };
         let dir = tempfile::tempdir().unwrap();
         let run = DynamicsRun::new(dir.path(), options, &dev).unwrap();
@@ -718,27 +786,11 @@ mod tests {
     #[test]
     fn the_supervised_probe_labels_follow_the_true_relations() {
         let dev = Device::Cpu;
-        let mut architecture = CausalConfig::ball();
-        architecture.inference.hidden = 8;
-        architecture.dynamics.hidden = 8;
         let options = |w: f64| DynamicsTrainOptions {
-            architecture: architecture.clone(),
-            variant: Variant::Full,
-            steps: 1,
-            batch: 2,
-            lr: 1e-3,
-            seed: 0,
             min_observed: 12,
             rollout: 2,
-            curriculum_every: 0,
-            kl_weight: 0.0,
-            param_warmup: 0,
-            marginal_kl_weight: 0.0,
-            type_entropy_weight: 0.0,
             supervise_types_weight: w,
-            max_observed: None,
-            valid_every: 0,
-            checkpoint_every: 0,
+            ..tiny_options()
         };
         let cfg = MultiBodyConfig {
             num_balls: 4,
