@@ -14,6 +14,7 @@ use crate::data::dataset::{Dataset, EpisodeEntry};
 use crate::model::checkpoint::{load_perception, PERCEPTION_FILE};
 use crate::model::discovery::{CausalConfig, Variant};
 use crate::model::dynamics::RelationForm;
+use crate::model::inference::DEFAULT_PARAM_OFFSET;
 use crate::model::tracks::{load_tracks, Track};
 use crate::train::dynamics::{DynamicsObserver, DynamicsRun, DynamicsTrainOptions};
 use crate::viz::{self, paths, recording::Recording};
@@ -274,7 +275,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
             }
             (Some(0.0), _) => None,
             (Some(o), _) => Some(o),
-            (None, RelationForm::Central) => Some(0.3),
+            (None, RelationForm::Central) => Some(DEFAULT_PARAM_OFFSET),
             (None, RelationForm::Message) => None,
         };
         if !(args.log_std_max > crate::model::dynamics::LOG_STD_RANGE.0 && args.log_std_max <= 6.0)

@@ -74,7 +74,7 @@ impl CausalConfig {
                 temporal_layers: 2,
                 steps: 2,
                 accelerations: true,
-                param_offset: Some(0.3),
+                param_offset: Some(super::inference::DEFAULT_PARAM_OFFSET),
                 smoothing: 0,
             },
             // The state is Markov in (position, velocity), so two frames suffice; a longer
@@ -467,6 +467,15 @@ mod tests {
     use candle_core::IndexOp;
     use candle_nn::VarMap;
 
+    /// The full model of `config`, its linear layers seeded with `seed`.
+    fn seeded_model(config: CausalConfig, seed: u64) -> CausalModel {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let model = CausalModel::new(config, Variant::Full, vb).unwrap();
+        seeded_linear_init(&varmap, seed).unwrap();
+        model
+    }
+
     fn tiny() -> CausalConfig {
         let mut c = CausalConfig::ball();
         c.inference.hidden = 8;
@@ -478,10 +487,7 @@ mod tests {
     #[test]
     fn one_set_of_weights_runs_on_every_graph_size() {
         let dev = Device::Cpu;
-        let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-        let model = CausalModel::new(tiny(), Variant::Full, vb).unwrap();
-        seeded_linear_init(&varmap, 1).unwrap();
+        let model = seeded_model(tiny(), 1);
         let need = model.min_observed_frames();
         // Two differencing frames (velocity, acceleration), then two windows of 5.
         assert_eq!(need, 11);
@@ -551,10 +557,7 @@ mod tests {
         for edge_param in [true, false] {
             let mut cfg = tiny();
             cfg.dynamics.edge_param = edge_param;
-            let varmap = VarMap::new();
-            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-            let model = CausalModel::new(cfg, Variant::Full, vb).unwrap();
-            seeded_linear_init(&varmap, 2).unwrap();
+            let model = seeded_model(cfg, 2);
             let topo = Topology::new(3, &dev).unwrap();
             let hist = Tensor::randn(0f32, 0.3, (1, 3, 3, 2), &dev).unwrap();
             let acts = Tensor::zeros((1, 3, 3, 2), DType::F32, &dev).unwrap();
@@ -581,10 +584,7 @@ mod tests {
         let mut cfg = tiny();
         cfg.dynamics.relations = RelationForm::Central;
         cfg.inference.param_offset = Some(0.5);
-        let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-        let model = CausalModel::new(cfg, Variant::Full, vb).unwrap();
-        seeded_linear_init(&varmap, 4).unwrap();
+        let model = seeded_model(cfg, 4);
         let topo = Topology::new(3, &dev).unwrap();
         let hist = Tensor::randn(0f32, 0.3, (1, 3, 3, 2), &dev).unwrap();
         let acts = Tensor::randn(0f32, 300.0, (1, 3, 3, 2), &dev).unwrap();

@@ -17,7 +17,7 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use super::graph::{EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
-use super::inference::{edge_features, ACTION_SCALE, VELOCITY_SCALE};
+use super::inference::{edge_features, lengths, ACTION_SCALE, VELOCITY_SCALE};
 
 /// The decoder's velocity change is divided by this (a frame's change of velocity is a few
 /// thousandths of the [-1, 1] keypoint range); errors are measured in the same unit.
@@ -189,6 +189,7 @@ impl DynamicsModule {
             topology.from_pairs(&graph.param.zeros_like()?)?
         };
         let weights = topology.from_pairs(&graph.weights)?;
+        let velocity = (&last_vel / VELOCITY_SCALE)?;
         let out = match &self.body {
             Body::Message {
                 graph: block,
@@ -214,16 +215,10 @@ impl DynamicsModule {
                 force_encoders,
             } => {
                 let own = node_decoder.forward(&nodes)?;
-                let (features, unit) =
-                    central_features(topology, &last, &(&last_vel / VELOCITY_SCALE)?, &param)?;
-                let mut magnitude: Option<Tensor> = None;
+                let (stretch, law_in, unit) = central_features(topology, &last, &velocity, &param)?;
                 // A restoring force: the stretch times a non-negative stiffness that may depend
                 // on the stretch's size and the motion, so that at the rest length nothing acts.
-                let stretch = features.narrow(D::Minus1, 0, 1)?;
-                let law_in = Tensor::cat(
-                    &[&stretch.abs()?, &features.narrow(D::Minus1, 1, 2)?],
-                    D::Minus1,
-                )?;
+                let mut magnitude: Option<Tensor> = None;
                 for (i, encoder) in force_encoders.iter().enumerate() {
                     let stiffness = softplus(&encoder.forward(&law_in)?)?;
                     let term = (stiffness * &stretch)?.broadcast_mul(&weights.narrow(
@@ -243,7 +238,6 @@ impl DynamicsModule {
             }
         };
         let accel = (out.narrow(D::Minus1, 0, 2)? / ACCELERATION_SCALE)?;
-        let velocity = (last_vel / VELOCITY_SCALE)?;
         let mean = ((&last + velocity)? + accel)?;
         let (lo, hi) = (LOG_STD_RANGE.0, self.config.log_std_max);
         let half = (hi - lo) / 2.0;
@@ -276,34 +270,37 @@ impl DynamicsModule {
     }
 }
 
-/// Edge features of the central form `[B, E, 3]` and the unit vectors from each edge's
-/// receiver to its sender `[B, E, 2]`, from positions and per-frame velocities `[B, N, 2]` and
-/// the per-edge parameter `[B, E, 1]`. Every feature is symmetric in the two ends, so the two
-/// directions of a pair get the same magnitude and the forces are equal and opposite.
+/// Edge features of the central form from positions and per-frame velocities `[B, N, 2]` and
+/// the per-edge parameter `[B, E, 1]`: the scaled stretch `[B, E, 1]`, the force laws' input
+/// `[B, E, 3]` (the stretch's size, the radial relative velocity, the centripetal term) and
+/// the unit vectors from each edge's receiver to its sender `[B, E, 2]`. Every feature is
+/// symmetric in the two ends, so the two directions of a pair get the same magnitude and the
+/// forces are equal and opposite.
 fn central_features(
     topology: &Topology,
     pos: &Tensor,
     vel: &Tensor,
     length: &Tensor,
-) -> Result<(Tensor, Tensor)> {
+) -> Result<(Tensor, Tensor, Tensor)> {
     let (pr, ps) = topology.ends(pos)?;
     let (vr, vs) = topology.ends(vel)?;
     let d = (ps - pr)?;
-    let dist = (d.sqr()?.sum_keepdim(D::Minus1)? + 1e-8)?.sqrt()?;
+    let dist = lengths(&d)?;
     let unit = d.broadcast_div(&dist)?;
     let rel = (vs - vr)?;
     let radial = (&rel * &unit)?.sum_keepdim(D::Minus1)?;
     let tangential_sq = (rel.sqr()?.sum_keepdim(D::Minus1)? - radial.sqr()?)?.relu()?;
     let centripetal = (tangential_sq / &dist)?;
-    let features = Tensor::cat(
+    let stretch = ((dist - length)? * STRETCH_SCALE)?;
+    let law_in = Tensor::cat(
         &[
-            &((dist - length)? * STRETCH_SCALE)?,
+            &stretch.abs()?,
             &(radial * VELOCITY_SCALE)?,
             &(centripetal * ACCELERATION_SCALE)?,
         ],
         D::Minus1,
     )?;
-    Ok((features, unit))
+    Ok((stretch, law_in, unit))
 }
 
 /// `ln(1 + e^x)`, computed stably as `max(x, 0) + ln(1 + e^-|x|)`.

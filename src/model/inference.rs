@@ -17,6 +17,10 @@ use super::graph::{EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
 /// Keypoints live in [-1, 1]; one frame moves them by a few hundredths. Velocities are
 /// multiplied by this so that network inputs are of order one.
 pub const VELOCITY_SCALE: f64 = 20.0;
+/// The default bound of the edge parameter's offset from the pair's mean distance (keypoint
+/// units, 24 world units): it covers how far the Ball world's springs sit from their rest
+/// lengths on average over the observed frames (std 0.23 over 100 frames).
+pub const DEFAULT_PARAM_OFFSET: f64 = 0.3;
 /// Forces reach 1000 in the Multi-Body world; actions are divided by this.
 pub const ACTION_SCALE: f64 = 1000.0;
 
@@ -237,13 +241,19 @@ impl InferenceModule {
     }
 }
 
+/// The length of each vector along the last dimension, kept as a dimension of 1 (never 0, so
+/// that it can divide).
+pub fn lengths(v: &Tensor) -> Result<Tensor> {
+    (v.sqr()?.sum_keepdim(D::Minus1)? + 1e-8)?.sqrt()
+}
+
 /// Per-edge features of one frame: sender minus receiver position (2), distance (1), sender
 /// minus receiver velocity (2). `pos`, `vel`: `[B, N, 2]`.
 pub fn edge_features(topology: &Topology, pos: &Tensor, vel: &Tensor) -> Result<Tensor> {
     let (pr, ps) = topology.ends(pos)?;
     let (vr, vs) = topology.ends(vel)?;
     let d = (ps - pr)?;
-    let dist = (d.sqr()?.sum_keepdim(D::Minus1)? + 1e-8)?.sqrt()?;
+    let dist = lengths(&d)?;
     Tensor::cat(&[&d, &dist, &(vs - vr)?], D::Minus1)
 }
 
@@ -267,7 +277,7 @@ pub fn moving_average(frames: &Tensor, w: usize) -> Result<Tensor> {
 fn mean_distances(topology: &Topology, keypoints: &Tensor) -> Result<Tensor> {
     let (b, t, n, _) = keypoints.dims4()?;
     let (pr, ps) = topology.ends(&keypoints.reshape((b * t, n, 2))?)?;
-    let dist = ((ps - pr)?.sqr()?.sum_keepdim(D::Minus1)? + 1e-8)?.sqrt()?;
+    let dist = lengths(&(ps - pr)?)?;
     dist.reshape((b, t, topology.num_edges(), 1))?.mean(1)
 }
 
@@ -278,7 +288,7 @@ fn acceleration_features(topology: &Topology, pos: &Tensor, acc: &Tensor) -> Res
     let (pr, ps) = topology.ends(pos)?;
     let (ar, as_) = topology.ends(acc)?;
     let d = (ps - pr)?;
-    let dist = (d.sqr()?.sum_keepdim(D::Minus1)? + 1e-8)?.sqrt()?;
+    let dist = lengths(&d)?;
     let rel = (as_ - ar)?;
     let radial = (&rel * d.broadcast_div(&dist)?)?.sum_keepdim(D::Minus1)?;
     Tensor::cat(&[&rel, &radial], D::Minus1)

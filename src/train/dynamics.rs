@@ -664,6 +664,16 @@ mod tests {
     use crate::data::episode::Episode;
     use crate::sim::multibody::{simulate, MultiBodyConfig};
 
+    /// A simulated 30-frame episode of `balls` balls.
+    fn episode(balls: usize, seed: u64) -> Episode {
+        let cfg = MultiBodyConfig {
+            num_balls: balls,
+            num_frames: 30,
+            ..Default::default()
+        };
+        simulate(&cfg, seed).unwrap()
+    }
+
     /// Options of a tiny model (width 8), every extra term off.
     fn tiny_options() -> DynamicsTrainOptions {
         let mut architecture = CausalConfig::ball();
@@ -696,12 +706,7 @@ mod tests {
     #[test]
     fn truth_targets_replace_only_the_dynamics_windows() {
         let dev = Device::Cpu;
-        let cfg = MultiBodyConfig {
-            num_balls: 3,
-            num_frames: 30,
-            ..Default::default()
-        };
-        let ep: Episode = simulate(&cfg, 3).unwrap();
+        let ep = episode(3, 3);
         let truth = Track::ground_truth("t".into(), &ep);
         let shifted: Vec<Vec<[f32; 2]>> = truth
             .keypoints
@@ -746,12 +751,7 @@ mod tests {
         };
         let dir = tempfile::tempdir().unwrap();
         let run = DynamicsRun::new(dir.path(), options, &dev).unwrap();
-        let cfg = MultiBodyConfig {
-            num_balls: 3,
-            num_frames: 30,
-            ..Default::default()
-        };
-        let ep: Episode = simulate(&cfg, 1).unwrap();
+        let ep = episode(3, 1);
         let track = Track::ground_truth("0".into(), &ep);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let topology = Topology::new(3, &dev).unwrap();
@@ -792,12 +792,7 @@ mod tests {
             supervise_types_weight: w,
             ..tiny_options()
         };
-        let cfg = MultiBodyConfig {
-            num_balls: 4,
-            num_frames: 30,
-            ..Default::default()
-        };
-        let ep: Episode = simulate(&cfg, 2).unwrap();
+        let ep = episode(4, 2);
         let track = Track::ground_truth("0".into(), &ep);
         let truth: Vec<u32> = track
             .truth
