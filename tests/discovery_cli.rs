@@ -221,6 +221,34 @@ fn infer_prints_named_relations_and_rejects_bad_input() {
         assert!(["none", "spring", "rod"].contains(&p["relation"].as_str().unwrap()));
     }
     assert_eq!(json["keypoints"].as_array().unwrap().len(), 40);
+    // The graph was refined by the dynamics' likelihood, as the checkpoint says; without the
+    // refinement the inference module's own probabilities come out.
+    let refine = &config(dir)["dynamics"]["architecture"]["refine"];
+    assert!(refine["rollout"].as_u64().unwrap() >= 1, "{refine}");
+    ok(&run_in(
+        dir,
+        &[
+            "infer",
+            "--checkpoint",
+            "ckpt",
+            "--video",
+            "data/0",
+            "--no-refine",
+            "--json",
+            "plain.json",
+        ],
+    ));
+    let plain: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("plain.json")).unwrap()).unwrap();
+    let probabilities = |j: &serde_json::Value| -> Vec<serde_json::Value> {
+        j["pairs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p["probabilities"].clone())
+            .collect()
+    };
+    assert_ne!(probabilities(&plain), probabilities(&json));
 
     // Too few observed frames says how many are needed.
     let out = run_in(

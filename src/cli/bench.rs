@@ -317,6 +317,36 @@ pub fn discovery_bench(repeats: usize) -> anyhow::Result<Vec<PerceptionBench>> {
         ms,
         per_sec: 1e3 / ms,
     });
+    // Refinement scores candidate graphs by rollouts over the observed frames, from the
+    // inference module's proposal until no pair changes (at least one sweep, at most the
+    // configured number).
+    let track = crate::model::tracks::Track::from_keypoints(
+        "bench".into(),
+        kp.squeeze(0)?
+            .to_vec3::<f32>()?
+            .into_iter()
+            .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect())
+            .collect(),
+    );
+    let refine = model.config.refine.unwrap_or_default();
+    let mut proposer = model.clone();
+    proposer.config.refine = None;
+    let mut refiner = model.clone();
+    refiner.config.refine = Some(refine);
+    let proposal = crate::model::discovery::infer_graphs(&proposer, &[&track], 0, 100, &device)?;
+    let ms = median_ms(repeats, || {
+        crate::model::refine::refine_graph(&refiner, &track, 0, 100, proposal[0].clone(), &device)?;
+        Ok(())
+    })?;
+    out.push(PerceptionBench {
+        what: format!(
+            "refinement of a graph from 100 frames ({}-step rollouts, stride {}, up to {} sweeps)",
+            refine.rollout, refine.stride, refine.sweeps
+        ),
+        batch: 1,
+        ms,
+        per_sec: 1e3 / ms,
+    });
     let h = model.dynamics.config.history;
     for batch in [1usize, 64] {
         let kp = Tensor::randn(0f32, 0.3, (batch, 100, n, 2), &device)?;

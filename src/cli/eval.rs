@@ -52,6 +52,10 @@ pub struct EvalArgs {
     /// Only measure keypoints, even when the checkpoint has inference and dynamics weights.
     #[arg(long)]
     pub perception_only: bool,
+    /// Score the inference module's graphs as they are, without the checkpoint's refinement
+    /// by the dynamics' likelihood (ablation).
+    #[arg(long)]
+    pub no_refine: bool,
 }
 
 /// Keypoint accuracy on one episode.
@@ -104,7 +108,10 @@ fn eval_entries(data: &Path) -> anyhow::Result<Vec<EpisodeEntry>> {
 
 fn discovery(args: EvalArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
-    let loaded = load_causal(&args.checkpoint, Variant::Full, &device)?;
+    let mut loaded = load_causal(&args.checkpoint, Variant::Full, &device)?;
+    if args.no_refine {
+        loaded.model.config.refine = None;
+    }
     let baseline = load_causal(&args.checkpoint, Variant::Baseline, &device).ok();
     let perception = perception_path(args.keypoints, args.perception.as_deref(), &args.checkpoint)?;
     if let (Some(p), Some(trained)) = (

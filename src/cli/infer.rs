@@ -31,6 +31,10 @@ pub struct InferArgs {
     /// Write keypoints and the graph to this JSON file.
     #[arg(long, value_name = "OUT.json")]
     pub json: Option<PathBuf>,
+    /// Report the inference module's graph as it is, without the checkpoint's refinement by
+    /// the dynamics' likelihood.
+    #[arg(long)]
+    pub no_refine: bool,
 }
 
 /// A keypoint track must move at least this much (normalised units, largest displacement of
@@ -137,7 +141,10 @@ pub fn check_motion(track: &Track, what: &str) -> anyhow::Result<()> {
 pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
     let perception = load_perception(&args.checkpoint, &device)?;
-    let causal = load_causal(&args.checkpoint, Variant::Full, &device)?;
+    let mut causal = load_causal(&args.checkpoint, Variant::Full, &device)?;
+    if args.no_refine {
+        causal.model.config.refine = None;
+    }
     let video = Video::open(&args.video)?;
     let range = match &args.frames {
         Some(spec) => parse_range(spec, video.len())?,

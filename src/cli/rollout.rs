@@ -457,7 +457,14 @@ impl Inspection {
         )?;
         vr::log_edge_probability_styles(rec, self.nodes())?;
         let need = self.causal.model.min_observed_frames();
-        let stride = (self.observe.len() / 40).max(1);
+        // The belief as frames arrive: 40 points, or 10 when every graph is refined (a
+        // refinement costs about 0.2 s, the inference module alone 10 ms).
+        let points = if self.causal.model.config.refine.is_some() {
+            10
+        } else {
+            40
+        };
+        let stride = (self.observe.len() / points).max(1);
         let ends: Vec<usize> = (self.observe.start + need..=self.observe.end)
             .step_by(stride)
             .collect();

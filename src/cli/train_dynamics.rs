@@ -130,6 +130,10 @@ pub struct TrainDynamicsArgs {
     /// simulated positions are used, never the graph). Kept on --resume once set.
     #[arg(long)]
     pub targets_from_truth: bool,
+    /// Train the inference module only, the dynamics module's weights held (for a stage on
+    /// detected keypoints after one on true positions). Kept on --resume once set.
+    #[arg(long)]
+    pub freeze_dynamics: bool,
     /// Validate every this many steps.
     #[arg(long, default_value_t = 200)]
     pub valid_every: usize,
@@ -243,6 +247,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
         let mut run = DynamicsRun::resume(&args.out, args.variant, Some(args.steps), &device)
             .with_context(|| format!("cannot resume from {}", args.out.display()))?;
         run.options.targets_from_truth |= args.targets_from_truth;
+        run.options.freeze_dynamics |= args.freeze_dynamics;
         eprintln!(
             "resuming {} ({}) at step {} of {}",
             args.out.display(),
@@ -328,6 +333,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
             type_entropy_weight: args.type_entropy,
             supervise_types_weight: args.supervise_types,
             targets_from_truth: args.targets_from_truth,
+            freeze_dynamics: args.freeze_dynamics,
             valid_every: args.valid_every,
             checkpoint_every: args.checkpoint_every,
         };

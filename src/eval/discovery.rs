@@ -17,8 +17,9 @@ use serde::Serialize;
 use super::graph::{abs_pearson, quartiles};
 use crate::data::relation::RelationKind;
 use crate::error::{Error, Result};
-use crate::model::discovery::{infer_graphs, CausalModel};
-use crate::model::graph::Topology;
+use crate::model::discovery::{infer_graphs, CausalModel, InferredGraph};
+use crate::model::dynamics::EdgeGraph;
+use crate::model::graph::{one_hot, Topology};
 use crate::model::tracks::{frames_tensor, Track};
 
 /// What to measure.
@@ -237,21 +238,40 @@ pub fn evaluate(
     let mut rollout_baseline = None;
     if !long.is_empty() {
         let topology = Topology::new(nodes, device)?;
-        let run = |m: &CausalModel, seed: u64| -> Result<Vec<Vec<f64>>> {
+        // The model rolls out under the graphs inferred above (refined, when it refines);
+        // the baseline under graphs drawn from its prior.
+        let run = |m: &CausalModel,
+                   inferred: Option<&[InferredGraph]>,
+                   seed: u64|
+         -> Result<Vec<Vec<f64>>> {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let group: Vec<&Track> = long.iter().map(|&i| &tracks[i]).collect();
             let mut errors = Vec::new();
-            for chunk in group.chunks(32) {
-                let post = {
-                    let (mut k, mut a) = (Vec::new(), Vec::new());
-                    for t in chunk {
-                        let (x, y) = t.window(0, g0, device)?;
-                        k.push(x);
-                        a.push(y);
+            for (c, chunk) in group.chunks(32).enumerate() {
+                let graph = if let Some(inferred) = inferred {
+                    let idx = &long[c * 32..c * 32 + chunk.len()];
+                    let types: Vec<Vec<usize>> =
+                        idx.iter().map(|&i| inferred[i].types.clone()).collect();
+                    let params: Vec<f32> = idx
+                        .iter()
+                        .flat_map(|&i| inferred[i].params.iter().copied())
+                        .collect();
+                    EdgeGraph {
+                        weights: one_hot(&types, m.config.prior.len(), device)?,
+                        param: Tensor::from_vec(params, (chunk.len(), types[0].len(), 1), device)?,
                     }
-                    m.posterior(&topology, &Tensor::cat(&k, 0)?, &Tensor::cat(&a, 0)?)?
+                } else {
+                    let post = {
+                        let (mut k, mut a) = (Vec::new(), Vec::new());
+                        for t in chunk {
+                            let (x, y) = t.window(0, g0, device)?;
+                            k.push(x);
+                            a.push(y);
+                        }
+                        m.posterior(&topology, &Tensor::cat(&k, 0)?, &Tensor::cat(&a, 0)?)?
+                    };
+                    m.hard_graph(&post, &mut rng)?
                 };
-                let graph = m.hard_graph(&post, &mut rng)?;
                 let hist: Vec<Tensor> = chunk
                     .iter()
                     .map(|t| frames_tensor(&t.keypoints[h0..h0 + h], device))
@@ -296,13 +316,13 @@ pub fn evaluate(
                 .map(|s| errs.iter().map(|e| e[s]).sum::<f64>() / errs.len() as f64)
                 .collect()
         };
-        let errs = run(model, 11)?;
+        let errs = run(model, Some(&graphs), 11)?;
         for (k, &i) in long.iter().enumerate() {
             per_episode[i].rollout_final_error = errs[k].last().copied();
         }
         rollout_model = mean_curve(&errs);
         if let Some(b) = baseline {
-            rollout_baseline = Some(mean_curve(&run(b, 12)?));
+            rollout_baseline = Some(mean_curve(&run(b, None, 12)?));
         }
     }
     Ok(DiscoveryReport {

@@ -16,6 +16,7 @@ use super::checkpoint::{read_safetensors, CheckpointConfig, CONFIG_FILE};
 use super::dynamics::{hard_types, DynamicsConfig, DynamicsModule, EdgeGraph, RelationForm};
 use super::graph::{one_hot, Topology};
 use super::inference::{EdgePosterior, InferenceConfig, InferenceModule};
+use super::refine::{refine_graph, RefineConfig};
 use crate::data::relation::RelationKind;
 use crate::error::{Error, Result};
 
@@ -61,6 +62,10 @@ pub struct CausalConfig {
     pub prior: Vec<f64>,
     /// Gumbel-softmax temperature in training.
     pub temperature: f64,
+    /// How inferred graphs are refined by the dynamics' likelihood of the observed frames
+    /// (none: the inference module's most likely types, as older checkpoints).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refine: Option<RefineConfig>,
 }
 
 impl CausalConfig {
@@ -89,9 +94,11 @@ impl CausalConfig {
                 edge_param: true,
                 log_std_max: super::dynamics::LOG_STD_RANGE.1,
                 relations: RelationForm::Central,
+                sided_law: true,
             },
             prior: vec![0.4, 0.3, 0.3],
             temperature: 0.5,
+            refine: Some(RefineConfig::default()),
         }
     }
 
@@ -111,6 +118,9 @@ impl CausalConfig {
         }
         if d.history < 2 {
             return Err("the dynamics history must be at least 2 frames".into());
+        }
+        if let Some(r) = &self.refine {
+            r.validate()?;
         }
         let sum: f64 = self.prior.iter().sum();
         if (sum - 1.0).abs() > 1e-6 || self.prior.iter().any(|&p| p <= 0.0) {
@@ -319,7 +329,8 @@ pub struct InferredGraph {
 }
 
 /// Infers the graphs of `tracks` (all with the same number of keypoints) from frames
-/// `start..start + len` of each, in batches.
+/// `start..start + len` of each, in batches, refined against the same frames when the model
+/// says so (see [`super::refine`]).
 pub fn infer_graphs(
     model: &CausalModel,
     tracks: &[&super::tracks::Track],
@@ -344,7 +355,7 @@ pub fn infer_graphs(
         let probs: Vec<Vec<Vec<f32>>> =
             candle_nn::ops::softmax(&post.logits, candle_core::D::Minus1)?.to_vec3()?;
         let params: Vec<Vec<Vec<f32>>> = post.param.to_vec3()?;
-        for (p, q) in probs.into_iter().zip(params) {
+        for ((p, q), track) in probs.into_iter().zip(params).zip(chunk) {
             let types = p
                 .iter()
                 .map(|row| {
@@ -354,11 +365,12 @@ pub fn infer_graphs(
                         .map_or(0, |(k, _)| k)
                 })
                 .collect();
-            out.push(InferredGraph {
+            let proposal = InferredGraph {
                 probs: p,
                 types,
                 params: q.into_iter().map(|v| v[0]).collect(),
-            });
+            };
+            out.push(refine_graph(model, track, start, len, proposal, device)?);
         }
     }
     Ok(out)

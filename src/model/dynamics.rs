@@ -73,6 +73,18 @@ pub struct DynamicsConfig {
     /// How edges act (older checkpoints: `message`).
     #[serde(default)]
     pub relations: RelationForm,
+    /// Central form: whether the force laws also see which side of the length parameter the
+    /// pair is on (the signed stretch, and the radial velocity signed away from the length).
+    /// Why: a rod acts only at the ends of its band and only on a pair moving outward there
+    /// (a pair at its longest, separating, is pulled back; one at its longest, closing, is
+    /// left alone), which a law of the stretch's size and the radial velocity cannot tell
+    /// apart, so it could only learn the average of the two. Off in older checkpoints.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub sided_law: bool,
+}
+
+fn is_false(v: &bool) -> bool {
+    !*v
 }
 
 fn default_true() -> bool {
@@ -131,6 +143,9 @@ enum Body {
 const EDGE_IN: usize = 6;
 /// Per-edge input of the central form: stretch, radial relative velocity, centripetal term.
 const CENTRAL_IN: usize = 3;
+/// With [`DynamicsConfig::sided_law`]: plus the signed stretch and the radial velocity signed
+/// away from the length parameter.
+const CENTRAL_SIDED_IN: usize = 5;
 
 impl DynamicsModule {
     pub fn new(config: DynamicsConfig, vb: VarBuilder) -> Result<Self> {
@@ -153,7 +168,14 @@ impl DynamicsModule {
             RelationForm::Central => Body::Central {
                 node_decoder: Mlp::new(&[node_in, h, h, 5], vb.pp("node_decoder"))?,
                 force_encoders: (1..config.edge_types)
-                    .map(|k| Mlp::new(&[CENTRAL_IN, h, h, 1], vb.pp(format!("force_encoder.{k}"))))
+                    .map(|k| {
+                        let input = if config.sided_law {
+                            CENTRAL_SIDED_IN
+                        } else {
+                            CENTRAL_IN
+                        };
+                        Mlp::new(&[input, h, h, 1], vb.pp(format!("force_encoder.{k}")))
+                    })
                     .collect::<Result<_>>()?,
             },
         };
@@ -215,7 +237,8 @@ impl DynamicsModule {
                 force_encoders,
             } => {
                 let own = node_decoder.forward(&nodes)?;
-                let (stretch, law_in, unit) = central_features(topology, &last, &velocity, &param)?;
+                let (stretch, law_in, unit) =
+                    central_features(topology, &last, &velocity, &param, self.config.sided_law)?;
                 // A restoring force: the stretch times a non-negative stiffness that may depend
                 // on the stretch's size and the motion, so that at the rest length nothing acts.
                 let mut magnitude: Option<Tensor> = None;
@@ -273,14 +296,16 @@ impl DynamicsModule {
 /// Edge features of the central form from positions and per-frame velocities `[B, N, 2]` and
 /// the per-edge parameter `[B, E, 1]`: the scaled stretch `[B, E, 1]`, the force laws' input
 /// `[B, E, 3]` (the stretch's size, the radial relative velocity, the centripetal term) and
-/// the unit vectors from each edge's receiver to its sender `[B, E, 2]`. Every feature is
-/// symmetric in the two ends, so the two directions of a pair get the same magnitude and the
-/// forces are equal and opposite.
+/// the unit vectors from each edge's receiver to its sender `[B, E, 2]`; `sided` adds the
+/// signed stretch and the radial velocity times the stretch's sign to the laws' input
+/// (`[B, E, 5]`). Every feature is symmetric in the two ends, so the two directions of a
+/// pair get the same magnitude and the forces are equal and opposite.
 fn central_features(
     topology: &Topology,
     pos: &Tensor,
     vel: &Tensor,
     length: &Tensor,
+    sided: bool,
 ) -> Result<(Tensor, Tensor, Tensor)> {
     let (pr, ps) = topology.ends(pos)?;
     let (vr, vs) = topology.ends(vel)?;
@@ -292,14 +317,17 @@ fn central_features(
     let tangential_sq = (rel.sqr()?.sum_keepdim(D::Minus1)? - radial.sqr()?)?.relu()?;
     let centripetal = (tangential_sq / &dist)?;
     let stretch = ((dist - length)? * STRETCH_SCALE)?;
-    let law_in = Tensor::cat(
-        &[
-            &stretch.abs()?,
-            &(radial * VELOCITY_SCALE)?,
-            &(centripetal * ACCELERATION_SCALE)?,
-        ],
-        D::Minus1,
-    )?;
+    let radial = (radial * VELOCITY_SCALE)?;
+    let mut law_in = vec![
+        stretch.abs()?,
+        radial.clone(),
+        (centripetal * ACCELERATION_SCALE)?,
+    ];
+    if sided {
+        law_in.push(stretch.clone());
+        law_in.push((radial * stretch.sign()?)?);
+    }
+    let law_in = Tensor::cat(&law_in, D::Minus1)?;
     Ok((stretch, law_in, unit))
 }
 
@@ -433,5 +461,49 @@ mod marginal_tests {
             .to_vec1()
             .unwrap();
         assert!(grad[1] > 0.0, "pushing type 1 further costs more: {grad:?}");
+    }
+}
+
+#[cfg(test)]
+mod central_tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// Two keypoints 0.5 apart and separating, against a length parameter 0.05 below or above
+    /// their distance: at the long end of a band (separating: a rod pulls) or at the short
+    /// end (separating: a rod leaves them alone). The unsided laws see the same input for
+    /// both; the sided laws see the side.
+    #[test]
+    fn only_the_sided_law_tells_the_two_ends_of_a_band_apart() {
+        let dev = Device::Cpu;
+        let topo = Topology::new(2, &dev).unwrap();
+        let pos = Tensor::new(&[[[0f32, 0.0], [0.5, 0.0]]], &dev).unwrap();
+        let vel = Tensor::new(&[[[-0.01f32, 0.0], [0.01, 0.0]]], &dev).unwrap();
+        let edges = topo.num_edges();
+        let laws = |length: f32, sided: bool| {
+            let l = Tensor::full(length, (1, edges, 1), &dev).unwrap();
+            let (stretch, law, _) = central_features(&topo, &pos, &vel, &l, sided).unwrap();
+            let s: Vec<f32> = stretch.flatten_all().unwrap().to_vec1().unwrap();
+            (s, law.squeeze(0).unwrap().to_vec2::<f32>().unwrap())
+        };
+        let (long_s, long) = laws(0.45, false);
+        let (short_s, short) = laws(0.55, false);
+        assert!(long_s.iter().all(|&s| s > 0.4) && short_s.iter().all(|&s| s < -0.4));
+        assert_eq!(long[0].len(), CENTRAL_IN);
+        for (a, b) in long.iter().zip(&short) {
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() < 1e-5, "{a:?} {b:?}");
+            }
+        }
+        let (_, long) = laws(0.45, true);
+        let (_, short) = laws(0.55, true);
+        assert_eq!(long[0].len(), CENTRAL_SIDED_IN);
+        for (a, b) in long.iter().zip(&short) {
+            // Same size of stretch and radial velocity, opposite sides: the radial velocity
+            // away from the length is positive at the long end, negative at the short end.
+            assert!((a[0] - b[0]).abs() < 1e-5 && (a[1] - b[1]).abs() < 1e-5);
+            assert!(a[3] > 0.0 && b[3] < 0.0, "{a:?} {b:?}");
+            assert!(a[4] > 0.0 && b[4] < 0.0, "{a:?} {b:?}");
+        }
     }
 }

@@ -9,6 +9,7 @@
 //! - [`inference`]: keypoint tracks to a posterior over edge types and edge parameters.
 //! - [`dynamics`]: history + graph to the next keypoints (Gaussian), rollouts.
 //! - [`discovery`]: inference + dynamics (and the no-inference baseline) as one checkpoint.
+//! - [`refine`]: the inferred graph settled pair by pair by the dynamics' likelihood.
 //! - [`tracks`]: keypoint tracks from ground truth or a perception checkpoint (cached).
 
 pub mod checkpoint;
@@ -19,4 +20,5 @@ pub mod graph;
 pub mod inference;
 pub mod norm;
 pub mod perception;
+pub mod refine;
 pub mod tracks;

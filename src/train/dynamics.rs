@@ -85,6 +85,15 @@ pub struct DynamicsTrainOptions {
     /// ones). It uses simulated positions, never the graph.
     #[serde(default)]
     pub targets_from_truth: bool,
+    /// Only the inference module learns; the dynamics module's weights stay as they are.
+    /// Why: trained on detected keypoints, the inference module's graphs are wrong more often
+    /// than on true positions, and a dynamics module trained under wrong graphs learns to
+    /// need its relations less, which weakens the likelihood that refines the graphs
+    /// (measured on the Ball validation tracks from pixels: 87% edge accuracy after
+    /// refinement with the dynamics trained on true positions, 82% after 600 further joint
+    /// steps on detected keypoints).
+    #[serde(default)]
+    pub freeze_dynamics: bool,
     pub valid_every: usize,
     pub checkpoint_every: usize,
 }
@@ -495,7 +504,14 @@ impl DynamicsRun {
             let group = &groups[&pick];
             let batch = self.batch(group, o.rollout_at(step), &mut rng, device)?;
             let (loss, _) = self.loss(&topologies[&pick], &batch, true, &mut rng)?;
-            let grads = loss.backward()?;
+            let mut grads = loss.backward()?;
+            if o.freeze_dynamics {
+                for (name, var) in self.varmap.data().lock().expect("var map lock").iter() {
+                    if name.starts_with("dynamics.") {
+                        grads.remove(var.as_tensor());
+                    }
+                }
+            }
             self.adam.step(&grads)?;
             let loss = loss.to_scalar::<f32>()? as f64;
             if !loss.is_finite() {
@@ -695,6 +711,7 @@ mod tests {
             type_entropy_weight: 0.0,
             supervise_types_weight: 0.0,
             targets_from_truth: false,
+            freeze_dynamics: false,
             max_observed: None,
             valid_every: 0,
             checkpoint_every: 0,
@@ -738,6 +755,52 @@ mod tests {
         assert_eq!(means[0][0], means[1][0]);
         for w in 1..3 {
             assert!((means[0][w] - means[1][w] - 0.03).abs() < 1e-5, "{means:?}");
+        }
+    }
+
+    struct Quiet;
+    impl DynamicsObserver for Quiet {
+        fn on_step(&mut self, _: usize, _: usize, _: f64) {}
+        fn on_validation(&mut self, _: usize, _: f64, _: Option<f64>) {}
+    }
+
+    /// With `freeze_dynamics` training moves the inference module's weights and leaves every
+    /// dynamics weight as it was; without it both move.
+    #[test]
+    fn a_frozen_dynamics_module_keeps_its_weights() {
+        let dev = Device::Cpu;
+        let tracks: Vec<Track> = (0..2)
+            .map(|s| Track::ground_truth(s.to_string(), &episode(3, s)))
+            .collect();
+        for freeze in [false, true] {
+            let options = DynamicsTrainOptions {
+                steps: 3,
+                freeze_dynamics: freeze,
+                ..tiny_options()
+            };
+            let dir = tempfile::tempdir().unwrap();
+            let mut run = DynamicsRun::new(dir.path(), options, &dev).unwrap();
+            let weights = |run: &DynamicsRun| -> Vec<(String, Vec<f32>)> {
+                let data = run.varmap.data().lock().unwrap();
+                let mut v: Vec<(String, Vec<f32>)> = data
+                    .iter()
+                    .map(|(n, var)| (n.clone(), var.flatten_all().unwrap().to_vec1().unwrap()))
+                    .collect();
+                v.sort_by(|a, b| a.0.cmp(&b.0));
+                v
+            };
+            let before = weights(&run);
+            run.train(&tracks, &[], &mut Quiet, &dev).unwrap();
+            let after = weights(&run);
+            let moved = |prefix: &str| {
+                before
+                    .iter()
+                    .zip(&after)
+                    .filter(|(b, a)| b.0.starts_with(prefix) && b.1 != a.1)
+                    .count()
+            };
+            assert!(moved("inference.") > 0);
+            assert_eq!(moved("dynamics.") == 0, freeze, "freeze {freeze}");
         }
     }
 

@@ -1,0 +1,331 @@
+//! Graph refinement: the inference module proposes a graph, and the dynamics module's
+//! likelihood of the observed frames settles it, one pair at a time.
+//!
+//! The inference module is amortised: one pass over the frames gives every pair's edge type,
+//! but its errors are the ones a single network makes on every episode alike. The dynamics
+//! module, given a graph, says how well it explains what was seen. Refinement is coordinate
+//! ascent on the posterior of the types: for each pair in turn, every edge type is tried with
+//! the other pairs held, scored by the Gaussian negative log-likelihood of short rollouts from
+//! every window inside the observed frames plus the prior's `-ln p(type)`, and the best kept;
+//! sweeps repeat until nothing changes. The edge parameters stay the inference module's. The
+//! reported probabilities of a pair are its conditional posterior given the final graph of
+//! the others, `softmax(-score)`.
+//!
+//! Why rollouts of several steps: on detected keypoints one-step targets carry the detector's
+//! jitter, as large as the accelerations the relations cause; over a few steps a wrong
+//! relation's error grows while the jitter does not (measured on the validation tracks of the
+//! Ball data, from pixels: 74.5% edge accuracy after refinement with one-step scores, 87%
+//! with five). The observed keypoints may be averaged over a few frames first
+//! ([`RefineConfig::smoothing`]).
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use super::discovery::{CausalModel, InferredGraph};
+use super::dynamics::{gaussian_nll, EdgeGraph};
+use super::graph::{one_hot, Topology};
+use super::inference::moving_average;
+use super::tracks::{frames_tensor, Track};
+use crate::error::Result;
+
+/// How graphs are refined.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RefineConfig {
+    /// Rollout steps of each scored window (fewer when the observed frames are short).
+    pub rollout: usize,
+    /// At most this many sweeps over the pairs.
+    pub sweeps: usize,
+    /// Frames between the starts of successive scored windows.
+    pub stride: usize,
+    /// Half-width (frames) of a moving average over the observed keypoints before scoring
+    /// (0: none). Detected keypoints jitter by a fraction of a pixel from frame to frame,
+    /// which the dynamics, trained on true positions, reads as forces; averaging 5 frames
+    /// (2) took the shipped Ball model from 84.5% to 88% on its validation tracks, from
+    /// pixels.
+    #[serde(default)]
+    pub smoothing: usize,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        RefineConfig {
+            rollout: 5,
+            sweeps: 3,
+            stride: 2,
+            smoothing: 2,
+        }
+    }
+}
+
+impl RefineConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.rollout == 0 || self.sweeps == 0 || self.stride == 0 {
+            return Err(format!(
+                "graph refinement needs a positive rollout, sweep count and stride, got {self:?}"
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The scored windows of one track: histories, actions and the frames that follow.
+struct Windows {
+    history: Tensor,
+    actions: Tensor,
+    future: Tensor,
+    count: usize,
+    steps: usize,
+}
+
+impl Windows {
+    /// Every `stride`-th window of `history + steps` frames inside `start..start + len`, with
+    /// `steps` at most `rollout` (None when not even one step fits).
+    fn new(
+        track: &Track,
+        start: usize,
+        len: usize,
+        history: usize,
+        config: &RefineConfig,
+        device: &Device,
+    ) -> Result<Option<Self>> {
+        if len <= history {
+            return Ok(None);
+        }
+        let steps = config.rollout.min(len - history);
+        let observed = frames_tensor(&track.keypoints[start..start + len], device)?;
+        let observed: Vec<Vec<[f32; 2]>> = moving_average(&observed, config.smoothing)?
+            .squeeze(0)?
+            .to_vec3::<f32>()?
+            .into_iter()
+            .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect())
+            .collect();
+        let actions = &track.actions[start..start + len];
+        let starts: Vec<usize> = (0..=len - history - steps).step_by(config.stride).collect();
+        let gather = |offset: usize, frames: usize, source: &[Vec<[f32; 2]>]| -> Result<Tensor> {
+            let parts: Vec<Tensor> = starts
+                .iter()
+                .map(|&s| frames_tensor(&source[s + offset..s + offset + frames], device))
+                .collect::<Result<_>>()?;
+            Ok(Tensor::cat(&parts, 0)?)
+        };
+        Ok(Some(Windows {
+            history: gather(0, history, &observed)?,
+            actions: gather(0, history + steps - 1, actions)?,
+            future: gather(history, steps, &observed)?,
+            count: starts.len(),
+            steps,
+        }))
+    }
+}
+
+/// Refines `graph`, inferred from frames `start..start + len` of `track`, against the same
+/// frames (see the module doc). A model without refinement settings, or frames too few for
+/// one step, give the graph back unchanged.
+pub fn refine_graph(
+    model: &CausalModel,
+    track: &Track,
+    start: usize,
+    len: usize,
+    graph: InferredGraph,
+    device: &Device,
+) -> Result<InferredGraph> {
+    let Some(config) = model.config.refine else {
+        return Ok(graph);
+    };
+    let h = model.dynamics.config.history;
+    let Some(windows) = Windows::new(track, start, len, h, &config, device)? else {
+        return Ok(graph);
+    };
+    let n = track.num_nodes();
+    let topology = Topology::new(n, device)?;
+    let k = model.config.prior.len();
+    let log_prior: Vec<f64> = model.config.prior.iter().map(|p| p.ln()).collect();
+    let pairs = graph.types.len();
+    let w = windows.count;
+    let param = Tensor::from_vec(graph.params.clone(), (1, pairs, 1), device)?;
+    // Scores of candidate graphs, all windows of all candidates in one batch.
+    let score = |candidates: &[Vec<usize>]| -> Result<Vec<f64>> {
+        let c = candidates.len();
+        let weights = one_hot(candidates, k, device)?
+            .unsqueeze(1)?
+            .repeat((1, w, 1, 1))?
+            .reshape((c * w, pairs, k))?;
+        let edges = EdgeGraph {
+            weights,
+            param: param.repeat((c * w, 1, 1))?,
+        };
+        let preds = model.dynamics.rollout(
+            &topology,
+            &windows.history.repeat((c, 1, 1, 1))?,
+            &windows.actions.repeat((c, 1, 1, 1))?,
+            &edges,
+            windows.steps,
+        )?;
+        let future = windows.future.repeat((c, 1, 1, 1))?;
+        let mut total: Option<Tensor> = None;
+        for (s, p) in preds.iter().enumerate() {
+            let nll = gaussian_nll(p, &future.narrow(1, s, 1)?.squeeze(1)?)?;
+            total = Some(match total {
+                Some(t) => (t + nll)?,
+                None => nll,
+            });
+        }
+        let nll: Vec<f32> = total
+            .expect("at least one step")
+            .reshape((c, w * n))?
+            .sum(1)?
+            .to_vec1()?;
+        Ok(nll
+            .iter()
+            .zip(candidates)
+            .map(|(&l, types)| l as f64 - types.iter().map(|&t| log_prior[t]).sum::<f64>())
+            .collect())
+    };
+    let mut types = graph.types.clone();
+    let mut conditional = vec![vec![0f64; k]; pairs];
+    let mut settled = false;
+    for _ in 0..config.sweeps {
+        let mut changed = false;
+        for p in 0..pairs {
+            let candidates: Vec<Vec<usize>> = (0..k)
+                .map(|t| {
+                    let mut c = types.clone();
+                    c[p] = t;
+                    c
+                })
+                .collect();
+            let scores = score(&candidates)?;
+            let best = argmin(&scores);
+            if best != types[p] {
+                types[p] = best;
+                changed = true;
+            }
+            conditional[p] = scores;
+        }
+        if !changed {
+            settled = true;
+            break;
+        }
+    }
+    if !settled {
+        // The last sweep moved some pair: one more sweep scores every pair against the
+        // graph of the others as it ends (moving a pair if that still pays).
+        for p in 0..pairs {
+            let candidates: Vec<Vec<usize>> = (0..k)
+                .map(|t| {
+                    let mut c = types.clone();
+                    c[p] = t;
+                    c
+                })
+                .collect();
+            conditional[p] = score(&candidates)?;
+            types[p] = argmin(&conditional[p]);
+        }
+    }
+    let probs = conditional
+        .iter()
+        .map(|scores| {
+            let best = scores.iter().copied().fold(f64::INFINITY, f64::min);
+            let e: Vec<f64> = scores.iter().map(|s| (best - s).exp()).collect();
+            let z: f64 = e.iter().sum();
+            e.iter().map(|v| (v / z) as f32).collect()
+        })
+        .collect();
+    Ok(InferredGraph {
+        probs,
+        types,
+        params: graph.params,
+    })
+}
+
+fn argmin(v: &[f64]) -> usize {
+    v.iter()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(b.1))
+        .map_or(0, |(i, _)| i)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::discovery::{infer_graphs, CausalConfig, Variant};
+    use crate::model::graph::seeded_linear_init;
+    use crate::sim::multibody::{simulate, MultiBodyConfig};
+    use candle_core::DType;
+    use candle_nn::{VarBuilder, VarMap};
+
+    fn tiny_model(refine: Option<RefineConfig>) -> CausalModel {
+        let mut c = CausalConfig::ball();
+        c.inference.hidden = 8;
+        c.dynamics.hidden = 8;
+        c.refine = refine;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let model = CausalModel::new(c, Variant::Full, vb).unwrap();
+        seeded_linear_init(&varmap, 3).unwrap();
+        model
+    }
+
+    /// The refined graph is a coordinate-wise optimum of its score: every pair's reported
+    /// probabilities are a distribution whose most likely type is the pair's type, and a
+    /// second refinement from it changes nothing. Without settings the proposal comes back.
+    #[test]
+    fn refinement_ends_where_no_single_pair_can_improve() {
+        let dev = Device::Cpu;
+        let cfg = MultiBodyConfig {
+            num_balls: 4,
+            num_frames: 30,
+            ..Default::default()
+        };
+        let track = Track::ground_truth("0".into(), &simulate(&cfg, 5).unwrap());
+        let plain = tiny_model(None);
+        let proposal = infer_graphs(&plain, &[&track], 0, 30, &dev)
+            .unwrap()
+            .remove(0);
+        let refining = tiny_model(Some(RefineConfig {
+            rollout: 3,
+            sweeps: 10,
+            stride: 2,
+            smoothing: 0,
+        }));
+        // Same seed, same weights: the refining model proposes the same graph.
+        let refined = infer_graphs(&refining, &[&track], 0, 30, &dev)
+            .unwrap()
+            .remove(0);
+        assert_eq!(refined.params, proposal.params);
+        assert_ne!(refined.probs, proposal.probs);
+        for (probs, &t) in refined.probs.iter().zip(&refined.types) {
+            let sum: f32 = probs.iter().sum();
+            assert!((sum - 1.0).abs() < 1e-4, "{probs:?}");
+            let best = probs
+                .iter()
+                .enumerate()
+                .max_by(|a, b| a.1.total_cmp(b.1))
+                .unwrap()
+                .0;
+            assert_eq!(best, t, "{probs:?}");
+        }
+        let again = refine_graph(&refining, &track, 0, 30, refined.clone(), &dev).unwrap();
+        assert_eq!(again.types, refined.types);
+        let untouched = refine_graph(&plain, &track, 0, 30, proposal.clone(), &dev).unwrap();
+        assert_eq!(untouched.types, proposal.types);
+        assert_eq!(untouched.probs, proposal.probs);
+        // Too few frames for one step after the history: unchanged.
+        let short = refine_graph(&refining, &track, 0, 2, proposal.clone(), &dev).unwrap();
+        assert_eq!(short.probs, proposal.probs);
+    }
+
+    #[test]
+    fn settings_that_cannot_work_are_refused() {
+        for bad in [(0, 1, 1), (1, 0, 1), (1, 1, 0)] {
+            let c = RefineConfig {
+                rollout: bad.0,
+                sweeps: bad.1,
+                stride: bad.2,
+                smoothing: 0,
+            };
+            assert!(c.validate().is_err());
+        }
+        assert!(RefineConfig::default().validate().is_ok());
+    }
+}
