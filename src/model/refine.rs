@@ -183,8 +183,9 @@ pub fn refine_graph(
     };
     let mut types = graph.types.clone();
     let mut conditional = vec![vec![0f64; k]; pairs];
-    let mut settled = false;
-    for _ in 0..config.sweeps {
+    // Up to `sweeps` sweeps that may move pairs, and one more when the last of them moved
+    // some pair, so that every pair is scored against the graph of the others as it ends.
+    for _ in 0..=config.sweeps {
         let mut changed = false;
         for p in 0..pairs {
             let candidates: Vec<Vec<usize>> = (0..k)
@@ -203,23 +204,7 @@ pub fn refine_graph(
             conditional[p] = scores;
         }
         if !changed {
-            settled = true;
             break;
-        }
-    }
-    if !settled {
-        // The last sweep moved some pair: one more sweep scores every pair against the
-        // graph of the others as it ends (moving a pair if that still pays).
-        for p in 0..pairs {
-            let candidates: Vec<Vec<usize>> = (0..k)
-                .map(|t| {
-                    let mut c = types.clone();
-                    c[p] = t;
-                    c
-                })
-                .collect();
-            conditional[p] = score(&candidates)?;
-            types[p] = argmin(&conditional[p]);
         }
     }
     let probs = conditional
