@@ -6,6 +6,7 @@
 //! rerun recordings/custom_world.rrd
 //! ```
 
+use glam::DVec2;
 use rand::SeedableRng;
 use vcdn::data::relation::{Relation, RelationKind};
 use vcdn::sim::generate::encode_png;
@@ -23,8 +24,16 @@ fn main() -> anyhow::Result<()> {
         ..Default::default()
     };
     let scene = Scene {
-        positions: vec![[-30.0, -20.0], [30.0, -20.0], [0.0, 35.0]],
-        impulses: vec![[0.0, 80.0], [-60.0, 0.0], [40.0, -40.0]],
+        positions: vec![
+            DVec2::new(-30.0, -20.0),
+            DVec2::new(30.0, -20.0),
+            DVec2::new(0.0, 35.0),
+        ],
+        impulses: vec![
+            DVec2::new(0.0, 80.0),
+            DVec2::new(-60.0, 0.0),
+            DVec2::new(40.0, -40.0),
+        ],
         relations: vec![
             Relation {
                 i: 1,

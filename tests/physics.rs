@@ -1,5 +1,6 @@
 //! Physics of the Multi-Body world: spring frequency, rod bands, long-run stability.
 
+use glam::DVec2;
 use rand::SeedableRng;
 use vcdn::data::relation::{Relation, RelationKind};
 use vcdn::sim::forces::Actuated;
@@ -16,8 +17,8 @@ fn a_lone_spring_pair_oscillates_at_sqrt_k_over_mu() {
     cfg.boundary.enabled = false;
     let rest = 50.0;
     let scene = Scene {
-        positions: vec![[-35.0, 0.0], [35.0, 0.0]],
-        impulses: vec![[0.0, 0.0]; 2],
+        positions: vec![DVec2::new(-35.0, 0.0), DVec2::new(35.0, 0.0)],
+        impulses: vec![DVec2::ZERO; 2],
         relations: vec![Relation {
             i: 1,
             j: 0,
@@ -30,7 +31,7 @@ fn a_lone_spring_pair_oscillates_at_sqrt_k_over_mu() {
     let mut crossings = Vec::new();
     let mut prev = 20.0f64;
     for t in 1..=cfg.num_frames {
-        world.step(&[[0.0, 0.0]; 2]);
+        world.step(&[DVec2::ZERO; 2]);
         let p = world.positions();
         let ext = ((p[1][0] - p[0][0]).powi(2) + (p[1][1] - p[0][1]).powi(2)).sqrt() - rest;
         if prev < 0.0 && ext >= 0.0 {

@@ -5,6 +5,7 @@
 
 mod common;
 
+use glam::DVec2;
 use vcdn::data::episode::Episode;
 use vcdn::data::relation::RelationKind;
 use vcdn::sim::forces::Actuated;
@@ -29,13 +30,17 @@ fn one_step_of_vcdn_physics_matches_the_reference_for_rod_free_balls() {
             .collect();
         for t in 1..ep.num_frames() - 1 {
             let scene = Scene {
-                positions: ep.positions(t),
-                impulses: ep.states[t].iter().map(|s| [s[2], s[3]]).collect(),
+                positions: ep.positions(t).into_iter().map(DVec2::from).collect(),
+                impulses: ep.states[t]
+                    .iter()
+                    .map(|s| DVec2::new(s[2], s[3]))
+                    .collect(),
                 relations: ep.relations.clone(),
             };
             let mut world = MultiBodyWorld::new(&cfg, &scene).unwrap();
             // The reference applies the force drawn at frame t - 1 during step t -> t + 1.
-            world.step(&ep.actions[t - 1]);
+            let forces: Vec<DVec2> = ep.actions[t - 1].iter().copied().map(DVec2::from).collect();
+            world.step(&forces);
             for (b, p) in world
                 .positions()
                 .iter()

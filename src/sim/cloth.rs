@@ -8,6 +8,7 @@
 //! World units: the camera sees `[-VIEW_HALF, VIEW_HALF]^2`, y up. One random stream per
 //! episode (ChaCha8), so the same seed gives the same episode.
 
+use glam::{DVec2, I64Vec2};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -80,8 +81,8 @@ impl Garment {
     }
 
     /// Whether `p` (garment frame) lies on the cloth.
-    pub fn contains(&self, p: [f64; 2]) -> bool {
-        let inside = |r: &[f64; 4]| p[0] >= r[0] && p[0] <= r[2] && p[1] >= r[1] && p[1] <= r[3];
+    pub fn contains(&self, p: DVec2) -> bool {
+        let inside = |r: &[f64; 4]| p.x >= r[0] && p.x <= r[2] && p.y >= r[1] && p.y <= r[3];
         self.parts.iter().any(inside) && !self.cuts.iter().any(inside)
     }
 }
@@ -177,29 +178,25 @@ impl ClothConfig {
 
 /// The particle grid of a garment: rest positions, constraints, triangles, contour.
 struct Mesh {
-    rest: Vec<[f64; 2]>,
+    rest: Vec<DVec2>,
     constraints: Vec<Constraint>,
     triangles: Vec<[usize; 3]>,
     contour: Vec<usize>,
 }
 
 fn build_mesh(g: &Garment, h: f64) -> Result<Mesh> {
-    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+    // The bounding box of the parts.
+    let (mut lo, mut hi) = (DVec2::MAX, DVec2::MIN);
     for r in &g.parts {
-        x0 = x0.min(r[0]);
-        y0 = y0.min(r[1]);
-        x1 = x1.max(r[2]);
-        y1 = y1.max(r[3]);
+        lo = lo.min(DVec2::new(r[0], r[1]));
+        hi = hi.max(DVec2::new(r[2], r[3]));
     }
-    let (nx, ny) = (
-        ((x1 - x0) / h).floor() as i64 + 1,
-        ((y1 - y0) / h).floor() as i64 + 1,
-    );
+    let cells = ((hi - lo) / h).floor().as_i64vec2() + 1;
     let mut index = std::collections::HashMap::new();
     let mut rest = Vec::new();
-    for j in 0..ny {
-        for i in 0..nx {
-            let p = [x0 + i as f64 * h, y0 + j as f64 * h];
+    for j in 0..cells.y {
+        for i in 0..cells.x {
+            let p = lo + DVec2::new(i as f64, j as f64) * h;
             if g.contains(p) {
                 index.insert((i, j), rest.len());
                 rest.push(p);
@@ -266,21 +263,17 @@ fn build_mesh(g: &Garment, h: f64) -> Result<Mesh> {
 
 /// The `n` contour particles that stick out furthest in `n` evenly spaced directions from
 /// the centroid (distinct where the contour allows).
-fn pick_control_points(rest: &[[f64; 2]], contour: &[usize], n: usize) -> Vec<usize> {
+fn pick_control_points(rest: &[DVec2], contour: &[usize], n: usize) -> Vec<usize> {
     let c = centroid(rest);
     let mut picked: Vec<usize> = Vec::with_capacity(n);
     for k in 0..n {
-        let a = std::f64::consts::TAU * k as f64 / n as f64;
-        let dir = [a.cos(), a.sin()];
+        let dir = DVec2::from_angle(std::f64::consts::TAU * k as f64 / n as f64);
         let best = contour
             .iter()
             .copied()
             .filter(|p| !picked.contains(p))
             .max_by(|&p, &q| {
-                let score = |i: usize| {
-                    let d = [rest[i][0] - c[0], rest[i][1] - c[1]];
-                    d[0] * dir[0] + d[1] * dir[1]
-                };
+                let score = |i: usize| (rest[i] - c).dot(dir);
                 score(p).total_cmp(&score(q))
             });
         if let Some(b) = best {
@@ -290,20 +283,16 @@ fn pick_control_points(rest: &[[f64; 2]], contour: &[usize], n: usize) -> Vec<us
     picked
 }
 
-fn centroid(pts: &[[f64; 2]]) -> [f64; 2] {
-    let n = pts.len().max(1) as f64;
-    let s = pts
-        .iter()
-        .fold([0.0, 0.0], |a, p| [a[0] + p[0], a[1] + p[1]]);
-    [s[0] / n, s[1] / n]
+fn centroid(pts: &[DVec2]) -> DVec2 {
+    pts.iter().sum::<DVec2>() / pts.len().max(1) as f64
 }
 
 /// The PBD state of one cloth.
 pub struct ClothSim {
-    pub pos: Vec<[f64; 2]>,
+    pub pos: Vec<DVec2>,
     /// Rest distances along the cloth from each grip used so far, for its tethers.
     tethers: std::collections::HashMap<usize, Vec<f64>>,
-    vel: Vec<[f64; 2]>,
+    vel: Vec<DVec2>,
     inv_mass: Vec<f64>,
     constraints: Vec<Constraint>,
     stiffness: Stiffness,
@@ -316,7 +305,7 @@ pub struct ClothSim {
 
 impl ClothSim {
     fn new(
-        pos: Vec<[f64; 2]>,
+        pos: Vec<DVec2>,
         constraints: Vec<Constraint>,
         stiffness: Stiffness,
         config: &ClothConfig,
@@ -331,7 +320,7 @@ impl ClothSim {
         }
         ClothSim {
             tethers: Default::default(),
-            vel: vec![[0.0; 2]; n],
+            vel: vec![DVec2::ZERO; n],
             inv_mass: vec![1.0; n],
             pos,
             constraints,
@@ -343,7 +332,7 @@ impl ClothSim {
     }
 
     /// Advances one frame; `drag` moves particle `p` by `delta` over the frame, kinematically.
-    pub fn step(&mut self, drag: Option<(usize, [f64; 2])>) {
+    pub fn step(&mut self, drag: Option<(usize, DVec2)>) {
         let sub = self.config.substeps;
         let dt = self.config.dt_secs / sub as f64;
         let decay = (-self.config.damping * dt).exp();
@@ -362,26 +351,23 @@ impl ClothSim {
             let prev = self.pos.clone();
             if let Some((p, _)) = drag {
                 // The grip moves with the hand only, not with its own momentum.
-                self.vel[p] = [0.0, 0.0];
+                self.vel[p] = DVec2::ZERO;
             }
             for (p, v) in self.pos.iter_mut().zip(self.vel.iter_mut()) {
                 // Table friction takes up to `friction * dt` of the speed (a slow particle
                 // stops), then air damping; applied to velocities so that constraint
                 // corrections are never undone.
-                let speed = (v[0] * v[0] + v[1] * v[1]).sqrt();
+                let speed = v.length();
                 let keep = if speed <= slow {
                     0.0
                 } else {
                     (1.0 - slow / speed) * decay
                 };
-                v[0] *= keep;
-                v[1] *= keep;
-                p[0] += v[0] * dt;
-                p[1] += v[1] * dt;
+                *v *= keep;
+                *p += *v * dt;
             }
             if let Some((p, delta)) = drag {
-                self.pos[p][0] += delta[0] / sub as f64;
-                self.pos[p][1] += delta[1] / sub as f64;
+                self.pos[p] += delta / sub as f64;
             }
             for _ in 0..self.config.iterations {
                 for c in &self.constraints {
@@ -398,14 +384,13 @@ impl ClothSim {
                 }
             }
             for ((v, p), q) in self.vel.iter_mut().zip(&self.pos).zip(&prev) {
-                v[0] = (p[0] - q[0]) / dt;
-                v[1] = (p[1] - q[1]) / dt;
+                *v = (*p - *q) / dt;
             }
         }
         if let Some((p, _)) = drag {
             self.inv_mass[p] = 1.0;
             // The grip lets go without flinging the point.
-            self.vel[p] = [0.0, 0.0];
+            self.vel[p] = DVec2::ZERO;
         }
     }
 
@@ -424,11 +409,10 @@ impl ClothSim {
                 continue;
             }
             let limit = limits[i] * 1.02;
-            let d = [p[0] - grip[0], p[1] - grip[1]];
-            let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
+            let d = *p - grip;
+            let len = d.length();
             if len > limit {
-                let k = limit / len;
-                *p = [grip[0] + d[0] * k, grip[1] + d[1] * k];
+                *p = grip + d * (limit / len);
             }
         }
     }
@@ -472,16 +456,16 @@ impl ClothSim {
     /// constraint joins (a spatial hash with cells of that size).
     fn repel(&mut self) {
         let r = self.min_distance;
-        let cell = |p: [f64; 2]| ((p[0] / r).floor() as i64, (p[1] / r).floor() as i64);
-        let mut grid: std::collections::HashMap<(i64, i64), Vec<usize>> = Default::default();
+        let cell = |p: DVec2| (p / r).floor().as_i64vec2();
+        let mut grid: std::collections::HashMap<I64Vec2, Vec<usize>> = Default::default();
         for (i, p) in self.pos.iter().enumerate() {
             grid.entry(cell(*p)).or_default().push(i);
         }
         for i in 0..self.pos.len() {
-            let (cx, cy) = cell(self.pos[i]);
+            let home = cell(self.pos[i]);
             for dx in -1..=1 {
                 for dy in -1..=1 {
-                    let Some(list) = grid.get(&(cx + dx, cy + dy)) else {
+                    let Some(list) = grid.get(&(home + I64Vec2::new(dx, dy))) else {
                         continue;
                     };
                     for &j in list {
@@ -496,26 +480,24 @@ impl ClothSim {
     }
 }
 
-fn project_distance(pos: &mut [[f64; 2]], w: &[f64], a: usize, b: usize, rest: f64, k: f64) {
+fn project_distance(pos: &mut [DVec2], w: &[f64], a: usize, b: usize, rest: f64, k: f64) {
     let (wa, wb) = (w[a], w[b]);
     if wa + wb == 0.0 {
         return;
     }
-    let d = [pos[b][0] - pos[a][0], pos[b][1] - pos[a][1]];
-    let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
+    let d = pos[b] - pos[a];
+    let len = d.length();
     if len < 1e-9 {
         return;
     }
     let corr = k * (len - rest) / (len * (wa + wb));
-    pos[a][0] += wa * corr * d[0];
-    pos[a][1] += wa * corr * d[1];
-    pos[b][0] -= wb * corr * d[0];
-    pos[b][1] -= wb * corr * d[1];
+    pos[a] += wa * corr * d;
+    pos[b] -= wb * corr * d;
 }
 
-fn project_min_distance(pos: &mut [[f64; 2]], w: &[f64], a: usize, b: usize, r: f64) {
-    let d = [pos[b][0] - pos[a][0], pos[b][1] - pos[a][1]];
-    let len2 = d[0] * d[0] + d[1] * d[1];
+fn project_min_distance(pos: &mut [DVec2], w: &[f64], a: usize, b: usize, r: f64) {
+    let d = pos[b] - pos[a];
+    let len2 = d.length_squared();
     if len2 >= r * r {
         return;
     }
@@ -525,16 +507,10 @@ fn project_min_distance(pos: &mut [[f64; 2]], w: &[f64], a: usize, b: usize, r: 
     }
     let len = len2.sqrt().max(1e-9);
     // Coincident particles separate along a fixed direction (deterministic).
-    let n = if len2 > 1e-18 {
-        [d[0] / len, d[1] / len]
-    } else {
-        [1.0, 0.0]
-    };
+    let n = if len2 > 1e-18 { d / len } else { DVec2::X };
     let corr = (r - len) / (wa + wb);
-    pos[a][0] -= wa * corr * n[0];
-    pos[a][1] -= wa * corr * n[1];
-    pos[b][0] += wb * corr * n[0];
-    pos[b][1] += wb * corr * n[1];
+    pos[a] -= wa * corr * n;
+    pos[b] += wb * corr * n;
 }
 
 /// Simulates one episode with its own random stream.
@@ -558,19 +534,13 @@ pub fn simulate(config: &ClothConfig, seed: u64) -> Result<ClothEpisode> {
     };
     // Lay the garment down turned by a random angle, near the centre.
     let angle = rng.random_range(0.0..std::f64::consts::TAU);
-    let shift = [rng.random_range(-6.0..6.0), rng.random_range(-6.0..6.0)];
+    let shift = DVec2::new(rng.random_range(-6.0..6.0), rng.random_range(-6.0..6.0));
     let c = centroid(&mesh.rest);
-    let (s, co) = angle.sin_cos();
-    let start: Vec<[f64; 2]> = mesh
+    let rotation = DVec2::from_angle(angle);
+    let start: Vec<DVec2> = mesh
         .rest
         .iter()
-        .map(|p| {
-            let q = [p[0] - c[0], p[1] - c[1]];
-            [
-                co * q[0] - s * q[1] + shift[0],
-                s * q[0] + co * q[1] + shift[1],
-            ]
-        })
+        .map(|&p| rotation.rotate(p - c) + shift)
         .collect();
     let control_points = pick_control_points(&mesh.rest, &mesh.contour, CONTROL_POINTS);
     let hue = rng.random_range(0..6usize);
@@ -584,25 +554,25 @@ pub fn simulate(config: &ClothConfig, seed: u64) -> Result<ClothEpisode> {
         delta: [0.0, 0.0],
     };
     for t in 0..config.num_frames {
-        positions.push(sim.pos.iter().map(|p| [p[0] as f32, p[1] as f32]).collect());
+        positions.push(sim.pos.iter().map(|p| p.as_vec2().to_array()).collect());
         if t % config.drag_every == 0 {
             let k = rng.random_range(0..control_points.len());
             let r = config.max_drag * rng.random_range(0.0f64..1.0).sqrt();
             let a = rng.random_range(0.0..std::f64::consts::TAU);
             // Keep the dragged point on the table: aim back inside when it would leave.
             let p = sim.pos[control_points[k]];
-            let mut target = [p[0] + r * a.cos(), p[1] + r * a.sin()];
             let lim = VIEW_HALF * 0.8;
-            target = [target[0].clamp(-lim, lim), target[1].clamp(-lim, lim)];
-            let n = config.drag_every as f64;
+            // Per component with f64::clamp (glam's clamp is max-then-min, which treats NaN
+            // differently).
+            let target = (p + r * DVec2::from_angle(a)).map(|v| v.clamp(-lim, lim));
             current = ClothAction {
                 control: k,
                 particle: control_points[k],
-                delta: [(target[0] - p[0]) / n, (target[1] - p[1]) / n],
+                delta: ((target - p) / config.drag_every as f64).to_array(),
             };
         }
         actions.push(current);
-        sim.step(Some((current.particle, current.delta)));
+        sim.step(Some((current.particle, DVec2::from(current.delta))));
     }
     Ok(ClothEpisode {
         env: "cloth".into(),
@@ -610,7 +580,7 @@ pub fn simulate(config: &ClothConfig, seed: u64) -> Result<ClothEpisode> {
         stiffness,
         dt_secs: config.dt_secs,
         spacing: config.spacing,
-        rest: mesh.rest,
+        rest: mesh.rest.iter().map(|p| p.to_array()).collect(),
         triangles: mesh.triangles,
         constraints: mesh.constraints,
         control_points,
@@ -665,12 +635,12 @@ mod tests {
         // A shirt has a neckline cut and sleeves wider than its body.
         let shirt = Garment::random(GarmentKind::Shirt, &mut rng);
         let body = shirt.parts[0];
-        assert!(!shirt.contains([0.0, body[3] - 0.5]));
-        assert!(shirt.contains([body[0] - 1.0, body[3] - 1.0]));
+        assert!(!shirt.contains(DVec2::new(0.0, body[3] - 0.5)));
+        assert!(shirt.contains(DVec2::new(body[0] - 1.0, body[3] - 1.0)));
         // Pants have a gap between the legs.
         let pants = Garment::random(GarmentKind::Pants, &mut rng);
         let leg = pants.parts[1];
-        assert!(!pants.contains([0.0, leg[1] + 1.0]));
+        assert!(!pants.contains(DVec2::new(0.0, leg[1] + 1.0)));
     }
 
     #[test]
@@ -689,19 +659,10 @@ mod tests {
         // way, the far corner (held by the table's friction) barely moves.
         let grip = m.contour[0];
         for _ in 0..10 {
-            sim.step(Some((grip, [0.7, 0.7])));
+            sim.step(Some((grip, DVec2::splat(0.7))));
         }
-        let moved = |i: usize| {
-            let d = [sim.pos[i][0] - m.rest[i][0], sim.pos[i][1] - m.rest[i][1]];
-            (d[0] * d[0] + d[1] * d[1]).sqrt()
-        };
-        let dist = |i: usize| {
-            let d = [
-                m.rest[i][0] - m.rest[grip][0],
-                m.rest[i][1] - m.rest[grip][1],
-            ];
-            (d[0] * d[0] + d[1] * d[1]).sqrt()
-        };
+        let moved = |i: usize| sim.pos[i].distance(m.rest[i]);
+        let dist = |i: usize| m.rest[i].distance(m.rest[grip]);
         assert!(
             (moved(grip) - 98f64.sqrt()).abs() < 1e-9,
             "the grip follows the hand"
@@ -729,7 +690,7 @@ mod tests {
             .pos
             .iter()
             .zip(&m.rest)
-            .all(|(p, q)| (p[0] - q[0]).abs() < 1e-12 && (p[1] - q[1]).abs() < 1e-12));
+            .all(|(p, q)| (*p - *q).abs().max_element() < 1e-12));
     }
 
     #[test]

@@ -3,6 +3,7 @@
 //! is compressed (wrinkles darken) with a weave texture that moves with the fabric.
 //! Antialiased by 3x3 supersampling; any square size (64 for the model, 400 as the reference).
 
+use glam::{DVec2, I64Vec2, Vec2};
 use image::{Rgb, RgbImage};
 
 use super::cloth::{ClothEpisode, VIEW_HALF};
@@ -12,42 +13,42 @@ const TILES: f64 = 3.0;
 const TILE_LIGHT: [f32; 3] = [242.0, 240.0, 242.0];
 const TILE_DARK: [f32; 3] = [214.0, 214.0, 216.0];
 /// Shadow offset (world units, down and right) and strength.
-const SHADOW_OFFSET: [f64; 2] = [0.9, -0.9];
+const SHADOW_OFFSET: DVec2 = DVec2::new(0.9, -0.9);
 const SHADOW_DARKEN: f32 = 0.22;
 const SUPERSAMPLE: usize = 3;
 
-/// World point to pixel coordinates (pixel centres at `k + 0.5`).
-fn to_px(p: [f64; 2], size: u32) -> [f64; 2] {
+/// World point to pixel coordinates (pixel centres at `k + 0.5`; y up in the world, down
+/// in the image).
+fn to_px(p: DVec2, size: u32) -> DVec2 {
     let s = size as f64 / (2.0 * VIEW_HALF);
-    [(p[0] + VIEW_HALF) * s, (VIEW_HALF - p[1]) * s]
+    DVec2::new(p.x + VIEW_HALF, VIEW_HALF - p.y) * s
+}
+
+/// Twice the signed area of triangle `abc` (positive when counter-clockwise, y up).
+fn doubled_area(a: DVec2, b: DVec2, c: DVec2) -> f64 {
+    (b - a).perp_dot(c - a)
 }
 
 /// Renders frame `t` of `episode` at `size` x `size` pixels.
 pub fn render_cloth(episode: &ClothEpisode, t: usize, size: u32) -> RgbImage {
     let n = size as usize * SUPERSAMPLE;
-    let pos = &episode.positions[t];
-    let px: Vec<[f64; 2]> = pos
+    let pos: Vec<DVec2> = episode.positions[t]
         .iter()
-        .map(|p| to_px([p[0] as f64, p[1] as f64], n as u32))
+        .map(|&p| Vec2::from(p).as_dvec2())
         .collect();
-    let shadow: Vec<[f64; 2]> = pos
+    let px: Vec<DVec2> = pos.iter().map(|&p| to_px(p, n as u32)).collect();
+    let shadow: Vec<DVec2> = pos
         .iter()
-        .map(|p| {
-            to_px(
-                [
-                    p[0] as f64 + SHADOW_OFFSET[0],
-                    p[1] as f64 + SHADOW_OFFSET[1],
-                ],
-                n as u32,
-            )
-        })
+        .map(|&p| to_px(p + SHADOW_OFFSET, n as u32))
         .collect();
     // Table.
     let tile = n as f64 / TILES;
     let mut buf: Vec<[f32; 3]> = (0..n * n)
         .map(|k| {
-            let (x, y) = ((k % n) as f64, (k / n) as f64);
-            let parity = ((x / tile).floor() as i64 + (y / tile).floor() as i64).rem_euclid(2);
+            let square = (DVec2::new((k % n) as f64, (k / n) as f64) / tile)
+                .floor()
+                .as_i64vec2();
+            let parity = (square.x + square.y).rem_euclid(2);
             if parity == 0 {
                 TILE_LIGHT
             } else {
@@ -69,14 +70,11 @@ pub fn render_cloth(episode: &ClothEpisode, t: usize, size: u32) -> RgbImage {
     }
     // Cloth.
     let base = episode.color.map(f32::from);
-    let rest = &episode.rest;
+    let rest: Vec<DVec2> = episode.rest.iter().map(|&p| DVec2::from(p)).collect();
     for tri in &episode.triangles {
-        let area = |p: &dyn Fn(usize) -> [f64; 2]| {
-            let (a, b, c) = (p(tri[0]), p(tri[1]), p(tri[2]));
-            0.5 * ((b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1]))
-        };
-        let now = area(&|i| [pos[i][0] as f64, pos[i][1] as f64]);
-        let at_rest = area(&|i| rest[i]).abs().max(1e-9);
+        let area = |p: &[DVec2]| 0.5 * doubled_area(p[tri[0]], p[tri[1]], p[tri[2]]);
+        let now = area(&pos);
+        let at_rest = area(&rest).abs().max(1e-9);
         // Compressed fabric (area below rest) is in a fold: darker; a flipped triangle is
         // fabric seen from the back: darker still.
         let ratio = (now / at_rest) as f32;
@@ -85,12 +83,12 @@ pub fn render_cloth(episode: &ClothEpisode, t: usize, size: u32) -> RgbImage {
         } else {
             (0.72 + 0.32 * ratio.min(1.0)).min(1.04)
         };
-        let uv = [rest[tri[0]], rest[tri[1]], rest[tri[2]]];
+        let uv = tri.map(|i| rest[i]);
         raster(&px, tri, n, |k, w| {
             // Material coordinates of the pixel: a weave that moves with the fabric.
-            let u = w[0] * uv[0][0] + w[1] * uv[1][0] + w[2] * uv[2][0];
-            let v = w[0] * uv[0][1] + w[1] * uv[1][1] + w[2] * uv[2][1];
-            let weave = 1.0 + 0.05 * ((u * 5.0).sin() * (v * 5.0).sin()) as f32;
+            let material = w[0] * uv[0] + w[1] * uv[1] + w[2] * uv[2];
+            let wave = material * 5.0;
+            let weave = 1.0 + 0.05 * (wave.x.sin() * wave.y.sin()) as f32;
             buf[k] = std::array::from_fn(|c| base[c] * shade * weave);
         });
     }
@@ -121,19 +119,27 @@ pub fn render_cloth(episode: &ClothEpisode, t: usize, size: u32) -> RgbImage {
 
 /// Calls `f(pixel index, barycentric weights)` for every pixel centre of an `n` x `n` buffer
 /// inside triangle `tri` of `pts` (pixel coordinates).
-fn raster(pts: &[[f64; 2]], tri: &[usize; 3], n: usize, mut f: impl FnMut(usize, [f64; 3])) {
-    let (a, b, c) = (pts[tri[0]], pts[tri[1]], pts[tri[2]]);
-    let det = (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1]);
+fn raster(pts: &[DVec2], tri: &[usize; 3], n: usize, mut f: impl FnMut(usize, [f64; 3])) {
+    let [a, b, c] = tri.map(|i| pts[i]);
+    let det = doubled_area(a, b, c);
     if det.abs() < 1e-12 || !det.is_finite() {
         return;
     }
-    let lo = |i: usize| a[i].min(b[i]).min(c[i]).floor().max(0.0) as usize;
-    let hi = |i: usize| (a[i].max(b[i]).max(c[i]).ceil() as i64).clamp(0, n as i64) as usize;
-    for y in lo(1)..hi(1) {
-        for x in lo(0)..hi(0) {
-            let p = [x as f64 + 0.5, y as f64 + 0.5];
-            let w1 = ((p[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (p[1] - a[1])) / det;
-            let w2 = ((b[0] - a[0]) * (p[1] - a[1]) - (p[0] - a[0]) * (b[1] - a[1])) / det;
+    // Pixel bounds of the triangle within the buffer. A finite `det` means finite corners,
+    // where glam's min and max agree with f64's.
+    let lo = a.min(b).min(c).floor().max(DVec2::ZERO).as_usizevec2();
+    let hi = a
+        .max(b)
+        .max(c)
+        .ceil()
+        .as_i64vec2()
+        .clamp(I64Vec2::ZERO, I64Vec2::splat(n as i64))
+        .as_usizevec2();
+    for y in lo.y..hi.y {
+        for x in lo.x..hi.x {
+            let p = DVec2::new(x as f64, y as f64) + 0.5;
+            let w1 = doubled_area(a, p, c) / det;
+            let w2 = doubled_area(a, b, p) / det;
             let w0 = 1.0 - w1 - w2;
             if w0 >= 0.0 && w1 >= 0.0 && w2 >= 0.0 {
                 f(y * n + x, [w0, w1, w2]);

@@ -11,6 +11,7 @@
 //!   motion, which they then reproduce to 1e-6); the reference's facts sheet says 500 and
 //!   +-75, which those episodes contradict.
 
+use glam::DVec2;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -66,26 +67,19 @@ impl Default for ForceProcess {
 impl ForceProcess {
     /// Advances `force` (one ball) given the ball's velocity; draws two uniforms for every
     /// ball, actuated or not, so that changing `actuated` leaves the other random draws alone.
-    pub fn advance(
-        &self,
-        ball: usize,
-        force: &mut [f64; 2],
-        velocity: [f64; 2],
-        rng: &mut impl Rng,
-    ) {
-        let noise = [
+    pub fn advance(&self, ball: usize, force: &mut DVec2, velocity: DVec2, rng: &mut impl Rng) {
+        let noise = DVec2::new(
             rng.random_range(-self.step..self.step),
             rng.random_range(-self.step..self.step),
-        ];
+        );
         if !self.actuated.includes(ball) {
-            *force = [0.0, 0.0];
+            *force = DVec2::ZERO;
             return;
         }
-        for axis in 0..2 {
-            let a =
-                force[axis] + noise[axis] - self.decay * force[axis] - self.drag * velocity[axis];
-            force[axis] = a.clamp(-self.limit, self.limit);
-        }
+        let a = *force + noise - self.decay * *force - self.drag * velocity;
+        // Per component with f64::clamp (glam's clamp is max-then-min, which treats NaN
+        // differently).
+        *force = a.map(|v| v.clamp(-self.limit, self.limit));
     }
 }
 
@@ -115,9 +109,9 @@ impl Default for SoftBoundary {
 
 impl SoftBoundary {
     /// The impulse on a ball at `position` for one step.
-    pub fn impulse(&self, position: [f64; 2]) -> [f64; 2] {
+    pub fn impulse(&self, position: DVec2) -> DVec2 {
         if !self.enabled {
-            return [0.0, 0.0];
+            return DVec2::ZERO;
         }
         position.map(|p| {
             self.scale / (p - self.lo).clamp(self.eps, self.far)
@@ -134,8 +128,8 @@ mod tests {
     #[test]
     fn boundary_cancels_inside_and_pushes_back_near_walls() {
         let b = SoftBoundary::default();
-        assert_eq!(b.impulse([0.0, 49.0]), [0.0, 0.0]);
-        let [x, y] = b.impulse([65.0, -69.0]);
+        assert_eq!(b.impulse(DVec2::new(0.0, 49.0)), DVec2::ZERO);
+        let DVec2 { x, y } = b.impulse(DVec2::new(65.0, -69.0));
         assert!((x - (10.0 - 40.0)).abs() < 1e-9, "{x}");
         assert!((y - (100.0 - 10.0)).abs() < 1e-9, "{y}");
     }
@@ -147,13 +141,13 @@ mod tests {
             ..Default::default()
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let (mut f0, mut f1) = ([0.0; 2], [0.0; 2]);
+        let (mut f0, mut f1) = (DVec2::ZERO, DVec2::ZERO);
         for _ in 0..10_000 {
-            p.advance(0, &mut f0, [0.0, 0.0], &mut rng);
-            p.advance(1, &mut f1, [0.0, 0.0], &mut rng);
-            assert!(f0.iter().all(|v| v.abs() <= 1000.0));
+            p.advance(0, &mut f0, DVec2::ZERO, &mut rng);
+            p.advance(1, &mut f1, DVec2::ZERO, &mut rng);
+            assert!(f0.abs().max_element() <= 1000.0);
         }
-        assert_eq!(f1, [0.0, 0.0]);
-        assert_ne!(f0, [0.0, 0.0]);
+        assert_eq!(f1, DVec2::ZERO);
+        assert_ne!(f0, DVec2::ZERO);
     }
 }

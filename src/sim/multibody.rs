@@ -19,6 +19,7 @@
 //! kept) and cancel the relative velocity that points out of it (an inelastic bound, as
 //! Pymunk's slide joint).
 
+use glam::DVec2;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier2d::prelude::*;
@@ -139,22 +140,22 @@ impl MultiBodyConfig {
 /// how they are pushed. Counterfactuals re-simulate from the same scene with edited relations.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scene {
-    pub positions: Vec<[f64; 2]>,
-    pub impulses: Vec<[f64; 2]>,
+    pub positions: Vec<DVec2>,
+    pub impulses: Vec<DVec2>,
     pub relations: Vec<Relation>,
 }
 
 /// Draws a scene from `cfg` with `rng`.
 pub fn sample_scene(cfg: &MultiBodyConfig, rng: &mut impl Rng) -> Result<Scene> {
-    let mut positions: Vec<[f64; 2]> = Vec::with_capacity(cfg.num_balls);
+    let mut positions: Vec<DVec2> = Vec::with_capacity(cfg.num_balls);
     let r = cfg.init_range;
     for b in 0..cfg.num_balls {
         let mut placed = false;
         for _ in 0..MAX_PLACEMENT_TRIES {
-            let p = [rng.random_range(-r..r), rng.random_range(-r..r)];
+            let p = DVec2::new(rng.random_range(-r..r), rng.random_range(-r..r));
             if positions
                 .iter()
-                .all(|q| dist(p, *q) >= cfg.min_init_distance)
+                .all(|q| p.distance(*q) >= cfg.min_init_distance)
             {
                 positions.push(p);
                 placed = true;
@@ -189,7 +190,7 @@ pub fn sample_scene(cfg: &MultiBodyConfig, rng: &mut impl Rng) -> Result<Scene> 
         let param = match kind {
             RelationKind::None => 0.0,
             RelationKind::Spring => rest,
-            RelationKind::Rod => dist(positions[i], positions[j]),
+            RelationKind::Rod => positions[i].distance(positions[j]),
         };
         relations.push(Relation { i, j, kind, param });
     }
@@ -197,9 +198,9 @@ pub fn sample_scene(cfg: &MultiBodyConfig, rng: &mut impl Rng) -> Result<Scene> 
     let impulses = (0..cfg.num_balls)
         .map(|_| {
             if k > 0.0 {
-                [rng.random_range(-k..k), rng.random_range(-k..k)]
+                DVec2::new(rng.random_range(-k..k), rng.random_range(-k..k))
             } else {
-                [0.0, 0.0]
+                DVec2::ZERO
             }
         })
         .collect();
@@ -210,20 +211,19 @@ pub fn sample_scene(cfg: &MultiBodyConfig, rng: &mut impl Rng) -> Result<Scene> 
     })
 }
 
-fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+/// Rapier's vector (its own glam, in `Real`) from ours, component by component.
+fn to_rapier(v: DVec2) -> Vector {
+    Vector::new(v.x as Real, v.y as Real)
 }
 
-fn vec2(v: [f64; 2]) -> Vector {
-    Vector::new(v[0] as Real, v[1] as Real)
+/// Our vector from rapier's, component by component.
+fn from_rapier(v: Vector) -> DVec2 {
+    DVec2::new(v.x as f64, v.y as f64)
 }
 
-fn arr(v: Vector) -> [f64; 2] {
-    [v.x as f64, v.y as f64]
-}
-
-/// Forces to apply instead of the random process: `forces[t][b]`, e.g. a recorded
-/// episode's actions when its truth is re-simulated under an edited graph.
+/// Forces to apply instead of the random process: `forces[t][b]`, laid out as
+/// `Episode::actions` are, e.g. a recorded episode's actions when its truth is re-simulated
+/// under an edited graph.
 pub type ForceSchedule = Vec<Vec<[f64; 2]>>;
 
 /// A running Multi-Body world.
@@ -253,8 +253,8 @@ impl MultiBodyWorld {
             .zip(&scene.impulses)
             .map(|(p, j)| {
                 let body = RigidBodyBuilder::dynamic()
-                    .translation(vec2(*p))
-                    .linvel(vec2([j[0] / cfg.mass, j[1] / cfg.mass]))
+                    .translation(to_rapier(*p))
+                    .linvel(to_rapier(*j / cfg.mass))
                     .additional_mass_properties(MassProperties::new(
                         Vector::ZERO,
                         cfg.mass as Real,
@@ -279,47 +279,44 @@ impl MultiBodyWorld {
     }
 
     /// Ball positions.
-    pub fn positions(&self) -> Vec<[f64; 2]> {
+    pub fn positions(&self) -> Vec<DVec2> {
         self.balls
             .iter()
-            .map(|h| arr(self.world.bodies[*h].translation()))
+            .map(|h| from_rapier(self.world.bodies[*h].translation()))
             .collect()
     }
 
     /// Ball velocities.
-    pub fn velocities(&self) -> Vec<[f64; 2]> {
+    pub fn velocities(&self) -> Vec<DVec2> {
         self.balls
             .iter()
-            .map(|h| arr(self.world.bodies[*h].linvel()))
+            .map(|h| from_rapier(self.world.bodies[*h].linvel()))
             .collect()
     }
 
     /// Advances one step with external `forces` per ball.
-    pub fn step(&mut self, forces: &[[f64; 2]]) {
+    pub fn step(&mut self, forces: &[DVec2]) {
         let positions = self.positions();
-        let mut total: Vec<[f64; 2]> = forces.to_vec();
+        let mut total: Vec<DVec2> = forces.to_vec();
         for rel in self
             .relations
             .iter()
             .filter(|r| r.kind == RelationKind::Spring)
         {
-            let (pi, pj) = (positions[rel.i], positions[rel.j]);
-            let d = [pi[0] - pj[0], pi[1] - pj[1]];
-            let len = dist(pi, pj);
+            let d = positions[rel.i] - positions[rel.j];
+            let len = d.length();
             if len > 1e-9 {
                 let f = -self.cfg.spring_stiffness * (len - rel.param) / len;
-                for axis in 0..2 {
-                    total[rel.i][axis] += f * d[axis];
-                    total[rel.j][axis] -= f * d[axis];
-                }
+                total[rel.i] += f * d;
+                total[rel.j] -= f * d;
             }
         }
         for (b, h) in self.balls.iter().enumerate() {
             let impulse = self.cfg.boundary.impulse(positions[b]);
             let body = &mut self.world.bodies[*h];
             body.reset_forces(false);
-            body.add_force(vec2(total[b]), false);
-            body.apply_impulse(vec2(impulse), false);
+            body.add_force(to_rapier(total[b]), false);
+            body.apply_impulse(to_rapier(impulse), false);
         }
         self.world.step();
         self.enforce_rods();
@@ -343,8 +340,8 @@ impl MultiBodyWorld {
             let mut violated = false;
             for rod in &rods {
                 let (i, j) = (rod.i, rod.j);
-                let d = [x[i][0] - x[j][0], x[i][1] - x[j][1]];
-                let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
+                let d = x[i] - x[j];
+                let len = d.length();
                 if len < 1e-9 {
                     continue;
                 }
@@ -353,22 +350,21 @@ impl MultiBodyWorld {
                     continue;
                 }
                 violated = true;
-                let n = [d[0] / len, d[1] / len];
+                // Divided, not `normalize`d: that multiplies by 1 / len, which rounds differently.
+                let n = d / len;
                 // Equal split between two balls of equal mass keeps the centre of mass fixed.
                 let shift = 0.5 * (target - len);
-                let v_rel = (v[i][0] - v[j][0]) * n[0] + (v[i][1] - v[j][1]) * n[1];
+                let v_rel = (v[i] - v[j]).dot(n);
                 // Cancel only the relative velocity that leads further out of the band.
                 let cancel = if (len > target && v_rel > 0.0) || (len < target && v_rel < 0.0) {
                     0.5 * v_rel
                 } else {
                     0.0
                 };
-                for axis in 0..2 {
-                    x[i][axis] += shift * n[axis];
-                    x[j][axis] -= shift * n[axis];
-                    v[i][axis] -= cancel * n[axis];
-                    v[j][axis] += cancel * n[axis];
-                }
+                x[i] += shift * n;
+                x[j] -= shift * n;
+                v[i] -= cancel * n;
+                v[j] += cancel * n;
             }
             if !violated {
                 break;
@@ -376,8 +372,8 @@ impl MultiBodyWorld {
         }
         for (b, h) in self.balls.iter().enumerate() {
             let body = &mut self.world.bodies[*h];
-            body.set_translation(vec2(x[b]), false);
-            body.set_linvel(vec2(v[b]), false);
+            body.set_translation(to_rapier(x[b]), false);
+            body.set_linvel(to_rapier(v[b]), false);
         }
     }
 }
@@ -437,20 +433,16 @@ fn run_with_switch(
     let n = cfg.num_balls.min(scene.positions.len());
     let mut states = Vec::with_capacity(cfg.num_frames);
     let mut actions = Vec::with_capacity(cfg.num_frames);
-    let mut force = vec![[0.0f64; 2]; n];
-    let mut applied = vec![[0.0f64; 2]; n];
-    let mut previous: Option<Vec<[f64; 2]>> = None;
+    let mut force = vec![DVec2::ZERO; n];
+    let mut applied = vec![DVec2::ZERO; n];
+    let mut previous: Option<Vec<DVec2>> = None;
     for t in 0..cfg.num_frames {
         let x = world.positions();
-        let state: Vec<[f64; 4]> = (0..n)
+        let velocity: Vec<DVec2> = (0..n)
             .map(|b| {
-                let v = previous.as_ref().map_or([0.0, 0.0], |p| {
-                    [
-                        (x[b][0] - p[b][0]) / cfg.dt_secs,
-                        (x[b][1] - p[b][1]) / cfg.dt_secs,
-                    ]
-                });
-                [x[b][0], x[b][1], v[0], v[1]]
+                previous
+                    .as_ref()
+                    .map_or(DVec2::ZERO, |p| (x[b] - p[b]) / cfg.dt_secs)
             })
             .collect();
         match schedule {
@@ -460,17 +452,21 @@ fn run_with_switch(
                         .get(t)
                         .and_then(|row| row.get(b))
                         .copied()
-                        .unwrap_or([0.0, 0.0]);
+                        .map_or(DVec2::ZERO, DVec2::from);
                 }
             }
             None => {
                 for (b, f) in force.iter_mut().enumerate() {
-                    cfg.forces.advance(b, f, [state[b][2], state[b][3]], rng);
+                    cfg.forces.advance(b, f, velocity[b], rng);
                 }
             }
         }
-        states.push(state);
-        actions.push(force.clone());
+        states.push(
+            (0..n)
+                .map(|b| [x[b].x, x[b].y, velocity[b].x, velocity[b].y])
+                .collect(),
+        );
+        actions.push(force.iter().map(|f| f.to_array()).collect());
         if let Some((from, edited)) = switch {
             if t == from {
                 world.relations = edited.to_vec();

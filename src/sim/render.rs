@@ -7,6 +7,7 @@
 //! the same view, scaled. Antialiasing uses the exact area of the disk inside each
 //! pixel (integrated along 8 sub-columns), as Agg's coverage does.
 
+use glam::{DVec2, I64Vec2};
 use image::RgbImage;
 
 /// matplotlib's royalblue, tomato, limegreen, orange, violet, chocolate, black, crimson:
@@ -33,6 +34,8 @@ pub const REFERENCE_SIZE: u32 = 110;
 const REFERENCE_SCALE: f64 = 0.706;
 /// Image-edge coordinate of the world origin at the reference size (pixel centre 53.5).
 const REFERENCE_ORIGIN: f64 = 54.0;
+/// Pixels per world unit at the reference size along each axis: rows grow downwards, y upwards.
+const WORLD_TO_PIXEL_AXES: DVec2 = DVec2::new(REFERENCE_SCALE, -REFERENCE_SCALE);
 /// matplotlib draws alpha 0.5 as the 8-bit value 128.
 const BALL_ALPHA: f64 = 128.0 / 255.0;
 const SUB_COLUMNS: usize = 8;
@@ -57,19 +60,13 @@ impl View {
     /// `[col, row]` of world point `p`, with pixel centres at integer coordinates.
     pub fn pixel_from_world(&self, p: [f64; 2]) -> [f64; 2] {
         let k = self.size as f64 / REFERENCE_SIZE as f64;
-        [
-            (REFERENCE_SCALE * p[0] + REFERENCE_ORIGIN) * k - 0.5,
-            (-REFERENCE_SCALE * p[1] + REFERENCE_ORIGIN) * k - 0.5,
-        ]
+        ((WORLD_TO_PIXEL_AXES * DVec2::from(p) + REFERENCE_ORIGIN) * k - 0.5).to_array()
     }
 
     /// World point at pixel `[col, row]` (inverse of [`View::pixel_from_world`]).
     pub fn world_from_pixel(&self, px: [f64; 2]) -> [f64; 2] {
         let k = self.size as f64 / REFERENCE_SIZE as f64;
-        [
-            ((px[0] + 0.5) / k - REFERENCE_ORIGIN) / REFERENCE_SCALE,
-            -((px[1] + 0.5) / k - REFERENCE_ORIGIN) / REFERENCE_SCALE,
-        ]
+        (((DVec2::from(px) + 0.5) / k - REFERENCE_ORIGIN) / WORLD_TO_PIXEL_AXES).to_array()
     }
 }
 
@@ -85,22 +82,20 @@ pub fn render_into(img: &mut RgbImage, positions: &[[f64; 2]], radius: f64, view
     let r = radius * view.scale();
     let size = view.size as i64;
     for (b, p) in positions.iter().enumerate() {
-        let [cx, cy] = view.pixel_from_world(*p);
-        if !(cx.is_finite() && cy.is_finite()) {
+        let centre = DVec2::from(view.pixel_from_world(*p));
+        if !centre.is_finite() {
             continue;
         }
         let color = ball_color(b).map(f64::from);
-        let (c0, c1) = (
-            ((cx - r - 0.5).floor() as i64).max(0),
-            ((cx + r + 0.5).ceil() as i64).min(size - 1),
-        );
-        let (r0, r1) = (
-            ((cy - r - 0.5).floor() as i64).max(0),
-            ((cy + r + 0.5).ceil() as i64).min(size - 1),
-        );
-        for row in r0..=r1 {
-            for col in c0..=c1 {
-                let cover = pixel_coverage(col as f64 - cx, row as f64 - cy, r);
+        // Pixel bounds `[col, row]` of the disk, within the frame.
+        let lo = (centre - r - 0.5).floor().as_i64vec2().max(I64Vec2::ZERO);
+        let hi = (centre + r + 0.5)
+            .ceil()
+            .as_i64vec2()
+            .min(I64Vec2::splat(size - 1));
+        for row in lo.y..=hi.y {
+            for col in lo.x..=hi.x {
+                let cover = pixel_coverage(DVec2::new(col as f64, row as f64) - centre, r);
                 if cover <= 0.0 {
                     continue;
                 }
@@ -116,14 +111,16 @@ pub fn render_into(img: &mut RgbImage, positions: &[[f64; 2]], radius: f64, view
 }
 
 /// Area of the disk of radius `r` centred at the origin inside the unit pixel centred at
-/// `(dx, dy)`.
-fn pixel_coverage(dx: f64, dy: f64, r: f64) -> f64 {
-    let (ax, ay) = (dx.abs(), dy.abs());
-    let far = ((ax + 0.5).powi(2) + (ay + 0.5).powi(2)).sqrt();
+/// `offset`.
+fn pixel_coverage(offset: DVec2, r: f64) -> f64 {
+    let DVec2 { x: dx, y: dy } = offset;
+    let axis_distance = offset.abs();
+    // The pixel's farthest and nearest points from the disk's centre.
+    let far = (axis_distance + 0.5).length();
     if far <= r {
         return 1.0;
     }
-    let near = ((ax - 0.5).max(0.0).powi(2) + (ay - 0.5).max(0.0).powi(2)).sqrt();
+    let near = (axis_distance - 0.5).map(|v| v.max(0.0)).length();
     if near >= r {
         return 0.0;
     }
@@ -161,7 +158,7 @@ mod tests {
         let mut total = 0.0;
         for row in -6..=6 {
             for col in -6..=6 {
-                total += pixel_coverage(col as f64 - 0.3, row as f64 + 0.2, r);
+                total += pixel_coverage(DVec2::new(col as f64 - 0.3, row as f64 + 0.2), r);
             }
         }
         let exact = std::f64::consts::PI * r * r;

@@ -1,6 +1,8 @@
 //! Colours and line styles shared by every recording and figure, so that a keypoint or a
 //! relation kind looks the same everywhere.
 
+use glam::Vec2;
+
 use crate::data::relation::RelationKind;
 use crate::sim::render;
 
@@ -42,19 +44,21 @@ pub fn relation_polyline(
     if kind != RelationKind::Spring {
         return vec![a, b];
     }
-    let d = [b[0] - a[0], b[1] - a[1]];
-    let len = (d[0] * d[0] + d[1] * d[1]).sqrt().max(1e-6);
-    let n = [-d[1] / len, d[0] / len];
+    let (start, end) = (Vec2::from(a), Vec2::from(b));
+    let d = end - start;
+    let len = d.length().max(1e-6);
+    // The unit normal, divided rather than `normalize`d (which multiplies by 1 / len).
+    let n = d.perp() / len;
     // Straight lead-ins of 15% at both ends, a coil in between.
     let (lead, zigs) = (0.15f32, 2 * SPRING_TURNS);
     let mut pts = vec![a];
-    pts.push([a[0] + lead * d[0], a[1] + lead * d[1]]);
+    pts.push((start + lead * d).to_array());
     for k in 0..zigs {
         let s = lead + (1.0 - 2.0 * lead) * (k as f32 + 0.5) / zigs as f32;
         let side = if k % 2 == 0 { amplitude } else { -amplitude };
-        pts.push([a[0] + s * d[0] + side * n[0], a[1] + s * d[1] + side * n[1]]);
+        pts.push((start + s * d + side * n).to_array());
     }
-    pts.push([a[0] + (1.0 - lead) * d[0], a[1] + (1.0 - lead) * d[1]]);
+    pts.push((start + (1.0 - lead) * d).to_array());
     pts.push(b);
     pts
 }

@@ -2,6 +2,7 @@
 //! graphs (relation by colour and line style, confidence by opacity and label) and
 //! trajectories drawn over it in frame-pixel coordinates; titles and legends.
 
+use glam::{DVec2, Vec2};
 use image::RgbImage;
 use plotters::coord::Shift;
 use plotters::element::DashedPathElement;
@@ -49,16 +50,11 @@ pub fn clip_polyline(pts: &[[f32; 2]], w: f32, h: f32) -> Vec<Vec<[f32; 2]>> {
     let mut pieces: Vec<Vec<[f32; 2]>> = Vec::new();
     let mut current: Vec<[f32; 2]> = Vec::new();
     for seg in pts.windows(2) {
-        let (a, b) = (seg[0], seg[1]);
-        let d = [b[0] - a[0], b[1] - a[1]];
+        let (a, b) = (Vec2::from(seg[0]), Vec2::from(seg[1]));
+        let d = b - a;
         let (mut t0, mut t1) = (0f32, 1f32);
-        let mut visible = a.iter().chain(b.iter()).all(|v| v.is_finite());
-        for (p, q) in [
-            (-d[0], a[0]),
-            (d[0], w - a[0]),
-            (-d[1], a[1]),
-            (d[1], h - a[1]),
-        ] {
+        let mut visible = a.is_finite() && b.is_finite();
+        for (p, q) in [(-d.x, a.x), (d.x, w - a.x), (-d.y, a.y), (d.y, h - a.y)] {
             if !visible {
                 break;
             }
@@ -81,7 +77,7 @@ pub fn clip_polyline(pts: &[[f32; 2]], w: f32, h: f32) -> Vec<Vec<[f32; 2]>> {
             current.clear();
             continue;
         }
-        let at = |t: f32| [a[0] + t * d[0], a[1] + t * d[1]];
+        let at = |t: f32| (a + t * d).to_array();
         if current.is_empty() || t0 > 0.0 {
             if current.len() > 1 {
                 pieces.push(std::mem::take(&mut current));
@@ -102,7 +98,9 @@ pub fn clip_polyline(pts: &[[f32; 2]], w: f32, h: f32) -> Vec<Vec<[f32; 2]>> {
 impl ImagePanel {
     /// Whether a frame-pixel point lies inside the frame.
     pub fn contains(&self, p: [f32; 2]) -> bool {
-        p[0] >= 0.0 && p[1] >= 0.0 && p[0] <= self.frame_w as f32 && p[1] <= self.frame_h as f32
+        let p = Vec2::from(p);
+        let frame = Vec2::new(self.frame_w as f32, self.frame_h as f32);
+        p.cmpge(Vec2::ZERO).all() && p.cmple(frame).all()
     }
 
     /// A solid or dashed polyline in frame pixels, clipped to the panel.
@@ -154,10 +152,10 @@ impl ImagePanel {
     /// Frame pixel coordinates to device coordinates.
     pub fn at(&self, s: Scale, p: [f32; 2]) -> (i32, i32) {
         let r = self.rect;
-        (
-            s.px(r.x + p[0] as f64 * r.w / self.frame_w as f64),
-            s.px(r.y + p[1] as f64 * r.h / self.frame_h as f64),
-        )
+        let frame = DVec2::new(self.frame_w as f64, self.frame_h as f64);
+        let logical =
+            DVec2::new(r.x, r.y) + Vec2::from(p).as_dvec2() * DVec2::new(r.w, r.h) / frame;
+        (s.px(logical.x), s.px(logical.y))
     }
 
     /// Logical pixels per frame pixel.
@@ -278,7 +276,7 @@ impl ImagePanel {
         for p in pairs.iter().filter(|p| p.kind != RelationKind::None) {
             // Coils 3 logical pixels wide, narrower on short edges so they stay lines.
             let (a, b) = (nodes[p.i], nodes[p.j]);
-            let len = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+            let len = Vec2::from(a).distance(Vec2::from(b));
             let amplitude = ((3.0 / self.zoom()) as f32).min(0.08 * len);
             let line = style::relation_polyline(p.kind, a, b, amplitude);
             let alpha = 0.25 + 0.75 * p.confidence.clamp(0.0, 1.0) as f64;
@@ -292,11 +290,8 @@ impl ImagePanel {
             self.clipped(area, s, &line, st, false)?;
             // Percentages stay readable up to a dozen relations; beyond, opacity alone.
             if show_confidence && drawn <= 12 {
-                let mid = [
-                    (nodes[p.i][0] + nodes[p.j][0]) / 2.0,
-                    (nodes[p.i][1] + nodes[p.j][1]) / 2.0,
-                ];
-                let (x, y) = self.at(s, mid);
+                let mid = (Vec2::from(a) + Vec2::from(b)) / 2.0;
+                let (x, y) = self.at(s, mid.to_array());
                 area.draw(&Text::new(
                     format!("{:.0}%", 100.0 * p.confidence),
                     (x + s.px(3.0), y - s.px(3.0)),
