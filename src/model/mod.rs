@@ -3,8 +3,6 @@
 //!
 //! - [`perception`]: Transporter keypoints (feature extractor, keypoint detector, refiner).
 //! - [`checkpoint`]: strict loading and atomic saving of weights plus `config.json`.
-//! - [`conv`]: the convolutions the CNNs run on.
-//! - [`norm`]: fused BatchNorm + LeakyReLU.
 //! - [`graph`]: the interaction-network block both graph modules are built from.
 //! - [`inference`]: keypoint tracks to a posterior over edge types and edge parameters.
 //! - [`dynamics`]: history + graph to the next keypoints (Gaussian), rollouts.
@@ -13,12 +11,10 @@
 //! - [`tracks`]: keypoint tracks from ground truth or a perception checkpoint (cached).
 
 pub mod checkpoint;
-pub mod conv;
 pub mod discovery;
 pub mod dynamics;
 pub mod graph;
 pub mod inference;
-pub mod norm;
 pub mod perception;
 pub mod refine;
 pub mod tracks;

@@ -25,7 +25,7 @@ use candle_core::{Device, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use super::{conv, norm};
+use vcdn_kernels as kernels;
 
 /// Architecture of a Transporter.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -119,10 +119,15 @@ pub fn leaky_relu(x: &Tensor) -> Result<Tensor> {
 /// One convolution (plain or transposed) with its parameters.
 #[derive(Debug, Clone)]
 pub struct Conv {
+    /// `[cout, cin, k, k]`, or `[cin, cout, k, k]` when transposed (PyTorch's layouts).
     pub weight: Tensor,
+    /// `[cout]`.
     pub bias: Tensor,
+    /// Stride along both axes.
     pub stride: usize,
+    /// Zero padding on every side: 1 for the 4x4 kernels, `(k - 1) / 2` otherwise.
     pub padding: usize,
+    /// Whether this is a transposed convolution (the refiner's upsampling).
     pub transposed: bool,
 }
 
@@ -163,7 +168,7 @@ impl Conv {
 impl Conv {
     /// `leaky_relu(self.forward(x))` in one op, for inference (no backward).
     pub fn forward_leaky_inference(&self, x: &Tensor) -> Result<Tensor> {
-        conv::conv_leaky_inference(
+        kernels::conv_leaky_inference(
             x,
             &self.weight,
             &self.bias,
@@ -178,20 +183,25 @@ impl Conv {
 impl Module for Conv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if self.transposed {
-            conv::conv_transpose2d(x, &self.weight, Some(&self.bias), self.stride, self.padding)
+            kernels::conv_transpose2d(x, &self.weight, Some(&self.bias), self.stride, self.padding)
         } else {
-            conv::conv2d(x, &self.weight, Some(&self.bias), self.stride, self.padding)
+            kernels::conv2d(x, &self.weight, Some(&self.bias), self.stride, self.padding)
         }
     }
 }
 
 /// BatchNorm2d (eps 1e-5, momentum 0.1) with its parameters and running statistics, run by
-/// the fused BatchNorm + LeakyReLU op of [`super::norm`].
+/// the fused BatchNorm + LeakyReLU ops of [`vcdn_kernels::norm`].
 #[derive(Debug, Clone)]
 pub struct Norm {
+    /// `[C]` scale (PyTorch's `weight`).
     pub gamma: Tensor,
+    /// `[C]` shift (PyTorch's `bias`).
     pub beta: Tensor,
+    /// `[C]` running mean, updated in training mode (a variable of the `VarMap`, so it is saved
+    /// with the weights).
     pub running_mean: Var,
+    /// `[C]` running variance, updated and saved likewise.
     pub running_var: Var,
 }
 
@@ -217,7 +227,7 @@ impl Norm {
     /// running statistics in evaluation.
     pub fn forward_leaky(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         if !train {
-            return norm::batch_norm_leaky_eval(
+            return kernels::batch_norm_leaky_eval(
                 x,
                 &self.gamma,
                 &self.beta,
@@ -228,7 +238,7 @@ impl Norm {
             );
         }
         let (y, mean, var) =
-            norm::batch_norm_leaky_train(x, &self.gamma, &self.beta, BN_EPS, LEAKY_SLOPE)?;
+            kernels::batch_norm_leaky_train(x, &self.gamma, &self.beta, BN_EPS, LEAKY_SLOPE)?;
         let momentum = MOMENTUM_NOW.with(|m| m.get());
         for (running, batch) in [(&self.running_mean, mean), (&self.running_var, var)] {
             let updated = ((running.as_tensor() * (1.0 - momentum))? + (batch * momentum)?)?;
@@ -238,10 +248,13 @@ impl Norm {
     }
 }
 
-/// Conv, BatchNorm, LeakyReLU: modules `{2i}` and `{2i+1}` of a reference `nn.Sequential`.
+/// Conv, BatchNorm, LeakyReLU: modules `{3i}`, `{3i+1}` and `{3i+2}` of a reference
+/// `nn.Sequential` (the LeakyReLU has no parameters).
 #[derive(Debug, Clone)]
 pub struct ConvBlock {
+    /// The convolution (module `{3i}`).
     pub conv: Conv,
+    /// Its BatchNorm (module `{3i+1}`).
     pub norm: Norm,
     /// The folded convolution, precomputed by [`Transporter::freeze`] for inference-only models.
     frozen: Option<Conv>,
@@ -306,11 +319,12 @@ impl ConvBlock {
 /// The shared CNN body: 64x64x3 -> 16x16x4nf.
 #[derive(Debug, Clone)]
 pub struct Encoder {
+    /// The five blocks, input first.
     pub blocks: Vec<ConvBlock>,
 }
 
 impl Encoder {
-    /// Builds `{vb}.model.{0,1,3,4,...,12,13}`.
+    /// Builds `{vb}.{0,1,3,4,...,12,13}` (`vb` is a reference module's `model`).
     pub fn new(vb: &VarBuilder, nf: usize) -> Result<Self> {
         let specs = [
             (3, nf, 7, 1),
@@ -338,7 +352,9 @@ impl Encoder {
 /// Heatmap logits and their spatial-softmax expectation.
 #[derive(Debug, Clone)]
 pub struct KeypointDetector {
+    /// The CNN body (its own weights; the feature extractor's architecture).
     pub encoder: Encoder,
+    /// The 1x1 convolution from `4nf` channels to the `K` heatmap logits (module 15).
     pub head: Conv,
     /// `[h*w]` x coordinate of every heatmap cell (row-major), linspace(-1, 1) along columns.
     pub pos_x: Tensor,
@@ -410,10 +426,17 @@ impl KeypointDetector {
 /// The whole Transporter.
 #[derive(Debug, Clone)]
 pub struct Transporter {
+    /// The architecture.
     pub config: PerceptionConfig,
+    /// The CNN whose features are transported (`feature_extractor.model.*`).
     pub feature_extractor: Encoder,
+    /// The keypoint detector (`keypoint_predictor.*`).
     pub keypoint_predictor: KeypointDetector,
+    /// The refiner's four blocks (transposed conv, conv, transposed conv, conv), which decode the
+    /// mixed features toward the image.
     pub refiner_blocks: Vec<ConvBlock>,
+    /// The refiner's last convolution, `k7` to 3 channels with a linear output
+    /// (`refiner.model.12`).
     pub refiner_out: Conv,
     /// `[h]` linspace(-1, 1), for the Gaussian heatmaps.
     grid: Tensor,
@@ -546,6 +569,56 @@ pub struct Reconstruction {
     pub target_keypoints: Tensor,
 }
 
+/// What perception finds in a video: the one detection path of vcdn (tracks, caches, the
+/// inspection pipeline, `vcdn keypoints`, evaluation and figures all detect through it).
+#[derive(Debug, Clone)]
+pub struct Detections {
+    /// `keypoints[t][k]`: x, y in [-1, 1] (x rightward, y downward).
+    pub keypoints: Vec<Vec<[f32; 2]>>,
+    /// Per frame, the softmax heatmaps `[K, h*w]` (when asked for).
+    pub heatmaps: Option<Vec<Tensor>>,
+}
+
+/// Frames per forward pass of [`Transporter::detect`]: large enough to keep the GEMMs busy,
+/// small enough to keep a batch's activations in a few tens of megabytes.
+pub const DETECT_BATCH: usize = 64;
+
+impl Transporter {
+    /// Detects keypoints (and, with `heatmaps`, keeps the softmax heatmaps) on every frame,
+    /// [`DETECT_BATCH`] frames per forward pass in evaluation mode; `on_frames` is told how
+    /// many frames each batch finished (for progress). Batches always start at the first frame,
+    /// so the same video gives the same keypoints whichever command detects them.
+    pub fn detect(
+        &self,
+        frames: &[image::RgbImage],
+        heatmaps: bool,
+        device: &Device,
+        on_frames: &mut dyn FnMut(usize),
+    ) -> Result<Detections> {
+        let mut keypoints = Vec::with_capacity(frames.len());
+        let mut maps = heatmaps.then(|| Vec::with_capacity(frames.len()));
+        for chunk in frames.chunks(DETECT_BATCH) {
+            let x = preprocess(chunk, self.config.image_size, device)?;
+            let (kp, prob) = self.keypoint_predictor.keypoints_and_softmax(&x, false)?;
+            let kp: Vec<Vec<Vec<f32>>> = kp.to_vec3()?;
+            keypoints.extend(
+                kp.into_iter()
+                    .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect::<Vec<_>>()),
+            );
+            if let Some(maps) = &mut maps {
+                for t in 0..chunk.len() {
+                    maps.push(prob.get(t)?);
+                }
+            }
+            on_frames(chunk.len());
+        }
+        Ok(Detections {
+            keypoints,
+            heatmaps: maps,
+        })
+    }
+}
+
 /// Turns frames into model input `[B, 3, S, S]`: antialiased bilinear resize to `size`
 /// (a triangle filter whose support widens with the downscale factor, like PIL's bilinear),
 /// then `(v / 255 - 0.5) / 0.5`.
@@ -593,4 +666,25 @@ pub fn normalise_byte(v: u8) -> f32 {
 pub fn keypoint_to_image_fraction(p: f64, map_size: usize) -> f64 {
     let n = map_size as f64;
     ((p + 1.0) * 0.5 * (n - 1.0) + 0.5) / n
+}
+
+/// Maps keypoint coordinates in [-1, 1] to the pixels of frames `width` x `height`.
+#[derive(Debug, Clone, Copy)]
+pub struct PixelMap {
+    /// Frame width in pixels.
+    pub width: u32,
+    /// Frame height in pixels.
+    pub height: u32,
+    /// Heatmap side of the perception model (keypoints are cell centres of that grid).
+    pub map_size: usize,
+}
+
+impl PixelMap {
+    /// Pixel position of a keypoint in [-1, 1].
+    pub fn keypoint(&self, p: [f32; 2]) -> [f32; 2] {
+        let f = |v: f32, len: u32| {
+            (keypoint_to_image_fraction(v as f64, self.map_size) * len as f64) as f32
+        };
+        [f(p[0], self.width), f(p[1], self.height)]
+    }
 }

@@ -49,7 +49,7 @@
 //!
 //! At stride 1 (square kernel, `p < KH`) the input gradient is also a plain convolution of
 //! `dy` with the flipped, channel-swapped weight `wf[c, o, a, b] = w[o, c, KH-1-a, KW-1-b]` and
-//! padding `KH - 1 - p` ([`Geom::flipped`]). im2col/col2im traffic is proportional to the
+//! padding `KH - 1 - p` (`Geom::flipped`). im2col/col2im traffic is proportional to the
 //! channel count of the side being unfolded, so each of forward, input grad and weight grad
 //! picks whichever of the two equivalent formulations unfolds the side with fewer channels
 //! (e.g. the 16->3 k7 output layer unfolds 3·49 rows instead of 16·49).
