@@ -2,7 +2,7 @@
 //! one core, particles and constraints counted.
 
 fn main() -> anyhow::Result<()> {
-    let results = vcdn::cli::bench::cloth_bench(6, 300)?;
-    vcdn::cli::bench::print_cloth(&results);
+    let results = vcdn::bench::cloth_bench(6, 300)?;
+    vcdn::bench::print_cloth(&results);
     Ok(())
 }

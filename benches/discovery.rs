@@ -1,7 +1,7 @@
 //! `cargo bench --bench discovery`: graph inference from 100 frames and rollout speed.
 
 fn main() -> anyhow::Result<()> {
-    for r in vcdn::cli::bench::discovery_bench(5)? {
+    for r in vcdn::bench::discovery_bench(5)? {
         println!(
             "{} at batch {}: {:.2} ms ({:.1}/s)",
             r.what, r.batch, r.ms, r.per_sec

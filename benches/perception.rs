@@ -1,13 +1,13 @@
 //! `cargo bench --bench perception`: the Ball Transporter's detection and training speed.
 
 fn main() -> anyhow::Result<()> {
-    for r in vcdn::cli::bench::perception_bench(5)? {
+    for r in vcdn::bench::perception_bench(5)? {
         println!(
             "{} at batch {}: {:.2} ms ({:.1}/s)",
             r.what, r.batch, r.ms, r.per_sec
         );
     }
-    if let Some(mib) = vcdn::cli::bench::peak_memory_mib() {
+    if let Some(mib) = vcdn::bench::peak_memory_mib() {
         println!("peak resident memory: {mib:.0} MiB");
     }
     Ok(())

@@ -2,7 +2,7 @@
 //! at 64x64 and 110x110, on one core and on all cores.
 
 fn main() -> anyhow::Result<()> {
-    let results = vcdn::cli::bench::simulate_bench(16, 500, &[64, 110])?;
-    vcdn::cli::bench::print_simulate(&results);
+    let results = vcdn::bench::simulate_bench(16, 500, &[64, 110])?;
+    vcdn::bench::print_simulate(&results);
     Ok(())
 }

@@ -9,7 +9,7 @@
 use glam::DVec2;
 use rand::SeedableRng;
 use vcdn::data::relation::{Relation, RelationKind};
-use vcdn::sim::generate::encode_png;
+use vcdn::io::encode_png;
 use vcdn::sim::multibody::{self, MultiBodyConfig, Scene};
 use vcdn::sim::render::{render_frame, View};
 use vcdn::viz::{blueprint, episode, recording};

@@ -9,19 +9,30 @@ pub enum Error {
     /// A file or folder could not be read or written.
     #[error("{}: {source}", path.display())]
     Io {
+        /// The file or folder.
         path: PathBuf,
+        /// What the operating system reported.
         #[source]
         source: std::io::Error,
     },
     /// A file exists but its contents are not what its format requires.
     #[error("{}: {message}", path.display())]
-    Format { path: PathBuf, message: String },
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What its contents lack or contradict, in words.
+        message: String,
+    },
     /// An argument or configuration value is out of its valid range.
     #[error("{0}")]
     Invalid(String),
     /// A required external program is not installed.
     #[error("{0}")]
     MissingTool(String),
+    /// Something failed that no input should make fail (a bug, or the machine: a thread pool
+    /// or a temporary folder that cannot be made).
+    #[error("internal error: {0}")]
+    Internal(String),
 }
 
 /// Shorthand used across the library.
@@ -47,6 +58,11 @@ impl Error {
     /// An invalid argument or configuration.
     pub fn invalid(message: impl Into<String>) -> Self {
         Error::Invalid(message.into())
+    }
+
+    /// An internal failure.
+    pub fn internal(message: impl std::fmt::Display) -> Self {
+        Error::Internal(message.to_string())
     }
 }
 

@@ -69,10 +69,15 @@ pub fn abs_pearson(x: &[f64], y: &[f64]) -> f64 {
 /// relation kind, fitted by least squares on training pairs of that kind.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ParamCalibration {
+    /// The relation kind the map is for.
     pub kind: RelationKind,
+    /// World units per unit of the model's parameter.
     pub slope: f64,
+    /// The world-unit value of a model parameter of 0.
     pub intercept: f64,
+    /// Training pairs of that kind the fit used.
     pub pairs: usize,
+    /// |Pearson correlation| of the model's parameter and the true one over those pairs.
     pub abs_pearson: f64,
 }
 

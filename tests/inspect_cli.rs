@@ -167,15 +167,15 @@ fn bad_edits_and_failed_commands_leave_one_line_and_no_recording() {
     args.extend_from_slice(&SIM[..9]);
     args.extend_from_slice(&["--observe", "0..39", "--save", "early.rrd"]);
     assert_clean_failure(&run_in(dir, &args), "history");
-    // A failure after the recording was opened and partly written: no baseline weights.
+    // A failure after keypoints and the graph were computed: a checkpoint without baseline
+    // weights asked for the baseline.
     std::fs::create_dir(dir.join("nobase")).unwrap();
-    for f in [
-        "perception.safetensors",
-        "dynamics.safetensors",
-        "config.json",
-    ] {
+    for f in ["perception.safetensors", "dynamics.safetensors"] {
         std::fs::copy(dir.join("ckpt").join(f), dir.join("nobase").join(f)).unwrap();
     }
+    let mut config = json(dir, "ckpt/config.json");
+    config.as_object_mut().unwrap().remove("baseline");
+    std::fs::write(dir.join("nobase/config.json"), config.to_string()).unwrap();
     let mut args = vec!["rollout"];
     args.extend_from_slice(&SIM);
     args[2] = "nobase";
@@ -308,4 +308,98 @@ fn the_demo_writes_one_recording_with_a_rollout_and_a_counterfactual() {
     ] {
         assert!(rrd.entity_paths.contains(path), "{path} missing");
     }
+}
+
+/// The same frames of the same episode give the same keypoints, graph, probabilities and
+/// parameters whichever command inspects them: `infer`, `rollout` and `session` (frames 0..20)
+/// and `infer` and `eval` (the whole 40-frame episode, eval's graph frames).
+#[test]
+fn every_command_sees_the_same_graph_of_the_same_frames() {
+    let tmp = setup();
+    let dir = tmp.path();
+    let video = ["--checkpoint", "ckpt", "--video", "data/0"];
+    let run = |args: &[&str]| ok(&run_in(dir, args));
+    run(&[
+        &["infer"][..],
+        &video,
+        &["--frames", "0..20", "--json", "i20.json"],
+    ]
+    .concat());
+    run(&[&["infer"][..], &video, &["--json", "i40.json"]].concat());
+    run(&[
+        &["rollout"][..],
+        &video,
+        &["--observe", "0..20", "--steps", "3", "--json", "r.json"],
+    ]
+    .concat());
+    std::fs::write(dir.join("s.txt"), "save s.json\nquit\n").unwrap();
+    run(&[
+        &["session"][..],
+        &video,
+        &["--observe", "0..20", "--steps", "3", "--script", "s.txt"],
+    ]
+    .concat());
+    run(&[
+        "eval",
+        "--checkpoint",
+        "ckpt",
+        "--data",
+        "data",
+        "--json",
+        "e.json",
+    ]);
+    let (i20, i40, r, s, e) = (
+        json(dir, "i20.json"),
+        json(dir, "i40.json"),
+        json(dir, "r.json"),
+        json(dir, "s.json"),
+        json(dir, "e.json"),
+    );
+    // Keypoints: infer's observed frames are the first frames of rollout's track.
+    let kp_r = r["keypoints"].as_array().unwrap();
+    for (t, frame) in i20["keypoints"].as_array().unwrap().iter().enumerate() {
+        assert_eq!(frame, &kp_r[t], "keypoints of frame {t}");
+    }
+    assert_eq!(i20["pairs"], r["inferred_graph"]);
+    assert_eq!(i20["pairs"], s["inferred_graph"]);
+    // eval reports learned types; the names map them to the relations infer prints.
+    let names: Vec<String> = e["relation_names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n.as_str().unwrap().to_string())
+        .collect();
+    let episode = e["report"]["per_episode"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["episode"] == "0")
+        .expect("episode 0 evaluated");
+    for (p, pair) in i40["pairs"].as_array().unwrap().iter().enumerate() {
+        assert_eq!(pair["relation"], episode["inferred"][p], "pair {p}");
+        assert_eq!(pair["param"], episode["params"][p], "pair {p}");
+        for (k, name) in names.iter().enumerate() {
+            let from_infer = pair["probabilities"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|q| q[0] == name.as_str())
+                .map(|q| q[1].clone());
+            assert_eq!(
+                from_infer.as_ref(),
+                Some(&episode["probabilities"][p][k]),
+                "pair {p}, {name}"
+            );
+        }
+    }
+}
+
+/// The shipped Ball checkpoint is built into the binary: the demo runs in an empty folder.
+#[test]
+fn the_demo_runs_from_any_folder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = ok(&run_in(tmp.path(), &["demo", "--seed", "1"]));
+    assert!(out.contains("counterfactual"), "{out}");
+    assert!(tmp.path().join("recordings/demo.rrd").is_file());
+    assert!(read_rrd(&tmp.path().join("recordings/demo.rrd")).has_blueprint);
 }

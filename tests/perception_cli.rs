@@ -97,7 +97,11 @@ fn training_writes_a_complete_checkpoint_and_a_recording() {
         .unwrap()
         .is_finite());
     // The checkpoint loads as a perception model with the reference's names.
-    let loaded = vcdn::model::checkpoint::load_perception(&ck, &candle_core::Device::Cpu).unwrap();
+    let loaded = vcdn::model::checkpoint::load_perception(
+        &vcdn::model::checkpoint::Checkpoint::Folder(ck.clone()),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
     assert_eq!(loaded.config.num_keypoints, 3);
     assert!(weights(&ck.join("perception.safetensors")).contains_key("refiner.model.12.bias"));
     let rrd = read_rrd(&dir.path().join("train.rrd"));
@@ -503,9 +507,11 @@ fn identity_terms_train_and_are_kept_on_record() {
     assert_eq!(training["consistency"], 1.0);
     assert_eq!(training["appearance"], 0.5);
     assert_eq!(training["revive_dead"], true);
-    let loaded =
-        vcdn::model::checkpoint::load_perception(&dir.path().join("ck"), &candle_core::Device::Cpu)
-            .unwrap();
+    let loaded = vcdn::model::checkpoint::load_perception(
+        &vcdn::model::checkpoint::Checkpoint::Folder(dir.path().join("ck")),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
     assert_eq!(loaded.config.num_keypoints, 3);
     // The consistency term pairs batch items, so an odd batch is refused up front.
     let mut args = vec![

@@ -1,7 +1,9 @@
-//! Perception parity with the reference forward pass (eval mode), for Ball and Cloth:
-//! keypoints from the golden inputs within 1e-4, the golden reconstruction within 1e-3 mean
-//! absolute difference, keypoints from the frame files through vcdn's own loading and
-//! resizing within 0.02.
+//! Perception parity with the reference forward pass (eval mode), for Ball and Cloth, with
+//! bounds about ten times what vcdn measures (so that a regression shows, not only a broken
+//! port): keypoints from the golden inputs within 3e-6 (measured 3e-7 Ball, 2e-7 Cloth), the
+//! golden reconstruction within 1.5e-6 mean absolute difference (1.4e-7, 7.7e-8), keypoints
+//! from the frame files through vcdn's own loading and resizing within 0.009 (Ball, 0.0009)
+//! and 0.05 (Cloth, 0.011; the reference's own bound for a correct port is about 0.02).
 
 mod common;
 
@@ -9,7 +11,7 @@ use std::path::Path;
 
 use candle_core::{Device, IndexOp, Tensor};
 use vcdn::data::video::load_image;
-use vcdn::model::checkpoint::{load_perception, read_safetensors};
+use vcdn::model::checkpoint::{load_perception, read_safetensors, Checkpoint};
 use vcdn::model::perception::preprocess;
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
@@ -36,9 +38,17 @@ fn mean_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .unwrap()
 }
 
-fn check_env(dir: &Path, episodes: usize, frames: usize, ext: &str) {
+/// Bounds of one world: keypoints from golden inputs, from frame files, reconstruction MAD.
+struct Bounds {
+    golden: f32,
+    files: f32,
+    reconstruction: f32,
+}
+
+fn check_env(dir: &Path, episodes: usize, frames: usize, ext: &str, bounds: Bounds) {
     let dev = Device::Cpu;
-    let loaded = load_perception(&dir.join("perception.safetensors"), &dev).unwrap();
+    let checkpoint = Checkpoint::open(&dir.join("perception.safetensors")).unwrap();
+    let loaded = load_perception(&checkpoint, &dev).unwrap();
     let (golden, _) = read_safetensors(&dir.join("golden.safetensors")).unwrap();
     let mut worst_golden = 0f32;
     let mut worst_files = 0f32;
@@ -48,7 +58,7 @@ fn check_env(dir: &Path, episodes: usize, frames: usize, ext: &str) {
         let kp = loaded.model.keypoints(inputs).unwrap();
         let d = max_abs_diff(&kp, expected);
         assert!(
-            d <= 1e-4,
+            d <= bounds.golden,
             "{}: episode {n}: keypoints from golden inputs differ by {d}",
             dir.display()
         );
@@ -60,7 +70,7 @@ fn check_env(dir: &Path, episodes: usize, frames: usize, ext: &str) {
         let kp_files = loaded.model.keypoints(&ours).unwrap();
         let d = max_abs_diff(&kp_files, expected);
         assert!(
-            d <= 0.02,
+            d <= bounds.files,
             "{}: episode {n}: keypoints from frame files differ by {d}",
             dir.display()
         );
@@ -74,7 +84,10 @@ fn check_env(dir: &Path, episodes: usize, frames: usize, ext: &str) {
         "{}: keypoints vs golden (inputs) {worst_golden:.2e}, (frame files) {worst_files:.4}; reconstruction MAD {mad:.2e}",
         dir.display()
     );
-    assert!(mad <= 1e-3, "reconstruction differs by {mad} on average");
+    assert!(
+        mad <= bounds.reconstruction,
+        "reconstruction differs by {mad} on average"
+    );
 }
 
 #[test]
@@ -82,7 +95,12 @@ fn ball_perception_matches_the_reference() {
     let Some(reference) = common::reference_dir("Ball perception parity") else {
         return;
     };
-    check_env(&reference.join("ball"), 5, 20, "png");
+    let bounds = Bounds {
+        golden: 3e-6,
+        files: 0.009,
+        reconstruction: 1.5e-6,
+    };
+    check_env(&reference.join("ball"), 5, 20, "png", bounds);
 }
 
 #[test]
@@ -90,5 +108,10 @@ fn cloth_perception_matches_the_reference() {
     let Some(reference) = common::reference_dir("Cloth perception parity") else {
         return;
     };
-    check_env(&reference.join("cloth"), 3, 10, "jpg");
+    let bounds = Bounds {
+        golden: 3e-6,
+        files: 0.05,
+        reconstruction: 1.5e-6,
+    };
+    check_env(&reference.join("cloth"), 3, 10, "jpg", bounds);
 }

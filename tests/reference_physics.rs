@@ -1,6 +1,6 @@
 //! The Multi-Body world against the reference's own physics engine (Pymunk): from every state
 //! of the released demo episodes, one step of vcdn's world lands every rod-free ball where the
-//! reference's did. (Rods differ by design: the reference's soft slide joint lets the distance
+//! reference's did, within 6e-5 world units (about ten times the worst error measured, 6.3e-6). (Rods differ by design: the reference's soft slide joint lets the distance
 //! stray to about d0 - 13 .. d0 + 9, vcdn's stays within d0 +- 5.)
 
 mod common;
@@ -50,7 +50,7 @@ fn one_step_of_vcdn_physics_matches_the_reference_for_rod_free_balls() {
                 let truth = ep.position(t + 1, b);
                 let err = (p[0] - truth[0]).abs().max((p[1] - truth[1]).abs());
                 assert!(
-                    err < 2e-3,
+                    err < 6e-5,
                     "episode {n} frame {t} ball {b}: {p:?} vs {truth:?}"
                 );
                 worst = worst.max(err);

@@ -1,5 +1,6 @@
 //! Renderer parity: re-rendering the reference ground truth reproduces the reference's own
-//! frames within a mean absolute difference of 2 grey levels, on every frame.
+//! frames within a mean absolute difference of 0.13 grey levels on every frame (about ten
+//! times the worst frame measured, 0.013; the mean over the 2,500 frames is 0.011).
 
 mod common;
 
@@ -37,7 +38,7 @@ fn rerendered_reference_episodes_match_the_reference_frames() {
                 .sum::<f64>()
                 / ours.as_raw().len() as f64;
             assert!(
-                mad <= 2.0,
+                mad <= 0.13,
                 "episode {n} frame {t}: mean absolute difference {mad:.3} grey levels"
             );
             worst = worst.max(mad);

@@ -1,10 +1,19 @@
-//! Arguments and helpers shared by several subcommands.
+//! Arguments and printing shared by several subcommands (no subcommand imports another).
 
-use std::path::PathBuf;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
 
-use clap::Args;
+use anyhow::Context as _;
+use candle_core::Device;
+use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::data::dataset::EpisodeEntry;
+use crate::inspect::graph::NamedPair;
+use crate::inspect::source::{SimulationSpec, Source, SourceSpec, World};
+use crate::inspect::{Branch, InspectOptions, Inspection, Models};
+use crate::model::checkpoint::{load_perception, Checkpoint, PERCEPTION_FILE};
+use crate::model::tracks::{load_tracks, Track};
 use crate::viz::recording::Sink;
 
 /// Where to send a Rerun recording; the flags of `rerun::clap::RerunArgs`, except that
@@ -54,4 +63,259 @@ pub fn progress(len: u64, what: &str) -> ProgressBar {
     );
     bar.set_message(what.to_string());
     bar
+}
+
+/// `--checkpoint PATH`, or the shipped Ball checkpoint built into the binary.
+pub fn checkpoint_or_shipped(path: Option<&Path>) -> anyhow::Result<Checkpoint> {
+    Ok(Checkpoint::or_shipped(path)?)
+}
+
+/// Parses `A..B` against `len` frames into a half-open range (either end may be left out).
+pub fn parse_range(spec: &str, len: usize) -> anyhow::Result<Range<usize>> {
+    let (a, b) = spec
+        .split_once("..")
+        .with_context(|| format!("malformed frame range '{spec}' (expected A..B, e.g. 0..100)"))?;
+    let num = |s: &str, default: usize| -> anyhow::Result<usize> {
+        if s.trim().is_empty() {
+            Ok(default)
+        } else {
+            s.trim().parse().with_context(|| {
+                format!("malformed frame range '{spec}': '{s}' is not a frame number")
+            })
+        }
+    };
+    let (a, b) = (num(a, 0)?, num(b, len)?);
+    if a >= b || b > len {
+        anyhow::bail!("frame range {a}..{b} is empty or beyond the video's {len} frames");
+    }
+    Ok(a..b)
+}
+
+/// `--video PATH` or `--simulate [--seed S] [--balls N] [--sim-frames T] [--size PX] [--env E]`.
+#[derive(Debug, Clone, Args)]
+pub struct SourceArgs {
+    /// Video to inspect: a frame folder (a dataset's `DIR/N` brings its episode `DIR/N.json`
+    /// along), an animated GIF, or a video file (through ffmpeg).
+    #[arg(long, conflicts_with = "simulate")]
+    pub video: Option<PathBuf>,
+    /// Simulate a fresh Multi-Body episode instead (ground truth included).
+    #[arg(long)]
+    pub simulate: bool,
+    /// Seed of the simulated episode.
+    #[arg(long, default_value_t = 0, requires = "simulate")]
+    pub seed: u64,
+    /// Balls of the simulated episode.
+    #[arg(long, default_value_t = 5, requires = "simulate")]
+    pub balls: usize,
+    /// Frames of the simulated episode.
+    #[arg(long, default_value_t = 150, requires = "simulate")]
+    pub sim_frames: usize,
+    /// Frame size of the simulated episode (pixels).
+    #[arg(long, default_value_t = 110, requires = "simulate")]
+    pub size: u32,
+    /// World of the simulated episode: ball (Multi-Body, with ground truth and
+    /// re-simulated counterfactuals) or cloth (a garment dragged on a table; the drags are
+    /// the actions).
+    #[arg(long, default_value = "ball", value_parser = ["ball", "cloth"], requires = "simulate")]
+    pub env: String,
+}
+
+impl SourceArgs {
+    /// What to inspect.
+    pub fn spec(&self) -> anyhow::Result<SourceSpec> {
+        match (&self.video, self.simulate) {
+            (Some(path), _) => Ok(SourceSpec::Video(path.clone())),
+            (None, true) => Ok(SourceSpec::Simulated(SimulationSpec {
+                world: if self.env == "cloth" {
+                    World::Cloth
+                } else {
+                    World::Ball
+                },
+                seed: self.seed,
+                balls: self.balls,
+                frames: self.sim_frames,
+                size: self.size,
+            })),
+            (None, false) => anyhow::bail!("give a source: --video PATH or --simulate"),
+        }
+    }
+
+    /// Opens the video or runs the simulation.
+    pub fn open(&self) -> anyhow::Result<Source> {
+        Ok(Source::open(&self.spec()?)?)
+    }
+}
+
+/// Arguments shared by the inspection commands.
+#[derive(Debug, Clone, Args)]
+pub struct InspectArgs {
+    /// Checkpoint folder with perception and inference + dynamics weights (default: the
+    /// shipped Ball checkpoint, built into the binary).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// The video or simulated episode to inspect.
+    #[command(flatten)]
+    pub source: SourceArgs,
+    /// Frames the graph is inferred from, `A..B` (default `0..100`, shortened to leave room
+    /// for the history and one predicted frame).
+    #[arg(long, value_name = "A..B")]
+    pub observe: Option<String>,
+    /// History frames before the rollout (must be the model's; default the model's).
+    #[arg(long)]
+    pub history: Option<usize>,
+    /// Predicted frames.
+    #[arg(long, default_value_t = 40)]
+    pub steps: usize,
+}
+
+impl InspectArgs {
+    /// Loads the models, opens the source, detects keypoints and infers the graph.
+    pub fn prepare(&self) -> anyhow::Result<Inspection> {
+        self.prepare_with(true)
+    }
+
+    /// As [`InspectArgs::prepare`], with or without the checkpoint's graph refinement.
+    pub fn prepare_with(&self, refine: bool) -> anyhow::Result<Inspection> {
+        let device = Device::Cpu;
+        let checkpoint = checkpoint_or_shipped(self.checkpoint.as_deref())?;
+        let models = Models::load(&checkpoint, &device)?;
+        let source = self.source.open()?;
+        let observe = match &self.observe {
+            Some(spec) => Some(parse_range(spec, source.frames.len())?),
+            None => None,
+        };
+        let options = InspectOptions {
+            observe,
+            history: self.history,
+            steps: self.steps,
+            refine,
+        };
+        prepare(models, source, &options)
+    }
+}
+
+/// [`Inspection::prepare`] with a progress bar over the keypoint detection.
+pub fn prepare(
+    models: Models,
+    source: Source,
+    options: &InspectOptions,
+) -> anyhow::Result<Inspection> {
+    let bar = progress(source.frames.len() as u64, "keypoints");
+    let ins = Inspection::prepare(models, source, options, &mut |n| bar.inc(n as u64));
+    bar.finish_and_clear();
+    Ok(ins?)
+}
+
+/// The edit grammar, shown by `--help`.
+pub const EDIT_HELP: &str = "Edits: I-J=RELATION[:KEY=VALUE]
+  I, J       keypoint numbers (unordered, I != J)
+  RELATION   none | spring | rod
+  KEY=VALUE  spring: rest=LENGTH; rod: length=LENGTH (world units, the frame spans 160);
+             left out, the inferred parameter is kept, or a new relation takes the
+             keypoints' current distance
+Examples: --edit 1-3=spring:rest=60 --edit 0-2=none";
+
+/// Prints the per-step errors of branches (every 10 steps).
+pub fn print_errors(branches: &[&Branch]) {
+    if branches.iter().all(|b| b.errors.is_empty()) {
+        return;
+    }
+    let mut header = String::from("| step |");
+    for b in branches {
+        header.push_str(&format!(" {} |", b.name));
+    }
+    println!("\n{header}\n|{}", "---|".repeat(branches.len() + 1));
+    let steps = branches.iter().map(|b| b.errors.len()).max().unwrap_or(0);
+    for s in (0..steps).filter(|s| *s == 0 || (s + 1) % 10 == 0 || s + 1 == steps) {
+        let mut row = format!("| {} |", s + 1);
+        for b in branches {
+            row.push_str(
+                &b.errors
+                    .get(s)
+                    .map_or(" - |".into(), |e| format!(" {e:.5} |")),
+            );
+        }
+        println!("{row}");
+    }
+}
+
+/// Prints a named graph as a table.
+pub fn print_graph(pairs: &[NamedPair]) {
+    println!("| pair | relation | confidence | length (world units) |\n|---|---|---|---|");
+    for p in pairs {
+        let len = p.param_world.map_or("-".into(), |v| format!("{v:.1}"));
+        println!(
+            "| {}-{} | {} | {:.0}% | {len} |",
+            p.i,
+            p.j,
+            p.relation,
+            100.0 * p.confidence()
+        );
+    }
+}
+
+/// Where the keypoints of training and evaluation come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum KeypointsFrom {
+    /// Detected on the frames by the perception checkpoint (--perception, or the checkpoint's own).
+    Perception,
+    /// The episodes' true ball positions (ablation).
+    GroundTruth,
+}
+
+/// The perception checkpoint to detect with, if keypoints come from perception: `explicit`,
+/// or the perception of `checkpoint`.
+pub fn perception_source(
+    from: KeypointsFrom,
+    explicit: Option<&Path>,
+    checkpoint: &Checkpoint,
+) -> anyhow::Result<Option<Checkpoint>> {
+    Ok(match from {
+        KeypointsFrom::GroundTruth => None,
+        KeypointsFrom::Perception => match explicit {
+            Some(p) => Some(Checkpoint::open(p)?),
+            None if checkpoint.read(PERCEPTION_FILE)?.is_some() => Some(checkpoint.clone()),
+            None => anyhow::bail!(
+                "no perception checkpoint: pass --perception CKPT, or --keypoints ground-truth ({} has no {PERCEPTION_FILE})",
+                checkpoint.label()
+            ),
+        },
+    })
+}
+
+/// Keypoint tracks of `entries` (detected by `perception`, cached in `cache_dir`, or the
+/// true positions), with a progress bar.
+pub fn tracks_with_progress(
+    entries: &[EpisodeEntry],
+    perception: Option<&Checkpoint>,
+    cache_dir: &Path,
+    device: &Device,
+) -> anyhow::Result<Vec<Track>> {
+    let loaded = perception.map(|p| load_perception(p, device)).transpose()?;
+    let bar = progress(entries.len() as u64, "keypoint tracks");
+    let tracks = load_tracks(entries, loaded.as_ref(), cache_dir, device, &mut || {
+        bar.inc(1)
+    })?;
+    bar.finish_and_clear();
+    Ok(tracks)
+}
+
+/// The command line as a checkpoint records it: `vcdn` and the arguments (not the path of
+/// the binary that ran it).
+pub fn recorded_command() -> String {
+    std::iter::once("vcdn".to_string())
+        .chain(std::env::args().skip(1))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// Prints where a recording was written, when it was written to a file.
+pub fn report_saved(sink: &Sink) {
+    if let Sink::Save(path) = sink {
+        eprintln!(
+            "wrote recording {} (open it with `rerun {}`)",
+            path.display(),
+            path.display()
+        );
+    }
 }

@@ -6,16 +6,18 @@ use std::path::PathBuf;
 
 use clap::Args;
 
-use super::common::RecordingArgs;
-use super::rollout::{print_errors, print_graph, write_json, InspectArgs, Inspection};
+use super::common::{
+    print_errors, print_graph, report_saved, InspectArgs, RecordingArgs, EDIT_HELP,
+};
 use crate::data::edit::Edit;
-use crate::model::discovery::PairGraph;
+use crate::io::write_json;
 use crate::viz::{self, recording::Recording};
 
 /// Arguments of `vcdn counterfactual`.
 #[derive(Debug, Args)]
 #[command(after_help = EDIT_HELP)]
 pub struct CounterfactualArgs {
+    /// The checkpoint, source, observed frames, history and rollout length.
     #[command(flatten)]
     pub inspect: InspectArgs,
     /// An edit `I-J=RELATION[:KEY=VALUE]` (repeatable), e.g. `1-3=spring:rest=60`,
@@ -29,45 +31,31 @@ pub struct CounterfactualArgs {
     /// Write both graphs and the per-step errors to this JSON file.
     #[arg(long, value_name = "OUT.json")]
     pub json: Option<PathBuf>,
+    /// Where to send the Rerun recording of both branches (none by default).
     #[command(flatten)]
     pub recording: RecordingArgs,
 }
 
-/// The edit grammar, shown by `--help`.
-pub const EDIT_HELP: &str = "Edits: I-J=RELATION[:KEY=VALUE]
-  I, J       keypoint numbers (unordered, I != J)
-  RELATION   none | spring | rod
-  KEY=VALUE  spring: rest=LENGTH; rod: length=LENGTH (world units, the frame spans 160);
-             left out, the inferred parameter is kept, or a new relation takes the
-             keypoints' current distance
-Examples: --edit 1-3=spring:rest=60 --edit 0-2=none";
-
 /// Runs `vcdn counterfactual`.
 pub fn run(args: CounterfactualArgs) -> anyhow::Result<()> {
-    let ins = Inspection::prepare(&args.inspect)?;
+    anyhow::ensure!(args.inspect.steps > 0, "--steps must be at least 1");
+    let ins = args.inspect.prepare()?;
     let edits: Vec<Edit> = args
         .edits
         .iter()
         .map(|e| Edit::parse(e, ins.nodes()))
         .collect::<Result<_, _>>()?;
-    let factual_graph = PairGraph::from_inferred(&ins.inferred);
-    let edited = ins.edited(&factual_graph, &edits)?;
-    let resimulated = ins.resimulate(&edits)?;
-    let rec = match args.recording.sink(None) {
-        Some(sink) => Some(Recording::open(
-            &sink,
-            "counterfactual",
-            viz::blueprint::rollout(),
-        )?),
-        None => None,
-    };
-    let stream = rec.as_ref().map(|r| &r.rec);
-    if let Some(s) = stream {
-        ins.log_observation(s)?;
+    let factual = ins.branch("factual", &ins.inferred_graph(), None)?;
+    let counterfactual = ins.counterfactual("counterfactual", &edits)?;
+    let sink = args.recording.sink(None);
+    if let Some(sink) = &sink {
+        let rec = Recording::open(sink, "counterfactual", viz::blueprint::rollout())?;
+        viz::inspection::log_observation(&rec.rec, &ins)?;
+        viz::inspection::log_branch(&rec.rec, &ins, &factual)?;
+        viz::inspection::log_branch(&rec.rec, &ins, &counterfactual)?;
+        rec.finish()?;
+        report_saved(sink);
     }
-    let factual = ins.log_branch(stream, "factual", &factual_graph, None)?;
-    let counterfactual =
-        ins.log_branch(stream, "counterfactual", &edited, resimulated.as_deref())?;
     println!("inferred graph:\n");
     print_graph(&factual.graph);
     println!("\nedited graph ({}):\n", args.edits.join(", "));
@@ -79,13 +67,10 @@ pub fn run(args: CounterfactualArgs) -> anyhow::Result<()> {
             &serde_json::json!({
                 "source": ins.source.name,
                 "edits": args.edits,
-                "resimulated_truth": resimulated.is_some(),
+                "resimulated_truth": counterfactual.resimulated,
                 "branches": [factual, counterfactual],
             }),
         )?;
-    }
-    if let Some(rec) = rec {
-        rec.finish()?;
     }
     Ok(())
 }

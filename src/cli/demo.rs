@@ -7,19 +7,17 @@ use std::time::Instant;
 
 use clap::Args;
 
-use super::rollout::{print_errors, print_graph, InspectArgs, Inspection};
-use super::source::SourceArgs;
-use crate::data::edit::Edit;
-use crate::data::relation::RelationKind;
-use crate::model::discovery::PairGraph;
-use crate::viz::recording::{Recording, Sink};
+use super::common::{checkpoint_or_shipped, prepare, print_errors, print_graph};
+use crate::inspect::source::{SimulationSpec, Source};
+use crate::inspect::{InspectOptions, Models};
+use crate::viz::{self, recording::Recording, recording::Sink};
 
 /// Arguments of `vcdn demo` (all optional).
 #[derive(Debug, Args)]
 pub struct DemoArgs {
-    /// Checkpoint folder.
-    #[arg(long, default_value = "checkpoints/ball")]
-    pub checkpoint: PathBuf,
+    /// Checkpoint folder (default: the shipped Ball checkpoint, built into the binary).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
     /// Seed of the simulated episode (default: drawn from the clock, and printed).
     #[arg(long)]
     pub seed: Option<u64>,
@@ -36,78 +34,37 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_secs() % 100_000)
     });
-    let inspect = InspectArgs {
-        checkpoint: args.checkpoint.clone(),
-        source: SourceArgs {
-            video: None,
-            simulate: true,
-            seed,
-            balls: 5,
-            sim_frames: 150,
-            size: 110,
-            env: "ball".into(),
-        },
-        observe: None,
-        history: None,
-        steps: 40,
-    };
-    let ins = Inspection::prepare(&inspect)?;
-    // The counterfactual: remove the relation the model is surest of; with none inferred,
-    // join the two closest keypoints by a spring.
-    let pairs = ins.inferred_pairs();
-    let confident = pairs
-        .iter()
-        .filter(|p| p.relation != RelationKind::None)
-        .max_by(|a, b| {
-            let q = |p: &super::infer::PairOut| {
-                p.probabilities
-                    .iter()
-                    .find(|(k, _)| *k == p.relation)
-                    .map_or(0.0, |(_, q)| *q)
-            };
-            q(a).total_cmp(&q(b))
-        });
-    let edit = match confident {
-        Some(p) => format!("{}-{}=none", p.i, p.j),
-        None => {
-            let last = &ins.track.keypoints[ins.history.end - 1];
-            let (i, j) = crate::data::relation::pairs(ins.nodes())
-                .min_by(|&(a, b), &(c, d)| {
-                    let dist = |x: usize, y: usize| {
-                        (last[x][0] - last[y][0]).powi(2) + (last[x][1] - last[y][1]).powi(2)
-                    };
-                    dist(a, b).total_cmp(&dist(c, d))
-                })
-                .expect("at least one pair");
-            format!("{i}-{j}=spring")
-        }
-    };
-    let edits = vec![Edit::parse(&edit, ins.nodes())?];
+    let device = candle_core::Device::Cpu;
+    let models = Models::load(&checkpoint_or_shipped(args.checkpoint.as_deref())?, &device)?;
+    let source = Source::simulate(&SimulationSpec {
+        seed,
+        ..Default::default()
+    })?;
+    let ins = prepare(models, source, &InspectOptions::default())?;
+    let edit = ins.telling_edit()?;
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
+    let factual = ins.branch("factual", &ins.inferred_graph(), None)?;
+    let counterfactual = ins.counterfactual("counterfactual", &[edit])?;
     let rec = Recording::open(
         &Sink::Save(args.out.clone()),
         "demo",
-        crate::viz::blueprint::rollout(),
+        viz::blueprint::rollout(),
     )?;
-    ins.log_observation(&rec.rec)?;
-    let base = PairGraph::from_inferred(&ins.inferred);
-    let factual = ins.log_branch(Some(&rec.rec), "factual", &base, None)?;
-    let edited = ins.edited(&base, &edits)?;
-    let truth = ins.resimulate(&edits)?;
-    let counterfactual =
-        ins.log_branch(Some(&rec.rec), "counterfactual", &edited, truth.as_deref())?;
+    viz::inspection::log_observation(&rec.rec, &ins)?;
+    viz::inspection::log_branch(&rec.rec, &ins, &factual)?;
+    viz::inspection::log_branch(&rec.rec, &ins, &counterfactual)?;
     rec.finish()?;
     println!(
         "simulated a 5-ball episode (seed {seed}); graph inferred from frames {}..{}, {} frames predicted\n",
         ins.observe.start, ins.observe.end, ins.steps
     );
     print_graph(&factual.graph);
-    if let Some(t) = &ins.source.truth {
+    if let (Some((episode, _)), Some(truth)) = (ins.source.ball_truth(), &ins.track.truth) {
         println!("\ntrue graph:");
-        for r in &t.episode.relations {
-            let b2k = &ins.track.truth.as_ref().expect("simulated").ball_to_node;
+        for r in &episode.relations {
+            let b2k = &truth.ball_to_node;
             println!(
                 "  balls {}-{} (keypoints {}-{}): {} {:.1}",
                 r.i, r.j, b2k[r.i], b2k[r.j], r.kind, r.param
@@ -124,7 +81,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         clock.elapsed().as_secs_f64(),
         args.out.display()
     );
-    if let Some(mib) = super::bench::peak_memory_mib() {
+    if let Some(mib) = crate::bench::peak_memory_mib() {
         println!("peak memory {mib:.0} MiB");
     }
     Ok(())

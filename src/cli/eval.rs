@@ -7,25 +7,24 @@ use std::path::{Path, PathBuf};
 use anyhow::Context as _;
 use candle_core::Device;
 use clap::Args;
-use serde::Serialize;
 
-use super::keypoints::detect;
-use super::train_dynamics::{perception_path, tracks_with_progress, KeypointsFrom};
-use crate::data::dataset::EpisodeEntry;
-use crate::data::dataset::{list_episodes, Dataset};
-use crate::data::episode::Episode;
-use crate::data::video::Video;
+use super::common::{
+    checkpoint_or_shipped, perception_source, progress, tracks_with_progress, KeypointsFrom,
+};
+use crate::data::dataset::{list_episodes, Dataset, EpisodeEntry};
 use crate::eval::discovery::{evaluate, markdown, DiscoveryReport, Protocol};
-use crate::eval::keypoints::{match_keypoints, normalised_truth};
-use crate::model::checkpoint::{load_perception, write_atomic, CheckpointConfig};
+use crate::eval::keypoints::evaluate_keypoints;
+use crate::io::write_json;
+use crate::model::checkpoint::{load_perception, Checkpoint, CheckpointConfig};
 use crate::model::discovery::{load_causal, CausalSection, Variant};
 
 /// Arguments of `vcdn eval`.
 #[derive(Debug, Args)]
 pub struct EvalArgs {
-    /// Checkpoint folder (or a perception .safetensors file).
+    /// Checkpoint folder (or a perception .safetensors file; default: the shipped Ball
+    /// checkpoint, built into the binary).
     #[arg(long)]
-    pub checkpoint: PathBuf,
+    pub checkpoint: Option<PathBuf>,
     /// Dataset folder with ground truth (a flat folder, or `valid/` of a split one).
     #[arg(long)]
     pub data: PathBuf,
@@ -58,41 +57,26 @@ pub struct EvalArgs {
     pub no_refine: bool,
 }
 
-/// Keypoint accuracy on one episode.
-#[derive(Debug, Clone, Serialize)]
-pub struct EpisodeKeypoints {
-    pub episode: String,
-    pub frames: usize,
-    pub ball_to_keypoint: Vec<usize>,
-    pub mse: f64,
-}
-
-/// Keypoint accuracy on a dataset.
-#[derive(Debug, Clone, Serialize)]
-pub struct KeypointReport {
-    pub checkpoint: String,
-    pub data: String,
-    pub episodes: Vec<EpisodeKeypoints>,
-    pub mean_mse: f64,
-    pub median_mse: f64,
-    pub max_mse: f64,
-    pub protocol: String,
-}
-
 /// Runs `vcdn eval`: causal discovery when the checkpoint has inference + dynamics weights,
 /// keypoints otherwise.
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
-    let has_dynamics = args.checkpoint.is_dir()
-        && CausalSection::read(
-            &CheckpointConfig::read(&args.checkpoint)?,
-            Variant::Full,
-            &args.checkpoint,
-        )?
-        .is_some();
+    let checkpoint = checkpoint_or_shipped(args.checkpoint.as_deref())?;
+    if args.record_as.is_some() && checkpoint.folder().is_none() {
+        anyhow::bail!(
+            "--record-as needs a checkpoint folder to write to, not {}",
+            checkpoint.label()
+        );
+    }
+    let has_dynamics = CausalSection::read(
+        &CheckpointConfig::read_from(&checkpoint)?,
+        Variant::Full,
+        &checkpoint,
+    )?
+    .is_some();
     if has_dynamics && !args.perception_only {
-        discovery(args)
+        discovery(&args, &checkpoint)
     } else {
-        perception(args)
+        perception(&args, &checkpoint)
     }
 }
 
@@ -106,14 +90,18 @@ fn eval_entries(data: &Path) -> anyhow::Result<Vec<EpisodeEntry>> {
     })
 }
 
-fn discovery(args: EvalArgs) -> anyhow::Result<()> {
+fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
     let device = Device::Cpu;
-    let mut loaded = load_causal(&args.checkpoint, Variant::Full, &device)?;
+    let mut loaded = load_causal(checkpoint, Variant::Full, &device)?;
     if args.no_refine {
         loaded.model.config.refine = None;
     }
-    let baseline = load_causal(&args.checkpoint, Variant::Baseline, &device).ok();
-    let perception = perception_path(args.keypoints, args.perception.as_deref(), &args.checkpoint)?;
+    let config = CheckpointConfig::read_from(checkpoint)?;
+    let baseline = match CausalSection::read(&config, Variant::Baseline, checkpoint)? {
+        Some(_) => Some(load_causal(checkpoint, Variant::Baseline, &device)?),
+        None => None,
+    };
+    let perception = perception_source(args.keypoints, args.perception.as_deref(), checkpoint)?;
     if let (Some(p), Some(trained)) = (
         &perception,
         loaded
@@ -126,38 +114,39 @@ fn discovery(args: EvalArgs) -> anyhow::Result<()> {
         anyhow::ensure!(
             k as u64 == trained,
             "perception {} detects {k} keypoints, the dynamics in {} was trained on {trained}",
-            p.display(),
-            args.checkpoint.display()
+            p.label(),
+            checkpoint.label()
         );
     }
     let protocol = Protocol::default();
-    let measure = |data: &Path, perception: Option<&Path>| -> anyhow::Result<DiscoveryReport> {
-        let entries = eval_entries(data)?;
-        anyhow::ensure!(!entries.is_empty(), "{} holds no episodes", data.display());
-        let cache = data.join(".vcdn-cache");
-        let mut tracks = tracks_with_progress(&entries, perception, &cache, &device)?;
-        if let Some(f) = args.frames {
-            for t in &mut tracks {
-                t.keypoints.truncate(f);
-                t.actions.truncate(f);
+    let measure =
+        |data: &Path, perception: Option<&Checkpoint>| -> anyhow::Result<DiscoveryReport> {
+            let entries = eval_entries(data)?;
+            anyhow::ensure!(!entries.is_empty(), "{} holds no episodes", data.display());
+            let cache = data.join(".vcdn-cache");
+            let mut tracks = tracks_with_progress(&entries, perception, &cache, &device)?;
+            if let Some(f) = args.frames {
+                for t in &mut tracks {
+                    t.keypoints.truncate(f);
+                    t.actions.truncate(f);
+                }
             }
-        }
-        evaluate(
-            &loaded.model,
-            &loaded.relation_names,
-            baseline.as_ref().map(|b| &b.model),
-            &tracks,
-            &protocol,
-            &device,
-        )
-        .with_context(|| format!("evaluating on {}", data.display()))
-    };
-    let main = measure(&args.data, perception.as_deref())?;
+            evaluate(
+                &loaded.model,
+                &loaded.relation_names,
+                baseline.as_ref().map(|b| &b.model),
+                &tracks,
+                &protocol,
+                &device,
+            )
+            .with_context(|| format!("evaluating on {}", data.display()))
+        };
+    let main = measure(&args.data, perception.as_ref())?;
     println!(
         "## {} ({})\n",
         args.data.display(),
         match &perception {
-            Some(p) => format!("keypoints from {}", p.display()),
+            Some(p) => format!("keypoints from {}", p.label()),
             None => "ground-truth keypoints".into(),
         }
     );
@@ -173,18 +162,18 @@ fn discovery(args: EvalArgs) -> anyhow::Result<()> {
         extrapolation.push(serde_json::json!({"data": dir.display().to_string(), "report": r}));
     }
     let everything = serde_json::json!({
-        "checkpoint": args.checkpoint.display().to_string(),
+        "checkpoint": checkpoint.label(),
         "data": args.data.display().to_string(),
-        "keypoints": perception.as_ref().map_or("ground truth".to_string(), |p| p.display().to_string()),
+        "keypoints": perception.as_ref().map_or("ground truth".to_string(), Checkpoint::label),
         "relation_names": loaded.relation_names,
         "report": main,
         "extrapolation": extrapolation,
     });
     if let Some(path) = &args.json {
-        write_atomic(path, &serde_json::to_vec_pretty(&everything)?)?;
+        write_json(path, &everything)?;
     }
-    if let Some(name) = &args.record_as {
-        let mut cfg = CheckpointConfig::read(&args.checkpoint)?;
+    if let (Some(name), Some(dir)) = (&args.record_as, checkpoint.folder()) {
+        let mut cfg = CheckpointConfig::read(dir)?;
         let section = cfg
             .other
             .get_mut(Variant::Full.section())
@@ -211,62 +200,26 @@ fn discovery(args: EvalArgs) -> anyhow::Result<()> {
             "rollout_error_step_40_baseline": main.rollout_baseline.as_ref().and_then(|b| b.last()),
             "rollout_episodes": main.rollout_episodes,
         });
-        cfg.write(&args.checkpoint)?;
+        cfg.write(dir)?;
     }
     Ok(())
 }
 
-fn perception(args: EvalArgs) -> anyhow::Result<()> {
+fn perception(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
     let device = Device::Cpu;
-    let loaded = load_perception(&args.checkpoint, &device)?;
+    let loaded = load_perception(checkpoint, &device)?;
     let entries = eval_entries(&args.data)?;
-    let mut episodes = Vec::new();
-    for entry in &entries {
-        let episode = Episode::read(&entry.path)?;
-        let mut video = Video::open(&entry.frames)?;
-        let frames = args
-            .frames
-            .unwrap_or(usize::MAX)
-            .min(video.len())
-            .min(episode.num_frames());
-        video.frames.truncate(frames);
-        let keypoints = detect(&loaded.model, &video.frames, 64, &device)?.keypoints;
-        let truth: Vec<Vec<[f64; 2]>> = (0..frames)
-            .map(|t| {
-                episode
-                    .positions(t)
-                    .into_iter()
-                    .map(normalised_truth)
-                    .collect()
-            })
-            .collect();
-        let m = match_keypoints(&keypoints, &truth).with_context(|| {
-            format!(
-                "{}: {} keypoints cannot be matched to {} balls",
-                entry.path.display(),
-                loaded.config.num_keypoints,
-                episode.num_balls()
-            )
-        })?;
-        episodes.push(EpisodeKeypoints {
-            episode: entry.path.display().to_string(),
-            frames,
-            ball_to_keypoint: m.ball_to_keypoint,
-            mse: m.mse,
-        });
-    }
-    let mut sorted: Vec<f64> = episodes.iter().map(|e| e.mse).collect();
-    sorted.sort_by(f64::total_cmp);
-    let n = sorted.len().max(1);
-    let report = KeypointReport {
-        checkpoint: args.checkpoint.display().to_string(),
-        data: args.data.display().to_string(),
-        mean_mse: sorted.iter().sum::<f64>() / n as f64,
-        median_mse: if sorted.is_empty() { f64::NAN } else if n % 2 == 1 { sorted[n / 2] } else { 0.5 * (sorted[n / 2 - 1] + sorted[n / 2]) },
-        max_mse: sorted.last().copied().unwrap_or(f64::NAN),
-        protocol: "keypoints matched to balls by the least-error assignment per episode; MSE over frames, balls and both coordinates of keypoints in [-1, 1] against ground truth (x/80, -y/80)".into(),
-        episodes,
-    };
+    let bar = progress(entries.len() as u64, "episodes");
+    let report = evaluate_keypoints(
+        &loaded,
+        &entries,
+        args.frames,
+        &args.data.display().to_string(),
+        &device,
+        &mut || bar.inc(1),
+    );
+    bar.finish_and_clear();
+    let report = report?;
     println!("| episodes | frames each | keypoint MSE mean | median | max |");
     println!("|---|---|---|---|---|");
     println!(
@@ -278,14 +231,10 @@ fn perception(args: EvalArgs) -> anyhow::Result<()> {
         report.max_mse
     );
     if let Some(path) = &args.json {
-        write_atomic(path, &serde_json::to_vec_pretty(&report)?)?;
+        write_json(path, &report)?;
     }
-    if let Some(name) = &args.record_as {
-        anyhow::ensure!(
-            args.checkpoint.is_dir(),
-            "--record-as needs a checkpoint folder, not a file"
-        );
-        let mut cfg = CheckpointConfig::read(&args.checkpoint)?;
+    if let (Some(name), Some(dir)) = (&args.record_as, checkpoint.folder()) {
+        let mut cfg = CheckpointConfig::read(dir)?;
         let section = cfg
             .perception
             .as_mut()
@@ -303,7 +252,7 @@ fn perception(args: EvalArgs) -> anyhow::Result<()> {
             "keypoint_mse_max": report.max_mse,
             "protocol": report.protocol,
         });
-        cfg.write(&args.checkpoint)?;
+        cfg.write(dir)?;
     }
     Ok(())
 }

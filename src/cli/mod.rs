@@ -1,5 +1,6 @@
-//! The command line: one file per subcommand. Each parses its arguments, wires the layers
-//! below and reports; none holds domain logic.
+//! The command line: one file per subcommand (and [`common`] for the arguments and printing
+//! several share). Each parses its arguments, calls the library and prints; none holds domain
+//! logic, and none imports another subcommand's file.
 
 use clap::{Parser, Subcommand};
 
@@ -15,9 +16,7 @@ pub mod render;
 pub mod rollout;
 pub mod session;
 pub mod simulate;
-pub mod source;
 pub mod train;
-pub mod train_dynamics;
 pub mod view;
 
 /// vcdn: discover the causal structure of physical systems from video (V-CDN), and inspect
@@ -25,6 +24,7 @@ pub mod view;
 #[derive(Debug, Parser)]
 #[command(name = "vcdn", version, about, long_about = None)]
 pub struct Cli {
+    /// The subcommand to run, with its arguments.
     #[command(subcommand)]
     pub command: Command,
 }
@@ -35,8 +35,9 @@ pub enum Command {
     /// The tour: simulate a fresh episode, run the shipped checkpoints, record the rollout and
     /// one counterfactual in recordings/demo.rrd.
     Demo(demo::DemoArgs),
-    /// Simulate Multi-Body episodes (rapier2d) and render their frames, in the reference's
-    /// dataset layout (OUT/N/fig_T.png, OUT/N.json, OUT/manifest.json).
+    /// Simulate Multi-Body (rapier2d) or, with --env cloth, Fabric episodes and render their
+    /// frames, in the reference's dataset layout (OUT/N/fig_T.png, OUT/N.json,
+    /// OUT/manifest.json).
     Simulate(simulate::SimulateArgs),
     /// Render the ground truth of an episode (vcdn or reference N.json, reference N.h5) to frames.
     Render(render::RenderArgs),
@@ -60,9 +61,11 @@ pub enum Command {
     /// Paper-style figures (PNG, SVG, GIF): keypoint panels, discovery-and-prediction
     /// panels, counterfactual panels, evaluation curves.
     Figure(figure::FigureArgs),
-    /// Train a module (perception: Transporter keypoints), resumably.
+    /// Train a module resumably: perception (Transporter keypoints) or dynamics (the
+    /// inference and dynamics modules, or the no-inference baseline).
     Train(train::TrainArgs),
-    /// Measure throughput (frames per second of simulate + render + write).
+    /// Measure throughput: simulation and rendering, the Fabric world, the Transporter
+    /// (detection, training steps) and causal discovery (graphs, refinement, rollouts).
     Bench(bench::BenchArgs),
 }
 

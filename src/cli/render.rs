@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use clap::Args;
 
 use crate::data::episode::Episode;
-use crate::sim::generate::{write_frames, StagingDir};
+use crate::io::StagingDir;
+use crate::sim::generate::write_frames;
 use crate::sim::render::View;
 
 /// Arguments of `vcdn render`.

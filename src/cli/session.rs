@@ -9,23 +9,24 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context as _};
 use clap::Args;
 
-use super::common::RecordingArgs;
-use super::rollout::{print_errors, print_graph, write_json, BranchOut, InspectArgs, Inspection};
+use super::common::{print_errors, print_graph, InspectArgs, RecordingArgs};
 use crate::data::edit::Edit;
-use crate::model::checkpoint::write_atomic;
-use crate::model::discovery::PairGraph;
-use crate::sim::generate::encode_png;
+use crate::inspect::session::Session;
+use crate::io::{encode_png, write_atomic, write_json};
 use crate::viz::{self, recording::Recording, snapshot};
 
 /// Arguments of `vcdn session`.
 #[derive(Debug, Args)]
 #[command(after_help = HELP)]
 pub struct SessionArgs {
+    /// The checkpoint, source, observed frames, history and rollout length of the session.
     #[command(flatten)]
     pub inspect: InspectArgs,
     /// Read commands from this file (one per line) instead of the terminal or a pipe.
     #[arg(long, value_name = "FILE")]
     pub script: Option<PathBuf>,
+    /// Where to send the Rerun recording of the observation and every re-rolled branch (none by
+    /// default).
     #[command(flatten)]
     pub recording: RecordingArgs,
 }
@@ -45,76 +46,61 @@ pub const HELP: &str = "Session commands:
 
 /// What the loop does after a command.
 #[derive(Debug, PartialEq, Eq)]
-pub enum Flow {
+enum Flow {
     Continue,
     Quit,
 }
 
-/// Session state.
-pub struct Session {
-    pub ins: Inspection,
-    pub base: PairGraph,
-    pub current: PairGraph,
-    pub edits: Vec<Edit>,
-    undo: Vec<(PairGraph, Vec<Edit>)>,
-    pub branches: Vec<BranchOut>,
+/// The library's session, its recording and the command language.
+struct Repl {
+    session: Session,
     rec: Option<Recording>,
 }
 
-impl Session {
-    pub fn new(ins: Inspection, rec: Option<Recording>) -> anyhow::Result<Self> {
-        if let Some(r) = &rec {
-            ins.log_observation(&r.rec)?;
-        }
-        let base = PairGraph::from_inferred(&ins.inferred);
-        Ok(Session {
-            current: base.clone(),
-            base,
-            ins,
-            edits: Vec::new(),
-            undo: Vec::new(),
-            branches: Vec::new(),
-            rec,
-        })
-    }
-
+impl Repl {
     /// Runs one command line; a bad command is an error the caller prints.
-    pub fn execute(&mut self, line: &str) -> anyhow::Result<Flow> {
+    fn execute(&mut self, line: &str) -> anyhow::Result<Flow> {
         let words: Vec<&str> = line.split_whitespace().collect();
         let Some((&cmd, rest)) = words.split_first() else {
             return Ok(Flow::Continue);
         };
+        let s = &mut self.session;
         match (cmd, rest) {
             ("graph", []) => {
-                print_graph(&self.ins.pairs_of(&self.current));
-                if !self.edits.is_empty() {
-                    println!("edits: {}", self.edit_strings().join(", "));
+                print_graph(&s.ins.pairs_of(&s.current));
+                if !s.edits.is_empty() {
+                    println!("edits: {}", s.edit_strings().join(", "));
                 }
             }
-            ("set", [pair, relation]) => self.edit(pair, relation, None)?,
-            ("set", [pair, relation, kv]) => self.edit(pair, relation, Some(kv))?,
-            ("remove", [pair]) => self.edit(pair, "none", None)?,
+            ("set", [pair, relation]) => self.edit(&format!("{pair}={relation}"))?,
+            ("set", [pair, relation, kv]) => self.edit(&format!("{pair}={relation}:{kv}"))?,
+            ("remove", [pair]) => self.edit(&format!("{pair}=none"))?,
             ("reroll", []) => self.reroll(None)?,
             ("reroll", [steps]) => {
-                let s: usize = steps.parse().ok().filter(|s| *s > 0).with_context(|| {
+                let n: usize = steps.parse().ok().filter(|n| *n > 0).with_context(|| {
                     format!("reroll: '{steps}' is not a positive number of steps")
                 })?;
-                self.reroll(Some(s))?
+                self.reroll(Some(n))?
             }
             ("undo", []) => {
-                let (g, e) = self.undo.pop().context("nothing to undo")?;
-                self.current = g;
-                self.edits = e;
-                println!("undone; edits: {}", self.edit_strings().join(", "));
+                s.undo()?;
+                println!("undone; edits: {}", s.edit_strings().join(", "));
             }
             ("reset", []) => {
-                self.push_undo();
-                self.current = self.base.clone();
-                self.edits.clear();
+                s.reset();
                 println!("back to the inferred graph");
             }
             ("save", [path]) => {
-                self.save(Path::new(path))?;
+                write_json(
+                    Path::new(path),
+                    &serde_json::json!({
+                        "source": s.ins.source.name,
+                        "inferred_graph": s.ins.pairs_of(&s.base),
+                        "current_graph": s.ins.pairs_of(&s.current),
+                        "edits": s.edit_strings(),
+                        "branches": s.branches,
+                    }),
+                )?;
                 println!("saved the session to {path}");
             }
             ("figure", [path]) => {
@@ -135,129 +121,80 @@ impl Session {
         Ok(Flow::Continue)
     }
 
-    fn push_undo(&mut self) {
-        self.undo.push((self.current.clone(), self.edits.clone()));
-    }
-
-    fn edit_strings(&self) -> Vec<String> {
-        self.edits
-            .iter()
-            .map(|e| {
-                let kv = match (e.kind, e.param) {
-                    (crate::data::relation::RelationKind::Spring, Some(v)) => format!(":rest={v}"),
-                    (crate::data::relation::RelationKind::Rod, Some(v)) => format!(":length={v}"),
-                    _ => String::new(),
-                };
-                format!("{}-{}={}{kv}", e.i, e.j, e.kind)
-            })
-            .collect()
-    }
-
-    fn edit(&mut self, pair: &str, relation: &str, kv: Option<&str>) -> anyhow::Result<()> {
-        let spec = match kv {
-            Some(kv) => format!("{pair}={relation}:{kv}"),
-            None => format!("{pair}={relation}"),
-        };
-        let e = Edit::parse(&spec, self.ins.nodes())?;
-        let next = self.ins.edited(&self.current, &[e])?;
-        self.push_undo();
-        self.current = next;
-        self.edits.retain(|x| (x.i, x.j) != (e.i, e.j));
-        self.edits.push(e);
+    fn edit(&mut self, spec: &str) -> anyhow::Result<()> {
+        let e = Edit::parse(spec, self.session.ins.nodes())?;
+        self.session.set(e)?;
         println!("{spec}");
         Ok(())
     }
 
     fn reroll(&mut self, steps: Option<usize>) -> anyhow::Result<()> {
-        if let Some(s) = steps {
-            self.ins.steps = s;
+        self.session.reroll(steps)?;
+        let branch = self
+            .session
+            .branches
+            .last()
+            .expect("a re-roll adds a branch");
+        if let Some(r) = &self.rec {
+            viz::inspection::log_branch(&r.rec, &self.session.ins, branch)?;
         }
-        let truth = if self.edits.is_empty() {
-            None
-        } else {
-            self.ins.resimulate(&self.edits)?
-        };
-        let name = format!("branch_{}", self.branches.len() + 1);
-        let out = self.ins.log_branch(
-            self.rec.as_ref().map(|r| &r.rec),
-            &name,
-            &self.current,
-            truth.as_deref(),
-        )?;
-        print_errors(&[&out]);
-        self.branches.push(out);
+        print_errors(&[branch]);
         Ok(())
     }
 
-    fn save(&self, path: &Path) -> anyhow::Result<()> {
-        write_json(
-            path,
-            &serde_json::json!({
-                "source": self.ins.source.name,
-                "inferred_graph": self.ins.pairs_of(&self.base),
-                "current_graph": self.ins.pairs_of(&self.current),
-                "edits": self.edit_strings(),
-                "branches": self.branches,
-            }),
-        )
-    }
-
     fn figure(&self, path: &Path) -> anyhow::Result<()> {
-        let b = self
-            .branches
-            .last()
-            .context("no branch yet: reroll first")?;
+        let s = &self.session;
+        let b = s.branches.last().context("no branch yet: reroll first")?;
         let start_frame = b.first_frame - 1;
-        let frame = &self.ins.source.frames[start_frame.min(self.ins.source.frames.len() - 1)];
-        let truth = self.ins.truth(&b.rollout, None);
+        let frame = &s.ins.source.frames[start_frame.min(s.ins.source.frames.len() - 1)];
+        let truth = s.ins.truth(&b.rollout, None);
         let img = snapshot::rollout_snapshot(
             frame,
             4,
-            self.ins.map,
-            &Inspection::drawn(&b.graph),
-            &self.ins.track.keypoints[start_frame],
+            s.ins.map,
+            &viz::inspection::drawn(&b.graph),
+            &s.ins.track.keypoints[start_frame],
             &b.rollout.means,
-            truth.as_deref().filter(|_| self.edits.is_empty()),
+            truth.as_deref().filter(|_| s.edits.is_empty()),
         );
         write_atomic(path, &encode_png(&img))?;
         Ok(())
     }
 
-    /// Ends the session, finishing the recording.
-    pub fn finish(self) -> anyhow::Result<()> {
-        if let Some(r) = self.rec {
-            r.finish()?;
-        }
-        Ok(())
-    }
-}
-
-/// Runs `vcdn session`.
-pub fn run(args: SessionArgs) -> anyhow::Result<()> {
-    let ins = Inspection::prepare(&args.inspect)?;
-    let rec = match args.recording.sink(None) {
-        Some(sink) => Some(Recording::open(
-            &sink,
-            "session",
-            viz::blueprint::rollout(),
-        )?),
-        None => None,
-    };
-    let mut session = Session::new(ins, rec)?;
-    println!(
-        "{}: graph inferred from frames {}..{}; type help for the commands\n",
-        session.ins.source.name, session.ins.observe.start, session.ins.observe.end
-    );
-    print_graph(&session.ins.pairs_of(&session.base));
-    let run_line = |session: &mut Session, line: &str| -> Flow {
-        match session.execute(line) {
+    /// Runs `line`, printing its error; true when the session should end.
+    fn run_line(&mut self, line: &str) -> Flow {
+        match self.execute(line) {
             Ok(flow) => flow,
             Err(e) => {
                 println!("error: {e:#}");
                 Flow::Continue
             }
         }
+    }
+}
+
+/// Runs `vcdn session`.
+pub fn run(args: SessionArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.inspect.steps > 0, "--steps must be at least 1");
+    let ins = args.inspect.prepare()?;
+    let rec = match args.recording.sink(None) {
+        Some(sink) => {
+            let r = Recording::open(&sink, "session", viz::blueprint::rollout())?;
+            viz::inspection::log_observation(&r.rec, &ins)?;
+            Some(r)
+        }
+        None => None,
     };
+    let mut repl = Repl {
+        session: Session::new(ins),
+        rec,
+    };
+    let s = &repl.session;
+    println!(
+        "{}: graph inferred from frames {}..{}; type help for the commands\n",
+        s.ins.source.name, s.ins.observe.start, s.ins.observe.end
+    );
+    print_graph(&s.ins.pairs_of(&s.base));
     match &args.script {
         Some(path) => {
             let file = std::fs::File::open(path)
@@ -265,7 +202,7 @@ pub fn run(args: SessionArgs) -> anyhow::Result<()> {
             for line in std::io::BufReader::new(file).lines() {
                 let line = line?;
                 println!("> {line}");
-                if run_line(&mut session, &line) == Flow::Quit {
+                if repl.run_line(&line) == Flow::Quit {
                     break;
                 }
             }
@@ -276,7 +213,7 @@ pub fn run(args: SessionArgs) -> anyhow::Result<()> {
                 match editor.readline("vcdn> ") {
                     Ok(line) => {
                         let _ = editor.add_history_entry(line.as_str());
-                        if run_line(&mut session, &line) == Flow::Quit {
+                        if repl.run_line(&line) == Flow::Quit {
                             break;
                         }
                     }
@@ -292,11 +229,14 @@ pub fn run(args: SessionArgs) -> anyhow::Result<()> {
             for line in std::io::stdin().lock().lines() {
                 let line = line?;
                 println!("> {line}");
-                if run_line(&mut session, &line) == Flow::Quit {
+                if repl.run_line(&line) == Flow::Quit {
                     break;
                 }
             }
         }
     }
-    session.finish()
+    if let Some(r) = repl.rec {
+        r.finish()?;
+    }
+    Ok(())
 }

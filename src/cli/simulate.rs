@@ -6,8 +6,9 @@ use anyhow::{bail, Context as _};
 use clap::Args;
 
 use super::common::{progress, RecordingArgs};
+use crate::data::cloth::GarmentKind;
 use crate::data::episode::Episode;
-use crate::sim::cloth::{ClothConfig, GarmentKind};
+use crate::sim::cloth::ClothConfig;
 use crate::sim::forces::Actuated;
 use crate::sim::generate::{self, ClothGenerateOptions, GenerateOptions};
 use crate::sim::multibody::MultiBodyConfig;
@@ -84,6 +85,8 @@ pub struct SimulateArgs {
     /// Which episode a recording (--save/--spawn/--connect) shows.
     #[arg(long, default_value_t = 0)]
     pub record_episode: usize,
+    /// Where to send a Rerun recording of episode --record-episode (Multi-Body only; none by
+    /// default).
     #[command(flatten)]
     pub recording: RecordingArgs,
 }
@@ -215,7 +218,7 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         let dir = args.out.join(split);
         let episode_path = dir.join(format!("{}.json", args.record_episode));
         let episode = Episode::read(&episode_path)?;
-        let frames = super::view::read_frame_bytes(
+        let frames = crate::data::video::read_frame_files(
             &dir.join(args.record_episode.to_string()),
             episode.num_frames(),
         )?;

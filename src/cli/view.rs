@@ -1,14 +1,13 @@
 //! `vcdn view`: the ground truth of an episode in Rerun.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use anyhow::Context as _;
 use clap::Args;
 
 use super::common::RecordingArgs;
 use crate::data::episode::{self, Episode};
 use crate::data::video;
-use crate::sim::generate::encode_png;
+use crate::io::encode_png;
 use crate::sim::render::{self, View};
 use crate::viz;
 use crate::viz::recording::Sink;
@@ -23,20 +22,9 @@ pub struct ViewArgs {
     /// Size of rendered frames when the episode has no frame folder.
     #[arg(long, default_value_t = 110)]
     pub size: u32,
+    /// Where to send the recording (default: spawn a Rerun viewer).
     #[command(flatten)]
     pub recording: RecordingArgs,
-}
-
-/// Reads up to `max` frames of a frame folder as encoded bytes (absent folder: none).
-pub fn read_frame_bytes(dir: &Path, max: usize) -> anyhow::Result<Vec<Vec<u8>>> {
-    if !dir.is_dir() {
-        return Ok(Vec::new());
-    }
-    video::frame_files(dir)?
-        .into_iter()
-        .take(max)
-        .map(|f| std::fs::read(&f).with_context(|| format!("cannot read frame {}", f.display())))
-        .collect()
 }
 
 /// Runs `vcdn view`.
@@ -54,7 +42,7 @@ pub fn run(args: ViewArgs) -> anyhow::Result<()> {
             );
         }
         (
-            read_frame_bytes(&frames_dir, episode.num_frames())?,
+            video::read_frame_files(&frames_dir, episode.num_frames())?,
             View::new(w),
         )
     } else {

@@ -14,12 +14,16 @@ pub const VIEW_HALF: f64 = 50.0;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum GarmentKind {
+    /// A T-shirt: a body with two sleeves, the neckline cut out.
     Shirt,
+    /// Trousers: a waistband and two legs.
     Pants,
+    /// A plain rectangle.
     Towel,
 }
 
 impl GarmentKind {
+    /// Every garment kind (the Fabric world's default mix).
     pub const ALL: [GarmentKind; 3] = [GarmentKind::Shirt, GarmentKind::Pants, GarmentKind::Towel];
 }
 
@@ -27,6 +31,7 @@ impl GarmentKind {
 /// own frame (world units), with the sizes that made it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Garment {
+    /// Which garment this outline is.
     pub kind: GarmentKind,
     /// Named sizes (world units), e.g. `sleeve_length`.
     pub sizes: Vec<(String, f64)>,
@@ -40,25 +45,37 @@ pub struct Garment {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ConstraintKind {
+    /// Grid neighbours (offsets (1, 0) and (0, 1)): the cloth's resistance to stretching.
     Structural,
+    /// Diagonal neighbours (offsets (1, 1) and (1, -1)): resistance to shearing.
     Shear,
+    /// Particles two apart along the grid (offsets (2, 0) and (0, 2)): resistance to folding.
     Bending,
 }
 
 /// A distance constraint between two particles.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Constraint {
+    /// First particle (index into the episode's particles).
     pub a: usize,
+    /// Second particle.
     pub b: usize,
+    /// Rest distance between the two (world units).
     pub rest: f64,
+    /// The family, which selects the stiffness.
     pub kind: ConstraintKind,
 }
 
-/// Stiffness of each family (0..1 per solver iteration, as in PBD).
+/// Stiffness of each family, in [0, 1] as in PBD (Müller et al. 2007): the fraction of a
+/// constraint's error corrected over the `iterations` of one substep (each iteration applies
+/// `1 - (1 - k)^(1 / iterations)`), so it does not depend on the iteration count.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Stiffness {
+    /// Stiffness of the structural constraints.
     pub structural: f64,
+    /// Stiffness of the shear constraints.
     pub shear: f64,
+    /// Stiffness of the bending constraints.
     pub bending: f64,
 }
 
@@ -76,15 +93,21 @@ pub struct ClothAction {
 /// A simulated cloth episode, as written to `N.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ClothEpisode {
+    /// Always `"cloth"` (written first, which tells cloth episodes from Multi-Body ones).
     pub env: String,
+    /// The garment's outline and sizes.
     pub garment: Garment,
+    /// This episode's stiffness of each constraint family.
     pub stiffness: Stiffness,
+    /// Seconds per frame.
     pub dt_secs: f64,
+    /// Grid spacing of the particles at rest (world units).
     pub spacing: f64,
     /// Rest positions (garment frame, world units) of every particle.
     pub rest: Vec<[f64; 2]>,
     /// Triangles of the cloth surface (particle indices, counter-clockwise at rest).
     pub triangles: Vec<[usize; 3]>,
+    /// Distance constraints between particles (structural, shear and bending).
     pub constraints: Vec<Constraint>,
     /// The 8 control points on the contour (particle indices).
     pub control_points: Vec<usize>,
@@ -97,14 +120,17 @@ pub struct ClothEpisode {
 }
 
 impl ClothEpisode {
+    /// Frames in the episode.
     pub fn num_frames(&self) -> usize {
         self.positions.len()
     }
 
+    /// Particles of the garment's grid.
     pub fn num_particles(&self) -> usize {
         self.rest.len()
     }
 
+    /// The episode as the bytes of its `N.json` (`env` first, which `is_cloth_episode` relies on).
     pub fn to_json(&self) -> Vec<u8> {
         serde_json::to_vec(self).expect("cloth episode serialisation")
     }

@@ -20,12 +20,31 @@ pub struct EpisodeEntry {
 /// A dataset: its training and validation episodes.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Dataset {
+    /// The folder as given to [`Dataset::open`].
     pub root: PathBuf,
+    /// Training episodes by index: those of `train/`, or of the folder itself when it is flat.
     pub train: Vec<EpisodeEntry>,
+    /// Validation episodes by index: those of `valid/` (empty for a flat folder; [`Dataset::split`]
+    /// then holds some out).
     pub valid: Vec<EpisodeEntry>,
 }
 
 impl Dataset {
+    /// What a checkpoint records of its training data: the folder as given, the episode
+    /// counts and the simulator's manifest (which regenerates the data), when there is one.
+    pub fn describe(&self, frames_per_episode: Option<usize>) -> serde_json::Value {
+        let manifest = std::fs::read(self.root.join("manifest.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok());
+        serde_json::json!({
+            "root": self.root.display().to_string(),
+            "train_episodes": self.train.len(),
+            "valid_episodes": self.valid.len(),
+            "frames_per_episode": frames_per_episode,
+            "manifest": manifest,
+        })
+    }
+
     /// Opens `root`: with `train/` (and optionally `valid/`) subfolders, those; otherwise every
     /// episode in `root` counts as training data.
     pub fn open(root: &Path) -> Result<Self> {

@@ -18,7 +18,9 @@ use crate::error::{Error, Result};
 pub struct Edit {
     /// The pair, `i > j`.
     pub i: usize,
+    /// The pair's smaller keypoint index.
     pub j: usize,
+    /// The relation the pair gets.
     pub kind: RelationKind,
     /// Rest length (spring) or length (rod) in world units, when given.
     pub param: Option<f64>,
@@ -99,6 +101,18 @@ impl Edit {
     }
 }
 
+impl std::fmt::Display for Edit {
+    /// The edit in the grammar [`Edit::parse`] reads.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}-{}={}", self.i, self.j, self.kind)?;
+        match (self.kind, self.param) {
+            (RelationKind::Spring, Some(v)) => write!(f, ":rest={v}"),
+            (RelationKind::Rod, Some(v)) => write!(f, ":length={v}"),
+            _ => Ok(()),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -121,6 +135,18 @@ mod tests {
             (4, 0, RelationKind::Rod, Some(42.5))
         );
         assert_eq!(Edit::parse("2-1=rod", 3).unwrap().param, None);
+    }
+
+    #[test]
+    fn prints_what_it_parses() {
+        for spec in [
+            "3-1=spring:rest=60",
+            "1-0=rod:length=40.5",
+            "2-0=none",
+            "2-1=rod",
+        ] {
+            assert_eq!(Edit::parse(spec, 4).unwrap().to_string(), spec);
+        }
     }
 
     #[test]

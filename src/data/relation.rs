@@ -75,7 +75,9 @@ impl std::fmt::Display for RelationKind {
 /// One unordered pair `(i, j)`, `i > j`, and what connects it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Relation {
+    /// The larger ball index of the pair.
     pub i: usize,
+    /// The smaller ball index of the pair (`j < i`).
     pub j: usize,
     /// Serialised as the reference's integer code under the key `type`.
     #[serde(rename = "type", with = "kind_code")]
@@ -88,10 +90,13 @@ mod kind_code {
     use super::RelationKind;
     use serde::{Deserialize, Deserializer, Serializer};
 
+    /// Writes a kind as the reference's integer code (0 none, 1 spring, 2 rod).
     pub fn serialize<S: Serializer>(kind: &RelationKind, s: S) -> Result<S::Ok, S::Error> {
         s.serialize_u8(kind.code())
     }
 
+    /// Reads the integer code, which the reference writes as a float in HDF5 and as an integer in
+    /// JSON; a fraction or an unknown code is an error.
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<RelationKind, D::Error> {
         // The reference writes the code as a float in HDF5 and as an integer in JSON.
         let value = f64::deserialize(d)?;

@@ -21,16 +21,22 @@ use crate::error::{Error, Result};
 /// Where the frames came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum VideoKind {
+    /// A folder of image files, or a single PNG/JPEG (a one-frame video).
     FrameFolder,
+    /// An animated GIF.
     Gif,
+    /// Any other container (MP4, ...), decoded by `ffmpeg`.
     Ffmpeg,
 }
 
 /// A decoded video: frames in order, all of one size.
 #[derive(Debug, Clone)]
 pub struct Video {
+    /// The file or folder the video was opened from.
     pub path: PathBuf,
+    /// How it was decoded.
     pub kind: VideoKind,
+    /// The frames in order, RGB, all of one size.
     pub frames: Vec<RgbImage>,
     /// Where each frame came from (file paths for folders, `path#T` otherwise).
     pub frame_names: Vec<String>,
@@ -277,6 +283,19 @@ pub fn natural_cmp(a: &str, b: &str) -> Ordering {
 fn trim_zeros(d: &[u8]) -> &[u8] {
     let k = d.iter().take_while(|&&c| c == b'0').count();
     &d[k..]
+}
+
+/// The encoded bytes of up to `max` frames of a frame folder, in playback order (an absent
+/// folder has none).
+pub fn read_frame_files(dir: &Path, max: usize) -> Result<Vec<Vec<u8>>> {
+    if !dir.is_dir() {
+        return Ok(Vec::new());
+    }
+    frame_files(dir)?
+        .into_iter()
+        .take(max)
+        .map(|f| std::fs::read(&f).map_err(|e| Error::io(&f, e)))
+        .collect()
 }
 
 #[cfg(test)]

@@ -14,13 +14,13 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use super::graph::{abs_pearson, quartiles};
 use crate::data::relation::RelationKind;
 use crate::error::{Error, Result};
 use crate::model::discovery::{infer_graphs, CausalModel, InferredGraph};
 use crate::model::dynamics::EdgeGraph;
 use crate::model::graph::{one_hot, Topology};
 use crate::model::tracks::{frames_tensor, Track};
+use crate::stats::{abs_pearson, quartiles};
 
 /// What to measure.
 #[derive(Debug, Clone, Serialize)]
@@ -29,7 +29,8 @@ pub struct Protocol {
     pub observed: Vec<usize>,
     /// Frames the graph is inferred from for the correlation and the rollout.
     pub graph_frames: usize,
-    /// History frames of the rollout (must equal the model's).
+    /// History frames of the rollout (at least the model's; a model with a shorter history
+    /// reads the last of them, so every model predicts the same frames).
     pub history: usize,
     /// Rollout steps.
     pub steps: usize,
@@ -49,26 +50,39 @@ impl Default for Protocol {
 /// Edge accuracy at one number of observed frames.
 #[derive(Debug, Clone, Serialize)]
 pub struct AccuracyPoint {
+    /// Frames observed (from frame 0) to infer the graphs.
     pub observed_frames: usize,
+    /// Episodes scored at this count (those long enough, with at least one pair on two balls).
     pub episodes: usize,
+    /// First quartile of the per-episode edge accuracy (a fraction in [0, 1]).
     pub q1: f64,
+    /// Median per-episode edge accuracy.
     pub median: f64,
+    /// Third quartile of the per-episode edge accuracy.
     pub q3: f64,
+    /// Mean per-episode edge accuracy.
     pub mean: f64,
 }
 
 /// |Pearson correlation| of one relation kind.
 #[derive(Debug, Clone, Serialize)]
 pub struct Correlation {
+    /// The true kind (spring or rod) whose pairs are correlated.
     pub kind: RelationKind,
+    /// Pairs of that kind over all episodes (both keypoints on a ball).
     pub pairs: usize,
+    /// |Pearson correlation| between the inferred parameter (model units) and the true one (world
+    /// units) over those pairs; NaN with fewer than 3 pairs or no variance.
     pub abs_pearson: f64,
 }
 
 /// Per-episode numbers.
 #[derive(Debug, Clone, Serialize)]
 pub struct EpisodeResult {
+    /// The track's name (a dataset episode's index `N`).
     pub episode: String,
+    /// Keypoint-to-ball mean squared error of the episode's matching (normalised coordinates; 0 for
+    /// ground-truth keypoints).
     pub keypoint_mse: f64,
     /// Edge accuracy at each entry of `Protocol::observed` (None when too short).
     pub edge_accuracy: Vec<Option<f64>>,
@@ -78,6 +92,9 @@ pub struct EpisodeResult {
     pub truth: Vec<Option<RelationKind>>,
     /// Inferred edge parameter per pair at `graph_frames` (model units).
     pub params: Vec<f32>,
+    /// Probability of each learned edge type per pair at `graph_frames` (type `k` is the
+    /// evaluation's `relation_names[k]`).
+    pub probabilities: Vec<Vec<f32>>,
     /// True parameter per pair (world units: rest length or rod length; 0 for none).
     pub true_params: Vec<Option<f64>>,
     /// Final-step rollout error of the model, when the episode is long enough.
@@ -87,17 +104,27 @@ pub struct EpisodeResult {
 /// All results on one dataset.
 #[derive(Debug, Clone, Serialize)]
 pub struct DiscoveryReport {
+    /// Episodes evaluated.
     pub episodes: usize,
+    /// Keypoints per episode (the same for every track).
     pub nodes: usize,
+    /// The protocol measured under.
     pub protocol: Protocol,
+    /// Mean over episodes of `EpisodeResult::keypoint_mse`.
     pub keypoint_mse_mean: f64,
+    /// The edge-accuracy curve: one point per entry of `Protocol::observed` at which some episode
+    /// was scored.
     pub edge_accuracy: Vec<AccuracyPoint>,
+    /// Parameter correlation for springs, then rods.
     pub correlation: Vec<Correlation>,
     /// Mean over episodes of the per-step error, model.
     pub rollout_model: Vec<f64>,
     /// Same for the baseline, when one is given.
     pub rollout_baseline: Option<Vec<f64>>,
+    /// Episodes long enough for the rollout (`graph_frames + history + steps` frames), over which
+    /// the rollout curves are averaged.
     pub rollout_episodes: usize,
+    /// Every episode's numbers, in the order of the tracks.
     pub per_episode: Vec<EpisodeResult>,
 }
 
@@ -148,6 +175,7 @@ pub fn evaluate(
                 inferred: Vec::new(),
                 truth: truth.pairs.iter().map(|x| x.map(|(k, _)| k)).collect(),
                 params: Vec::new(),
+                probabilities: Vec::new(),
                 true_params: truth.pairs.iter().map(|x| x.map(|(_, v)| v)).collect(),
                 rollout_final_error: None,
             }
@@ -200,6 +228,7 @@ pub fn evaluate(
     for (ep, g) in per_episode.iter_mut().zip(&graphs) {
         ep.inferred = g.types.iter().map(|&k| names[k]).collect();
         ep.params = g.params.clone();
+        ep.probabilities = g.probs.clone();
     }
     for kind in [RelationKind::Spring, RelationKind::Rod] {
         let (mut x, mut y) = (Vec::new(), Vec::new());

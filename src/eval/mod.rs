@@ -1,5 +1,6 @@
-//! Evaluation against ground truth: keypoint-to-object matching and metrics.
+//! Evaluation against ground truth, from pixels or from true keypoints: keypoint error
+//! ([`keypoints`]) and causal discovery ([`discovery`]: edge accuracy as frames are observed,
+//! the hidden confounder's correlation, rollout error against the no-inference baseline).
 
 pub mod discovery;
-pub mod graph;
 pub mod keypoints;

@@ -6,7 +6,12 @@
 //!
 //! Loading is strict: a missing tensor or a wrong shape is an error naming the tensor and
 //! both shapes; a config that contradicts the weights is an error. Writing is atomic.
+//!
+//! A [`Checkpoint`] says where the files come from: a folder, a bare perception file, or the
+//! shipped Ball checkpoint, which is built into the binary so that the commands whose default
+//! it is work from any folder and after `cargo install`.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -16,6 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use super::perception::{PerceptionConfig, Transporter};
 use crate::error::{Error, Result};
+use crate::io::write_atomic;
 
 /// File name of the perception weights inside a checkpoint folder.
 pub const PERCEPTION_FILE: &str = "perception.safetensors";
@@ -25,6 +31,7 @@ pub const CONFIG_FILE: &str = "config.json";
 /// `config.json` of a checkpoint folder; sections of later modules are kept as they are.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct CheckpointConfig {
+    /// The perception section, when the checkpoint has perception weights.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub perception: Option<PerceptionSection>,
     /// Anything else (other modules' sections).
@@ -35,22 +42,163 @@ pub struct CheckpointConfig {
 /// The perception section of `config.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PerceptionSection {
+    /// The Transporter's architecture (it must agree with the weights).
     pub architecture: PerceptionConfig,
     /// Everything about how it was trained and how well it does (free-form, written by training).
     #[serde(default, flatten)]
     pub record: serde_json::Map<String, serde_json::Value>,
 }
 
+/// Where a checkpoint's files are.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Checkpoint {
+    /// A checkpoint folder (`perception.safetensors`, `dynamics.safetensors`, ...,
+    /// `config.json`).
+    Folder(PathBuf),
+    /// A bare perception `.safetensors` file (e.g. a released reference checkpoint).
+    File(PathBuf),
+    /// A checkpoint compiled into the binary.
+    Builtin(&'static BuiltinCheckpoint),
+}
+
+/// The files of a checkpoint compiled into the binary.
+#[derive(Debug, PartialEq, Eq)]
+pub struct BuiltinCheckpoint {
+    /// The repository folder it was built from.
+    pub name: &'static str,
+    /// `(file name, bytes)`.
+    pub files: &'static [(&'static str, &'static [u8])],
+}
+
+/// The shipped Ball checkpoint (`checkpoints/ball`: perception, inference + dynamics,
+/// baseline and their `config.json`), as built into this binary.
+pub static SHIPPED_BALL: BuiltinCheckpoint = BuiltinCheckpoint {
+    name: "checkpoints/ball",
+    files: &[
+        (
+            CONFIG_FILE,
+            include_bytes!(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/checkpoints/ball/config.json"
+            )),
+        ),
+        (
+            PERCEPTION_FILE,
+            include_bytes!(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/checkpoints/ball/perception.safetensors"
+            )),
+        ),
+        (
+            "dynamics.safetensors",
+            include_bytes!(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/checkpoints/ball/dynamics.safetensors"
+            )),
+        ),
+        (
+            "baseline.safetensors",
+            include_bytes!(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/checkpoints/ball/baseline.safetensors"
+            )),
+        ),
+    ],
+};
+
+impl Checkpoint {
+    /// The shipped Ball checkpoint, built in.
+    pub fn shipped_ball() -> Self {
+        Checkpoint::Builtin(&SHIPPED_BALL)
+    }
+
+    /// A checkpoint folder or a perception `.safetensors` file on disk.
+    pub fn open(path: &Path) -> Result<Self> {
+        if path.is_dir() {
+            Ok(Checkpoint::Folder(path.to_path_buf()))
+        } else if path.is_file() {
+            Ok(Checkpoint::File(path.to_path_buf()))
+        } else {
+            Err(Error::io(
+                path,
+                std::io::Error::new(std::io::ErrorKind::NotFound, "no such checkpoint"),
+            ))
+        }
+    }
+
+    /// `--checkpoint PATH` when given, otherwise the shipped Ball checkpoint.
+    pub fn or_shipped(path: Option<&Path>) -> Result<Self> {
+        path.map_or_else(|| Ok(Self::shipped_ball()), Self::open)
+    }
+
+    /// How to name it to a user.
+    pub fn label(&self) -> String {
+        match self {
+            Checkpoint::Folder(p) | Checkpoint::File(p) => p.display().to_string(),
+            Checkpoint::Builtin(b) => format!("{} (built in)", b.name),
+        }
+    }
+
+    /// The folder on disk, for writing (training, recorded metrics); None for a file or a
+    /// built-in checkpoint.
+    pub fn folder(&self) -> Option<&Path> {
+        match self {
+            Checkpoint::Folder(p) => Some(p),
+            _ => None,
+        }
+    }
+
+    /// The path errors about file `name` name.
+    pub fn path_of(&self, name: &str) -> PathBuf {
+        match self {
+            Checkpoint::Folder(p) => p.join(name),
+            Checkpoint::File(p) => p.clone(),
+            Checkpoint::Builtin(b) => Path::new(b.name).join(name),
+        }
+    }
+
+    /// The bytes of file `name`, `None` when the checkpoint has no such file. A bare
+    /// `.safetensors` file is its own `perception.safetensors`.
+    pub fn read(&self, name: &str) -> Result<Option<Cow<'static, [u8]>>> {
+        match self {
+            Checkpoint::Folder(dir) => {
+                let path = dir.join(name);
+                match std::fs::read(&path) {
+                    Ok(b) => Ok(Some(Cow::Owned(b))),
+                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+                    Err(e) => Err(Error::io(&path, e)),
+                }
+            }
+            Checkpoint::File(path) if name == PERCEPTION_FILE => std::fs::read(path)
+                .map(|b| Some(Cow::Owned(b)))
+                .map_err(|e| Error::io(path, e)),
+            Checkpoint::File(_) => Ok(None),
+            Checkpoint::Builtin(b) => Ok(b
+                .files
+                .iter()
+                .find(|(n, _)| *n == name)
+                .map(|(_, bytes)| Cow::Borrowed(*bytes))),
+        }
+    }
+}
+
 impl CheckpointConfig {
     /// Reads `dir/config.json` (absent: an empty config).
     pub fn read(dir: &Path) -> Result<Self> {
-        let path = dir.join(CONFIG_FILE);
-        if !path.exists() {
+        Self::read_from(&Checkpoint::Folder(dir.to_path_buf()))
+    }
+
+    /// Reads the `config.json` of `checkpoint` (absent: an empty config).
+    pub fn read_from(checkpoint: &Checkpoint) -> Result<Self> {
+        let Some(bytes) = checkpoint.read(CONFIG_FILE)? else {
             return Ok(Self::default());
-        }
-        let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
-        serde_json::from_slice(&bytes)
-            .map_err(|e| Error::format(&path, format!("malformed checkpoint config: {e}")))
+        };
+        serde_json::from_slice(&bytes).map_err(|e| {
+            Error::format(
+                checkpoint.path_of(CONFIG_FILE),
+                format!("malformed checkpoint config: {e}"),
+            )
+        })
     }
 
     /// Writes `dir/config.json` atomically.
@@ -60,55 +208,24 @@ impl CheckpointConfig {
     }
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = temp_sibling(path);
-    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
-    })
-}
-
-fn temp_sibling(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.partial-{}", std::process::id()))
-}
-
-/// Where the perception weights of `path` (a checkpoint folder or a `.safetensors` file) are.
-pub fn perception_weights_path(path: &Path) -> Result<PathBuf> {
-    if path.is_dir() {
-        let file = path.join(PERCEPTION_FILE);
-        if !file.is_file() {
-            return Err(Error::format(
-                path,
-                format!("checkpoint folder has no {PERCEPTION_FILE}"),
-            ));
-        }
-        Ok(file)
-    } else if path.is_file() {
-        Ok(path.to_path_buf())
-    } else {
-        Err(Error::io(
-            path,
-            std::io::Error::new(std::io::ErrorKind::NotFound, "no such checkpoint"),
-        ))
-    }
-}
+/// Tensors and metadata of a safetensors file.
+pub type Safetensors = (HashMap<String, Tensor>, HashMap<String, String>);
 
 /// Reads all tensors and the metadata of a safetensors file, with clean errors.
-pub fn read_safetensors(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
+pub fn read_safetensors(path: &Path) -> Result<Safetensors> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let metadata = safetensors::SafeTensors::read_metadata(&bytes)
+    parse_safetensors(&bytes, path)
+}
+
+/// Parses safetensors `bytes` (errors name `path`, where they came from).
+pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<Safetensors> {
+    let metadata = safetensors::SafeTensors::read_metadata(bytes)
         .map_err(|e| Error::format(path, format!("not a readable safetensors file: {e}")))?
         .1
         .metadata()
         .clone()
         .unwrap_or_default();
-    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+    let tensors = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)
         .map_err(|e| Error::format(path, format!("not a readable safetensors file: {e}")))?;
     Ok((tensors, metadata))
 }
@@ -188,10 +305,26 @@ pub fn infer_config(
 
 /// A loaded perception model.
 pub struct LoadedPerception {
+    /// The Transporter with its weights, frozen for inference (BatchNorm folded).
     pub model: Transporter,
+    /// Its architecture.
     pub config: PerceptionConfig,
-    pub weights: PathBuf,
+    /// Where it was loaded from.
+    pub checkpoint: Checkpoint,
+    /// FNV-1a hash of the weight file's bytes (keys caches of its detections).
+    pub fingerprint: u64,
 }
+
+/// FNV-1a over `bytes`, continuing from `h` (start from [`FNV_OFFSET`]); for cache keys.
+pub fn fnv1a(bytes: &[u8], mut h: u64) -> u64 {
+    for &b in bytes {
+        h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
+    }
+    h
+}
+
+/// The FNV-1a offset basis.
+pub const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
 
 /// Safetensors bytes of `tensors` (sorted by name) with `metadata`.
 pub fn safetensors_bytes(
@@ -204,25 +337,29 @@ pub fn safetensors_bytes(
         .map_err(|e| Error::invalid(format!("cannot serialise tensors: {e}")))
 }
 
-/// Loads the perception model of a checkpoint folder or `.safetensors` file.
-pub fn load_perception(path: &Path, device: &Device) -> Result<LoadedPerception> {
-    let weights = perception_weights_path(path)?;
-    let (tensors, metadata) = read_safetensors(&weights)?;
+/// Loads the perception model of `checkpoint`.
+pub fn load_perception(checkpoint: &Checkpoint, device: &Device) -> Result<LoadedPerception> {
+    let weights = checkpoint.path_of(PERCEPTION_FILE);
+    let bytes = checkpoint.read(PERCEPTION_FILE)?.ok_or_else(|| {
+        Error::format(
+            checkpoint.path_of(""),
+            format!("checkpoint folder has no {PERCEPTION_FILE}"),
+        )
+    })?;
+    let (tensors, metadata) = parse_safetensors(&bytes, &weights)?;
     let mut config = infer_config(&tensors, &metadata, &weights)?;
-    if path.is_dir() {
-        if let Some(section) = CheckpointConfig::read(path)?.perception {
-            let a = section.architecture;
-            if (a.num_keypoints, a.nf) != (config.num_keypoints, config.nf) {
-                return Err(Error::format(
-                    path.join(CONFIG_FILE),
-                    format!(
-                        "config says {} keypoints and nf {}, the weights have {} and {}",
-                        a.num_keypoints, a.nf, config.num_keypoints, config.nf
-                    ),
-                ));
-            }
-            config = a;
+    if let Some(section) = CheckpointConfig::read_from(checkpoint)?.perception {
+        let a = section.architecture;
+        if (a.num_keypoints, a.nf) != (config.num_keypoints, config.nf) {
+            return Err(Error::format(
+                checkpoint.path_of(CONFIG_FILE),
+                format!(
+                    "config says {} keypoints and nf {}, the weights have {} and {}",
+                    a.num_keypoints, a.nf, config.num_keypoints, config.nf
+                ),
+            ));
         }
+        config = a;
     }
     let tensors: HashMap<String, Tensor> = tensors
         .into_iter()
@@ -230,7 +367,7 @@ pub fn load_perception(path: &Path, device: &Device) -> Result<LoadedPerception>
         .map(|(k, t)| (k, t.to_device(device).unwrap_or(t)))
         .collect();
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
-    let model = Transporter::new(config, vb).map_err(|e| {
+    let mut model = Transporter::new(config, vb).map_err(|e| {
         Error::format(
             &weights,
             format!(
@@ -239,13 +376,13 @@ pub fn load_perception(path: &Path, device: &Device) -> Result<LoadedPerception>
             ),
         )
     })?;
-    let mut model = model;
     model
         .freeze()
         .map_err(|e| Error::format(&weights, crate::error::candle_message(&e)))?;
     Ok(LoadedPerception {
         model,
         config,
-        weights,
+        checkpoint: checkpoint.clone(),
+        fingerprint: fnv1a(&bytes, FNV_OFFSET),
     })
 }

@@ -4,19 +4,16 @@
 //! the prior). `config.json` holds each one's section (`dynamics`, `baseline`): sizes, prior,
 //! the names of the learned edge types, and the training record.
 
-use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{read_safetensors, CheckpointConfig, CONFIG_FILE};
+use super::checkpoint::{parse_safetensors, Checkpoint, CheckpointConfig, CONFIG_FILE};
 use super::dynamics::{hard_types, DynamicsConfig, DynamicsModule, EdgeGraph, RelationForm};
 use super::graph::{one_hot, Topology};
 use super::inference::{EdgePosterior, InferenceConfig, InferenceModule};
-use super::refine::{refine_graph, RefineConfig};
+use super::refine::{refine_types, Proposal, RefineConfig};
 use crate::data::relation::RelationKind;
 use crate::error::{Error, Result};
 
@@ -56,7 +53,9 @@ impl Variant {
 /// Architecture and graph prior.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CausalConfig {
+    /// Sizes of the inference module (unused by the baseline).
     pub inference: InferenceConfig,
+    /// Sizes and relation form of the dynamics module.
     pub dynamics: DynamicsConfig,
     /// Prior over edge types (type 0 = no relation).
     pub prior: Vec<f64>,
@@ -136,6 +135,7 @@ impl CausalConfig {
 /// One variant's section of `config.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CausalSection {
+    /// The model's architecture and graph prior.
     pub architecture: CausalConfig,
     /// `relation_names[k]`: what learned edge type `k` is (set after training by the best
     /// label permutation on the training data).
@@ -145,19 +145,25 @@ pub struct CausalSection {
     /// on the training data with the naming.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub param_calibration: Option<Vec<crate::stats::ParamCalibration>>,
+    /// Every other key of the section, kept as written: the training options (`training`), the
+    /// run's summary (`summary`), recorded metrics (`metrics`), ...
     #[serde(default, flatten)]
     pub record: serde_json::Map<String, serde_json::Value>,
 }
 
 impl CausalSection {
-    /// The section of `variant` in `cfg`, if present.
-    pub fn read(cfg: &CheckpointConfig, variant: Variant, dir: &Path) -> Result<Option<Self>> {
+    /// The section of `variant` in `cfg` (the config of `checkpoint`), if present.
+    pub fn read(
+        cfg: &CheckpointConfig,
+        variant: Variant,
+        checkpoint: &Checkpoint,
+    ) -> Result<Option<Self>> {
         cfg.other
             .get(variant.section())
             .map(|v| {
                 serde_json::from_value(v.clone()).map_err(|e| {
                     Error::format(
-                        dir.join(CONFIG_FILE),
+                        checkpoint.path_of(CONFIG_FILE),
                         format!("malformed {} section: {e}", variant.section()),
                     )
                 })
@@ -169,13 +175,19 @@ impl CausalSection {
 /// The inference module (absent in the baseline) and the dynamics module.
 #[derive(Debug, Clone)]
 pub struct CausalModel {
+    /// Architecture, prior and refinement settings.
     pub config: CausalConfig,
+    /// With or without the inference module.
     pub variant: Variant,
+    /// The inference module (`None` for the baseline).
     pub inference: Option<InferenceModule>,
+    /// The dynamics module.
     pub dynamics: DynamicsModule,
 }
 
 impl CausalModel {
+    /// Builds the modules of `variant` under `vb` (`inference.*`, `dynamics.*`); `vb` either holds
+    /// the weights (inference) or backs a `VarMap` (training). Fails on an invalid `config`.
     pub fn new(config: CausalConfig, variant: Variant, vb: VarBuilder) -> Result<Self> {
         config.validate().map_err(Error::invalid)?;
         let inference = match variant {
@@ -194,6 +206,42 @@ impl CausalModel {
     /// Frames the model must observe to infer a graph.
     pub fn min_observed_frames(&self) -> usize {
         self.inference.as_ref().map_or(0, |i| i.config.min_frames())
+    }
+
+    /// Refines `graph`, inferred from `frames` of `track`, against the same frames by the
+    /// dynamics' likelihood (see [`super::refine`]). A model without refinement settings, or
+    /// frames too few for one step, give the graph back unchanged.
+    pub fn refine(
+        &self,
+        track: &super::tracks::Track,
+        frames: std::ops::Range<usize>,
+        graph: InferredGraph,
+        device: &Device,
+    ) -> Result<InferredGraph> {
+        let Some(config) = &self.config.refine else {
+            return Ok(graph);
+        };
+        let proposal = Proposal {
+            types: &graph.types,
+            params: &graph.params,
+        };
+        let refined = refine_types(
+            &self.dynamics,
+            &self.config.prior,
+            config,
+            track,
+            frames,
+            proposal,
+            device,
+        )?;
+        Ok(match refined {
+            Some(r) => InferredGraph {
+                probs: r.probs,
+                types: r.types,
+                params: graph.params,
+            },
+            None => graph,
+        })
     }
 
     /// The posterior over the graph from keypoints and actions `[B, T, N, 2]`; for the
@@ -256,21 +304,28 @@ pub fn sample(probs: &[f64], rng: &mut impl Rng) -> usize {
 
 /// A loaded model with its names for the edge types.
 pub struct LoadedCausal {
+    /// The model, its weights loaded.
     pub model: CausalModel,
+    /// `relation_names[k]`: what learned edge type `k` is (the checkpoint's naming; without one,
+    /// none, spring, rod in order).
     pub relation_names: Vec<RelationKind>,
+    /// The variant's `config.json` section (architecture, naming, calibration, training record).
     pub section: CausalSection,
-    pub weights: PathBuf,
 }
 
-/// Loads `variant` from checkpoint folder `dir`, strictly: the section must exist in
-/// `config.json`, every tensor must be present with the right shape.
-pub fn load_causal(dir: &Path, variant: Variant, device: &Device) -> Result<LoadedCausal> {
-    let cfg = CheckpointConfig::read(dir)?;
-    let weights = dir.join(variant.file());
-    let section = CausalSection::read(&cfg, variant, dir)?.ok_or_else(|| {
+/// Loads `variant` from `checkpoint`, strictly: the section must exist in `config.json`,
+/// every tensor must be present with the right shape.
+pub fn load_causal(
+    checkpoint: &Checkpoint,
+    variant: Variant,
+    device: &Device,
+) -> Result<LoadedCausal> {
+    let cfg = CheckpointConfig::read_from(checkpoint)?;
+    let weights = checkpoint.path_of(variant.file());
+    let section = CausalSection::read(&cfg, variant, checkpoint)?.ok_or_else(|| {
         Error::invalid(format!(
             "checkpoint {} has no {} weights (no '{}' section in config.json; train them with `vcdn train dynamics`)",
-            dir.display(),
+            checkpoint.label(),
             match variant {
                 Variant::Full => "inference + dynamics",
                 Variant::Baseline => "baseline",
@@ -278,15 +333,14 @@ pub fn load_causal(dir: &Path, variant: Variant, device: &Device) -> Result<Load
             variant.section()
         ))
     })?;
-    if !weights.exists() {
-        return Err(Error::invalid(format!(
+    let bytes = checkpoint.read(variant.file())?.ok_or_else(|| {
+        Error::invalid(format!(
             "checkpoint {} lacks {}",
-            dir.display(),
+            checkpoint.label(),
             variant.file()
-        )));
-    }
-    let (tensors, _) = read_safetensors(&weights)?;
-    let tensors: HashMap<String, Tensor> = tensors;
+        ))
+    })?;
+    let (tensors, _) = parse_safetensors(&bytes, &weights)?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
     let model = CausalModel::new(section.architecture.clone(), variant, vb).map_err(|e| {
         Error::format(
@@ -301,7 +355,7 @@ pub fn load_causal(dir: &Path, variant: Variant, device: &Device) -> Result<Load
         .unwrap_or_else(|| RelationKind::ALL.iter().copied().take(k).collect());
     if relation_names.len() != k {
         return Err(Error::format(
-            dir.join(CONFIG_FILE),
+            checkpoint.path_of(CONFIG_FILE),
             format!("{} relation names for {k} edge types", relation_names.len()),
         ));
     }
@@ -309,7 +363,6 @@ pub fn load_causal(dir: &Path, variant: Variant, device: &Device) -> Result<Load
         model,
         relation_names,
         section,
-        weights,
     })
 }
 
@@ -329,8 +382,10 @@ pub struct InferredGraph {
 }
 
 /// Infers the graphs of `tracks` (all with the same number of keypoints) from frames
-/// `start..start + len` of each, in batches, refined against the same frames when the model
-/// says so (see [`super::refine`]).
+/// `start..start + len` of each, refined against the same frames when the model says so
+/// (see [`super::refine`]). Each track is inferred on its own, so that a graph does not
+/// depend on which other tracks were inferred with it (the refinement, which costs far more,
+/// runs per track anyway).
 pub fn infer_graphs(
     model: &CausalModel,
     tracks: &[&super::tracks::Track],
@@ -343,7 +398,7 @@ pub fn infer_graphs(
         return Ok(out);
     };
     let topology = Topology::new(first.num_nodes(), device)?;
-    for chunk in tracks.chunks(32) {
+    for chunk in tracks.chunks(1) {
         let mut kps = Vec::new();
         let mut acts = Vec::new();
         for t in chunk {
@@ -370,7 +425,7 @@ pub fn infer_graphs(
                 types,
                 params: q.into_iter().map(|v| v[0]).collect(),
             };
-            out.push(refine_graph(model, track, start, len, proposal, device)?);
+            out.push(model.refine(track, start..start + len, proposal, device)?);
         }
     }
     Ok(out)
@@ -380,7 +435,9 @@ pub fn infer_graphs(
 /// inferred (most likely type) or as edited by a user.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PairGraph {
+    /// `types[p]`: the learned edge type of pair `p` (reference pair order).
     pub types: Vec<usize>,
+    /// `params[p]`: its edge parameter (model units).
     pub params: Vec<f32>,
 }
 
@@ -409,7 +466,11 @@ impl PairGraph {
 pub struct Rollout {
     /// Frame index of the first predicted frame.
     pub first_frame: usize,
+    /// `means[step][keypoint]`: the predicted position (normalised keypoint coordinates, x right, y
+    /// down).
     pub means: Vec<Vec<[f32; 2]>>,
+    /// `cholesky[step][keypoint]`: the Cholesky factor `(log l11, log l22, l21)` of the position's
+    /// covariance, in units of `1 / ACCELERATION_SCALE`.
     pub cholesky: Vec<Vec<[f32; 3]>>,
 }
 
@@ -535,7 +596,7 @@ mod tests {
     fn the_likelihood_is_the_gaussian_one() {
         let dev = Device::Cpu;
         // Unit covariance: nll = |e|^2 / 2 with e in units of 1 / ACCELERATION_SCALE.
-        let s = crate::model::dynamics::ACCELERATION_SCALE as f32;
+        let s = crate::model::features::ACCELERATION_SCALE as f32;
         let mean = Tensor::new(&[[[0f32, 0.0]]], &dev).unwrap();
         let p = Prediction {
             mean: mean.clone(),
@@ -657,5 +718,74 @@ mod tests {
         let mut c = tiny();
         c.prior = vec![0.5, 0.3, 0.3];
         assert!(c.validate().unwrap_err().contains("sum to 1"));
+    }
+
+    /// A track of `n` keypoints on circles of different speeds, `frames` long (no simulator:
+    /// the model layer never imports one).
+    fn circling_track(n: usize, frames: usize) -> crate::model::tracks::Track {
+        let keypoints = (0..frames)
+            .map(|t| {
+                (0..n)
+                    .map(|k| {
+                        let a = 0.05 * (k + 1) as f32 * t as f32 + k as f32;
+                        let c = -0.6 + 0.4 * k as f32;
+                        [c + 0.2 * a.cos(), 0.3 * a.sin()]
+                    })
+                    .collect()
+            })
+            .collect();
+        crate::model::tracks::Track::from_keypoints("circles".into(), keypoints)
+    }
+
+    /// The refined graph is a coordinate-wise optimum of its score: every pair's reported
+    /// probabilities are a distribution whose most likely type is the pair's type, and a
+    /// second refinement from it changes nothing. Without settings the proposal comes back.
+    #[test]
+    fn refinement_ends_where_no_single_pair_can_improve() {
+        let dev = Device::Cpu;
+        let track = circling_track(4, 30);
+        let mut plain_config = tiny();
+        plain_config.refine = None;
+        let plain = seeded_model(plain_config.clone(), 3);
+        let proposal = infer_graphs(&plain, &[&track], 0, 30, &dev)
+            .unwrap()
+            .remove(0);
+        let mut refining_config = plain_config;
+        refining_config.refine = Some(RefineConfig {
+            rollout: 3,
+            sweeps: 10,
+            stride: 2,
+            smoothing: 0,
+        });
+        let refining = seeded_model(refining_config, 3);
+        // Same seed, same weights: the refining model proposes the same graph.
+        let refined = infer_graphs(&refining, &[&track], 0, 30, &dev)
+            .unwrap()
+            .remove(0);
+        assert_eq!(refined.params, proposal.params);
+        assert_ne!(refined.probs, proposal.probs);
+        for (probs, &t) in refined.probs.iter().zip(&refined.types) {
+            let sum: f32 = probs.iter().sum();
+            assert!((sum - 1.0).abs() < 1e-4, "{probs:?}");
+            let best = probs
+                .iter()
+                .enumerate()
+                .max_by(|a, b| a.1.total_cmp(b.1))
+                .unwrap()
+                .0;
+            assert_eq!(best, t, "{probs:?}");
+        }
+        let again = refining
+            .refine(&track, 0..30, refined.clone(), &dev)
+            .unwrap();
+        assert_eq!(again.types, refined.types);
+        let untouched = plain.refine(&track, 0..30, proposal.clone(), &dev).unwrap();
+        assert_eq!(untouched.types, proposal.types);
+        assert_eq!(untouched.probs, proposal.probs);
+        // Too few frames for one step after the history: unchanged.
+        let short = refining
+            .refine(&track, 0..2, proposal.clone(), &dev)
+            .unwrap();
+        assert_eq!(short.probs, proposal.probs);
     }
 }

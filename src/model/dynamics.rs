@@ -16,12 +16,9 @@ use candle_core::{IndexOp, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use super::features::{edge_features, lengths, ACCELERATION_SCALE, ACTION_SCALE, VELOCITY_SCALE};
 use super::graph::{EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
-use super::inference::{edge_features, lengths, ACTION_SCALE, VELOCITY_SCALE};
 
-/// The decoder's velocity change is divided by this (a frame's change of velocity is a few
-/// thousandths of the [-1, 1] keypoint range); errors are measured in the same unit.
-pub const ACCELERATION_SCALE: f64 = 200.0;
 /// Log standard deviations are squashed into `[LOG_STD_RANGE.0, LOG_STD_RANGE.1]` (in units
 /// of `1 / ACCELERATION_SCALE`), which keeps the likelihood finite. The upper bound matters:
 /// with room for a large variance, early diverging rollouts make "predict huge uncertainty"
@@ -53,6 +50,7 @@ const STRETCH_SCALE: f64 = 10.0;
 /// Sizes of the dynamics module.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DynamicsConfig {
+    /// Width of the hidden layers.
     pub hidden: usize,
     /// Edge types (type 0 sends no message).
     pub edge_types: usize,
@@ -117,6 +115,7 @@ pub struct Prediction {
 /// The dynamics module.
 #[derive(Debug, Clone)]
 pub struct DynamicsModule {
+    /// Sizes and relation form.
     pub config: DynamicsConfig,
     body: Body,
 }
@@ -148,6 +147,9 @@ const CENTRAL_IN: usize = 3;
 const CENTRAL_SIDED_IN: usize = 5;
 
 impl DynamicsModule {
+    /// Builds the networks of `config.relations` under `vb` (message form: `graph.*`, `decoder.*`;
+    /// central form: `node_decoder.*`, `force_encoder.K.*`); `vb` either holds the weights or backs
+    /// a `VarMap`.
     pub fn new(config: DynamicsConfig, vb: VarBuilder) -> Result<Self> {
         let h = config.hidden;
         let node_in = 2 + 2 * (config.history - 1) + 2 * config.history;

@@ -47,6 +47,7 @@ impl Mlp {
 /// Index tensors of the fully connected directed graph on `n` nodes (no self-loops).
 #[derive(Debug, Clone)]
 pub struct Topology {
+    /// Number of nodes `N`.
     pub nodes: usize,
     /// `(receiver, sender)` of each directed edge, receiver-major.
     pub edges: Vec<(usize, usize)>,
@@ -135,8 +136,11 @@ impl Topology {
 /// Sizes of one [`GraphBlock`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct GraphBlockConfig {
+    /// Width of each node's input features.
     pub node_in: usize,
+    /// Width of each directed edge's input features.
     pub edge_in: usize,
+    /// Width `H` of the embeddings and messages.
     pub hidden: usize,
     /// Relation encoders (edge types). With [`EdgeTypes::Weighted`], type 0 may be silent.
     pub edge_types: usize,
@@ -152,7 +156,9 @@ pub enum EdgeTypes<'a> {
     /// the relation encoders' outputs. With `silent_first`, type 0 ("no relation") has no
     /// encoder output: its weight only scales the others down.
     Weighted {
+        /// `[B, E, K]` type weights of each directed edge.
         weights: &'a Tensor,
+        /// Whether type 0 sends nothing.
         silent_first: bool,
     },
 }
@@ -161,6 +167,7 @@ pub enum EdgeTypes<'a> {
 /// `steps` times with shared weights.
 #[derive(Debug, Clone)]
 pub struct GraphBlock {
+    /// Its sizes.
     pub config: GraphBlockConfig,
     object_encoder: Mlp,
     relation_encoders: Vec<Mlp>,
@@ -168,6 +175,8 @@ pub struct GraphBlock {
 }
 
 impl GraphBlock {
+    /// Builds the object encoder, one relation encoder per edge type and the node update under `vb`
+    /// (`object_encoder.*`, `relation_encoder.K.*`, `node_update.*`).
     pub fn new(config: GraphBlockConfig, vb: VarBuilder) -> Result<Self> {
         let h = config.hidden;
         let object_encoder = Mlp::new(&[config.node_in, h, h], vb.pp("object_encoder"))?;

@@ -12,21 +12,20 @@ use candle_core::{Result, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use super::features::{
+    edge_features, lengths, moving_average, ACCELERATION_SCALE, ACTION_SCALE, VELOCITY_SCALE,
+};
 use super::graph::{EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
 
-/// Keypoints live in [-1, 1]; one frame moves them by a few hundredths. Velocities are
-/// multiplied by this so that network inputs are of order one.
-pub const VELOCITY_SCALE: f64 = 20.0;
 /// The default bound of the edge parameter's offset from the pair's mean distance (keypoint
 /// units, 24 world units): it covers how far the Ball world's springs sit from their rest
 /// lengths on average over the observed frames (std 0.23 over 100 frames).
 pub const DEFAULT_PARAM_OFFSET: f64 = 0.3;
-/// Forces reach 1000 in the Multi-Body world; actions are divided by this.
-pub const ACTION_SCALE: f64 = 1000.0;
 
 /// Sizes of the inference module.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct InferenceConfig {
+    /// Width of the hidden layers.
     pub hidden: usize,
     /// Edge types, type 0 being "no relation".
     pub edge_types: usize,
@@ -111,6 +110,7 @@ pub struct EdgePosterior {
 /// The inference module.
 #[derive(Debug, Clone)]
 pub struct InferenceModule {
+    /// Its sizes.
     pub config: InferenceConfig,
     frame_graph: GraphBlock,
     temporal: Vec<Mlp>,
@@ -120,11 +120,10 @@ pub struct InferenceModule {
     param_head: Mlp,
 }
 
-/// Accelerations (second differences of positions) are multiplied by this, the dynamics'
-/// unit of a change of velocity.
-const ACCELERATION_INPUT_SCALE: f64 = super::dynamics::ACCELERATION_SCALE;
-
 impl InferenceModule {
+    /// Builds the module's networks under `vb` (`frame_graph.*`, `temporal.L.*`, `type_graph.*`,
+    /// `type_head.*`, `param_graph.*`, `param_head.*`); `vb` either holds the weights or backs a
+    /// `VarMap`.
     pub fn new(config: InferenceConfig, vb: VarBuilder) -> Result<Self> {
         let h = config.hidden;
         let block = |node_in, edge_in| GraphBlockConfig {
@@ -177,7 +176,7 @@ impl InferenceModule {
         let (nodes, edges) = if self.config.accelerations {
             let before = keypoints.narrow(1, 0, tf)?;
             let prev = keypoints.narrow(1, 1, tf)?;
-            let acc = (((&pos - &prev)? - (&prev - before)?)? * ACCELERATION_INPUT_SCALE)?;
+            let acc = (((&pos - &prev)? - (&prev - before)?)? * ACCELERATION_SCALE)?;
             let nodes = Tensor::cat(&[&pos, &vel, &acc, &act], D::Minus1)?.reshape((
                 b * tf,
                 n,
@@ -241,37 +240,6 @@ impl InferenceModule {
     }
 }
 
-/// The length of each vector along the last dimension, kept as a dimension of 1 (never 0, so
-/// that it can divide).
-pub fn lengths(v: &Tensor) -> Result<Tensor> {
-    (v.sqr()?.sum_keepdim(D::Minus1)? + 1e-8)?.sqrt()
-}
-
-/// Per-edge features of one frame: sender minus receiver position (2), distance (1), sender
-/// minus receiver velocity (2). `pos`, `vel`: `[B, N, 2]`.
-pub fn edge_features(topology: &Topology, pos: &Tensor, vel: &Tensor) -> Result<Tensor> {
-    let (pr, ps) = topology.ends(pos)?;
-    let (vr, vs) = topology.ends(vel)?;
-    let d = (ps - pr)?;
-    let dist = lengths(&d)?;
-    Tensor::cat(&[&d, &dist, &(vs - vr)?], D::Minus1)
-}
-
-/// The moving average of `frames` `[B, T, ...]` over `2 w + 1` frames along dimension 1, the
-/// first and last frame repeated beyond the ends (`w = 0`: unchanged).
-pub fn moving_average(frames: &Tensor, w: usize) -> Result<Tensor> {
-    if w == 0 {
-        return Ok(frames.clone());
-    }
-    let t = frames.dim(1)?;
-    let padded = frames.pad_with_same(1, w, w)?;
-    let mut sum = padded.narrow(1, 0, t)?;
-    for k in 1..=2 * w {
-        sum = (sum + padded.narrow(1, k, t)?)?;
-    }
-    sum / (2 * w + 1) as f64
-}
-
 /// Each directed edge's distance averaged over the frames of `keypoints` `[B, T, N, 2]`:
 /// `[B, E, 1]`.
 fn mean_distances(topology: &Topology, keypoints: &Tensor) -> Result<Tensor> {
@@ -299,36 +267,6 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
-
-    #[test]
-    fn the_moving_average_keeps_lines_inside_and_repeats_the_ends() {
-        let dev = Device::Cpu;
-        // x = t, y = 10 - 2t over 8 frames, one keypoint.
-        let v: Vec<f32> = (0..8)
-            .flat_map(|t| [t as f32, 10.0 - 2.0 * t as f32])
-            .collect();
-        let frames = Tensor::from_vec(v.clone(), (1, 8, 1, 2), &dev).unwrap();
-        let out: Vec<f32> = moving_average(&frames, 2)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        assert_eq!(out.len(), v.len());
-        for t in 2..6 {
-            assert!((out[2 * t] - v[2 * t]).abs() < 1e-5);
-            assert!((out[2 * t + 1] - v[2 * t + 1]).abs() < 1e-5);
-        }
-        // Frame 0 averages 0, 0, 0, 1, 2.
-        assert!((out[0] - 0.6).abs() < 1e-5, "{}", out[0]);
-        let same: Vec<f32> = moving_average(&frames, 0)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        assert_eq!(same, v);
-    }
 
     #[test]
     fn older_configs_without_accelerations_keep_their_shapes() {

@@ -5,6 +5,7 @@
 //! - [`checkpoint`]: strict loading and atomic saving of weights plus `config.json`.
 //! - [`graph`]: the interaction-network block both graph modules are built from.
 //! - [`inference`]: keypoint tracks to a posterior over edge types and edge parameters.
+//! - [`features`]: the unit scales and per-edge geometry both graph modules see.
 //! - [`dynamics`]: history + graph to the next keypoints (Gaussian), rollouts.
 //! - [`discovery`]: inference + dynamics (and the no-inference baseline) as one checkpoint.
 //! - [`refine`]: the inferred graph settled pair by pair by the dynamics' likelihood.
@@ -13,6 +14,7 @@
 pub mod checkpoint;
 pub mod discovery;
 pub mod dynamics;
+pub mod features;
 pub mod graph;
 pub mod inference;
 pub mod perception;

@@ -21,10 +21,9 @@
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::discovery::{CausalModel, InferredGraph};
-use super::dynamics::{gaussian_nll, EdgeGraph};
+use super::dynamics::{gaussian_nll, DynamicsModule, EdgeGraph};
+use super::features::moving_average;
 use super::graph::{one_hot, Topology};
-use super::inference::moving_average;
 use super::tracks::{frames_tensor, Track};
 use crate::error::Result;
 
@@ -58,6 +57,7 @@ impl Default for RefineConfig {
 }
 
 impl RefineConfig {
+    /// Checks that the rollout, the sweep count and the stride are positive.
     pub fn validate(&self) -> std::result::Result<(), String> {
         if self.rollout == 0 || self.sweeps == 0 || self.stride == 0 {
             return Err(format!(
@@ -118,31 +118,49 @@ impl Windows {
     }
 }
 
-/// Refines `graph`, inferred from frames `start..start + len` of `track`, against the same
-/// frames (see the module doc). A model without refinement settings, or frames too few for
-/// one step, give the graph back unchanged.
-pub fn refine_graph(
-    model: &CausalModel,
+/// A refined graph: per unordered pair, the edge type kept and its conditional posterior
+/// given the other pairs' final types.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RefinedTypes {
+    /// `types[p]`: the edge type kept for pair `p` (reference pair order).
+    pub types: Vec<usize>,
+    /// `probs[p][k]`: the conditional posterior of type `k` for pair `p`, `softmax(-score)`.
+    pub probs: Vec<Vec<f32>>,
+}
+
+/// What the inference module proposed for each unordered pair: its most likely edge type and
+/// the edge parameter.
+#[derive(Debug, Clone, Copy)]
+pub struct Proposal<'a> {
+    /// `types[p]`: the proposed edge type of pair `p` (reference pair order).
+    pub types: &'a [usize],
+    /// `params[p]`: its edge parameter (model units), which refinement keeps.
+    pub params: &'a [f32],
+}
+
+/// Refines the `proposal`, inferred from `frames` of `track`, against the same frames under
+/// `dynamics` and the type prior `prior` (see the module doc). `None` when the frames are too
+/// few for one step after the history.
+pub fn refine_types(
+    dynamics: &DynamicsModule,
+    prior: &[f64],
+    config: &RefineConfig,
     track: &Track,
-    start: usize,
-    len: usize,
-    graph: InferredGraph,
+    frames: std::ops::Range<usize>,
+    proposal: Proposal,
     device: &Device,
-) -> Result<InferredGraph> {
-    let Some(config) = model.config.refine else {
-        return Ok(graph);
-    };
-    let h = model.dynamics.config.history;
-    let Some(windows) = Windows::new(track, start, len, h, &config, device)? else {
-        return Ok(graph);
+) -> Result<Option<RefinedTypes>> {
+    let h = dynamics.config.history;
+    let Some(windows) = Windows::new(track, frames.start, frames.len(), h, config, device)? else {
+        return Ok(None);
     };
     let n = track.num_nodes();
     let topology = Topology::new(n, device)?;
-    let k = model.config.prior.len();
-    let log_prior: Vec<f64> = model.config.prior.iter().map(|p| p.ln()).collect();
-    let pairs = graph.types.len();
+    let k = prior.len();
+    let log_prior: Vec<f64> = prior.iter().map(|p| p.ln()).collect();
+    let pairs = proposal.types.len();
     let w = windows.count;
-    let param = Tensor::from_vec(graph.params.clone(), (1, pairs, 1), device)?;
+    let param = Tensor::from_vec(proposal.params.to_vec(), (1, pairs, 1), device)?;
     // Scores of candidate graphs, all windows of all candidates in one batch.
     let score = |candidates: &[Vec<usize>]| -> Result<Vec<f64>> {
         let c = candidates.len();
@@ -154,7 +172,7 @@ pub fn refine_graph(
             weights,
             param: param.repeat((c * w, 1, 1))?,
         };
-        let preds = model.dynamics.rollout(
+        let preds = dynamics.rollout(
             &topology,
             &windows.history.repeat((c, 1, 1, 1))?,
             &windows.actions.repeat((c, 1, 1, 1))?,
@@ -181,7 +199,7 @@ pub fn refine_graph(
             .map(|(&l, types)| l as f64 - types.iter().map(|&t| log_prior[t]).sum::<f64>())
             .collect())
     };
-    let mut types = graph.types.clone();
+    let mut types = proposal.types.to_vec();
     let mut conditional = vec![vec![0f64; k]; pairs];
     // Up to `sweeps` sweeps that may move pairs, and one more when the last of them moved
     // some pair, so that every pair is scored against the graph of the others as it ends.
@@ -216,11 +234,7 @@ pub fn refine_graph(
             e.iter().map(|v| (v / z) as f32).collect()
         })
         .collect();
-    Ok(InferredGraph {
-        probs,
-        types,
-        params: graph.params,
-    })
+    Ok(Some(RefinedTypes { types, probs }))
 }
 
 fn argmin(v: &[f64]) -> usize {
@@ -233,72 +247,6 @@ fn argmin(v: &[f64]) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::discovery::{infer_graphs, CausalConfig, Variant};
-    use crate::model::graph::seeded_linear_init;
-    use crate::sim::multibody::{simulate, MultiBodyConfig};
-    use candle_core::DType;
-    use candle_nn::{VarBuilder, VarMap};
-
-    fn tiny_model(refine: Option<RefineConfig>) -> CausalModel {
-        let mut c = CausalConfig::ball();
-        c.inference.hidden = 8;
-        c.dynamics.hidden = 8;
-        c.refine = refine;
-        let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-        let model = CausalModel::new(c, Variant::Full, vb).unwrap();
-        seeded_linear_init(&varmap, 3).unwrap();
-        model
-    }
-
-    /// The refined graph is a coordinate-wise optimum of its score: every pair's reported
-    /// probabilities are a distribution whose most likely type is the pair's type, and a
-    /// second refinement from it changes nothing. Without settings the proposal comes back.
-    #[test]
-    fn refinement_ends_where_no_single_pair_can_improve() {
-        let dev = Device::Cpu;
-        let cfg = MultiBodyConfig {
-            num_balls: 4,
-            num_frames: 30,
-            ..Default::default()
-        };
-        let track = Track::ground_truth("0".into(), &simulate(&cfg, 5).unwrap());
-        let plain = tiny_model(None);
-        let proposal = infer_graphs(&plain, &[&track], 0, 30, &dev)
-            .unwrap()
-            .remove(0);
-        let refining = tiny_model(Some(RefineConfig {
-            rollout: 3,
-            sweeps: 10,
-            stride: 2,
-            smoothing: 0,
-        }));
-        // Same seed, same weights: the refining model proposes the same graph.
-        let refined = infer_graphs(&refining, &[&track], 0, 30, &dev)
-            .unwrap()
-            .remove(0);
-        assert_eq!(refined.params, proposal.params);
-        assert_ne!(refined.probs, proposal.probs);
-        for (probs, &t) in refined.probs.iter().zip(&refined.types) {
-            let sum: f32 = probs.iter().sum();
-            assert!((sum - 1.0).abs() < 1e-4, "{probs:?}");
-            let best = probs
-                .iter()
-                .enumerate()
-                .max_by(|a, b| a.1.total_cmp(b.1))
-                .unwrap()
-                .0;
-            assert_eq!(best, t, "{probs:?}");
-        }
-        let again = refine_graph(&refining, &track, 0, 30, refined.clone(), &dev).unwrap();
-        assert_eq!(again.types, refined.types);
-        let untouched = refine_graph(&plain, &track, 0, 30, proposal.clone(), &dev).unwrap();
-        assert_eq!(untouched.types, proposal.types);
-        assert_eq!(untouched.probs, proposal.probs);
-        // Too few frames for one step after the history: unchanged.
-        let short = refine_graph(&refining, &track, 0, 2, proposal.clone(), &dev).unwrap();
-        assert_eq!(short.probs, proposal.probs);
-    }
 
     #[test]
     fn settings_that_cannot_work_are_refused() {

@@ -9,13 +9,11 @@
 //! evaluations detect each frame once.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use image::RgbImage;
 
-use super::checkpoint::{read_safetensors, safetensors_bytes, write_atomic, LoadedPerception};
-use super::perception::{preprocess, Transporter};
+use super::checkpoint::{fnv1a, read_safetensors, safetensors_bytes, LoadedPerception};
 use crate::data::cloth::{is_cloth_episode, ClothEpisode, VIEW_HALF};
 use crate::data::dataset::EpisodeEntry;
 use crate::data::episode::Episode;
@@ -23,6 +21,7 @@ use crate::data::matching::{match_keypoints, normalised_truth};
 use crate::data::relation::{self, RelationKind};
 use crate::data::video::Video;
 use crate::error::{Error, Result};
+use crate::io::write_atomic;
 
 /// Ground truth aligned to a track's keypoints.
 #[derive(Debug, Clone)]
@@ -41,19 +40,25 @@ pub struct TrackTruth {
 /// Keypoints (and actions) of one episode or video.
 #[derive(Debug, Clone)]
 pub struct Track {
+    /// What the track is of, for messages and reports (a dataset episode's index `N`, or the
+    /// source's name).
     pub name: String,
     /// `[T][N]` keypoint positions.
     pub keypoints: Vec<Vec<[f32; 2]>>,
     /// `[T][N]` forces on each keypoint's ball (zero where unknown).
     pub actions: Vec<Vec<[f32; 2]>>,
+    /// Ground truth aligned to the keypoints, for simulated or reference episodes (for cloth, the
+    /// keypoints as their own reference and no true graph); `None` for a plain video.
     pub truth: Option<TrackTruth>,
 }
 
 impl Track {
+    /// Frames `T` of the track.
     pub fn num_frames(&self) -> usize {
         self.keypoints.len()
     }
 
+    /// Keypoints `N` per frame (0 for an empty track).
     pub fn num_nodes(&self) -> usize {
         self.keypoints.first().map_or(0, Vec::len)
     }
@@ -217,7 +222,7 @@ impl Track {
     /// dividing by `ACTION_SCALE` gives `VELOCITY_SCALE` x normalised displacement). There is
     /// no true graph; the keypoints are their own reference for rollout errors.
     fn attach_cloth(&mut self, episode: &ClothEpisode) {
-        use super::inference::{ACTION_SCALE, VELOCITY_SCALE};
+        use super::features::{ACTION_SCALE, VELOCITY_SCALE};
         let scale = (VELOCITY_SCALE * ACTION_SCALE) as f32 / VIEW_HALF as f32;
         for t in 0..self.num_frames() {
             let a = &episode.actions[t];
@@ -300,52 +305,6 @@ pub fn frames_tensor(frames: &[Vec<[f32; 2]>], device: &Device) -> Result<Tensor
     Tensor::from_vec(flat, (1, t, n, 2), device).map_err(Error::from)
 }
 
-/// Keypoints of `frames` detected by `model`, `[T][K]`, in batches of `batch`.
-pub fn detect_keypoints(
-    model: &Transporter,
-    frames: &[RgbImage],
-    batch: usize,
-    device: &Device,
-) -> Result<Vec<Vec<[f32; 2]>>> {
-    let mut out = Vec::with_capacity(frames.len());
-    for chunk in frames.chunks(batch.max(1)) {
-        let x = preprocess(chunk, model.config.image_size, device)?;
-        let kp: Vec<Vec<Vec<f32>>> = model.keypoints(&x)?.to_vec3()?;
-        out.extend(
-            kp.into_iter()
-                .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect()),
-        );
-    }
-    Ok(out)
-}
-
-/// Where a run's keypoints come from.
-#[derive(Debug, Clone)]
-pub enum KeypointSource {
-    /// The episodes' true ball positions.
-    GroundTruth,
-    /// Detected by a perception checkpoint.
-    Perception(PathBuf),
-}
-
-impl KeypointSource {
-    /// Description for configs and reports.
-    pub fn describe(&self) -> String {
-        match self {
-            KeypointSource::GroundTruth => "ground-truth".into(),
-            KeypointSource::Perception(p) => format!("perception {}", p.display()),
-        }
-    }
-}
-
-/// FNV-1a, for cache keys.
-fn fnv(bytes: &[u8], mut h: u64) -> u64 {
-    for &b in bytes {
-        h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
-    }
-    h
-}
-
 /// Tracks of `entries` (episodes with ground truth) from `source`. Detected keypoints are
 /// read from or written to the cache in `cache_dir`; `on_episode` is called once per episode
 /// (for progress).
@@ -378,11 +337,9 @@ pub fn load_tracks(
             })
             .collect());
     };
-    let weights =
-        std::fs::read(&perception.weights).map_err(|e| Error::io(&perception.weights, e))?;
-    let mut key = fnv(&weights, 0xcbf2_9ce4_8422_2325);
+    let mut key = perception.fingerprint;
     for e in entries {
-        key = fnv(e.path.to_string_lossy().as_bytes(), key);
+        key = fnv1a(e.path.to_string_lossy().as_bytes(), key);
     }
     let cache = cache_dir.join(format!("keypoints-{key:016x}.safetensors"));
     let mut cached: HashMap<String, Tensor> = if cache.exists() {
@@ -402,7 +359,10 @@ pub fn load_tracks(
                 .collect(),
             None => {
                 let video = Video::open(&entry.frames)?;
-                let kp = detect_keypoints(&perception.model, &video.frames, 64, device)?;
+                let kp = perception
+                    .model
+                    .detect(&video.frames, false, device, &mut |_| ())?
+                    .keypoints;
                 let t = frames_tensor(&kp, device)?.squeeze(0)?;
                 cached.insert(name.clone(), t);
                 fresh = true;
@@ -417,10 +377,7 @@ pub fn load_tracks(
     }
     if fresh {
         std::fs::create_dir_all(cache_dir).map_err(|e| Error::io(cache_dir, e))?;
-        let meta = HashMap::from([(
-            "perception".to_string(),
-            perception.weights.display().to_string(),
-        )]);
+        let meta = HashMap::from([("perception".to_string(), perception.checkpoint.label())]);
         write_atomic(&cache, &safetensors_bytes(&cached, meta)?)?;
     }
     Ok(tracks)
@@ -429,18 +386,43 @@ pub fn load_tracks(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::multibody::{simulate, MultiBodyConfig};
+    use crate::data::relation::Relation;
+
+    /// Three balls drifting apart, 12 frames, no relations (built by hand: the model layer
+    /// never imports the simulator).
+    fn drifting_episode() -> Episode {
+        let states = (0..12)
+            .map(|t| {
+                (0..3)
+                    .map(|b| {
+                        let (x, y) = (-40.0 + 30.0 * b as f64, 10.0 * b as f64 - 0.5 * t as f64);
+                        [x + t as f64, y, 50.0, -25.0]
+                    })
+                    .collect()
+            })
+            .collect();
+        Episode {
+            source: "test".into(),
+            dt_secs: 0.02,
+            radius: 6.0,
+            states,
+            actions: vec![vec![[0.0; 2]; 3]; 12],
+            relations: relation::pairs(3)
+                .map(|(i, j)| Relation {
+                    i,
+                    j,
+                    kind: RelationKind::None,
+                    param: 0.0,
+                })
+                .collect(),
+        }
+    }
 
     /// Detected keypoints in another order than the balls, and off by a few hundredths: the
     /// truth at each node is the position of the ball that node follows.
     #[test]
     fn truth_at_nodes_follows_the_matching() {
-        let cfg = MultiBodyConfig {
-            num_balls: 3,
-            num_frames: 12,
-            ..Default::default()
-        };
-        let episode = simulate(&cfg, 4).unwrap();
+        let episode = drifting_episode();
         let truth = Track::ground_truth("t".into(), &episode);
         let order = [2usize, 0, 1];
         let detected: Vec<Vec<[f32; 2]>> = truth

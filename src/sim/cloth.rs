@@ -13,7 +13,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-pub use crate::data::cloth::{
+use crate::data::cloth::{
     ClothAction, ClothEpisode, Constraint, ConstraintKind, Garment, GarmentKind, Stiffness,
     VIEW_HALF,
 };
@@ -90,6 +90,7 @@ impl Garment {
 /// Options of the Fabric world.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ClothConfig {
+    /// Frames per episode.
     pub num_frames: usize,
     /// Seconds per frame (the reference: 1/60).
     pub dt_secs: f64,
@@ -101,9 +102,12 @@ pub struct ClothConfig {
     pub spacing: f64,
     /// Garments to draw from (uniformly).
     pub garments: Vec<GarmentKind>,
-    /// Ranges of the per-episode stiffness of each family.
+    /// Range `[lo, hi]` (within [0, 1]) the per-episode structural stiffness is drawn from,
+    /// uniformly.
     pub structural_range: [f64; 2],
+    /// Range `[lo, hi]` (within [0, 1]) the per-episode shear stiffness is drawn from, uniformly.
     pub shear_range: [f64; 2],
+    /// Range `[lo, hi]` (within [0, 1]) the per-episode bending stiffness is drawn from, uniformly.
     pub bending_range: [f64; 2],
     /// Air damping: velocities decay as `exp(-damping dt)`.
     pub damping: f64,
@@ -137,6 +141,9 @@ impl Default for ClothConfig {
 }
 
 impl ClothConfig {
+    /// Checks that the options make a simulable world: at least 1 frame and 1 garment, a spacing in
+    /// (0.5, 10], stiffness ranges within [0, 1], positive dt and non-negative damping, friction
+    /// and drag.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::invalid(m));
         if self.num_frames == 0 {
@@ -289,6 +296,7 @@ fn centroid(pts: &[DVec2]) -> DVec2 {
 
 /// The PBD state of one cloth.
 pub struct ClothSim {
+    /// Current particle positions, `pos[p]` (world units, y up).
     pub pos: Vec<DVec2>,
     /// Rest distances along the cloth from each grip used so far, for its tethers.
     tethers: std::collections::HashMap<usize, Vec<f64>>,

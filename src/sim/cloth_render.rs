@@ -6,7 +6,7 @@
 use glam::{DVec2, I64Vec2, Vec2};
 use image::{Rgb, RgbImage};
 
-use super::cloth::{ClothEpisode, VIEW_HALF};
+use crate::data::cloth::{ClothEpisode, VIEW_HALF};
 
 /// Table squares per frame side (the reference shows about three).
 const TILES: f64 = 3.0;

@@ -41,6 +41,7 @@ impl Actuated {
 /// Parameters of the random force process.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ForceProcess {
+    /// Which balls the force acts on (the others carry zero actions).
     pub actuated: Actuated,
     /// Half-width of the uniform increment.
     pub step: f64,
@@ -86,11 +87,19 @@ impl ForceProcess {
 /// The soft boundary that keeps balls inside about `[lo, hi]^2`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SoftBoundary {
+    /// Whether the boundary acts at all (false: balls may leave the view).
     pub enabled: bool,
+    /// Lower wall of each axis (world units).
     pub lo: f64,
+    /// Upper wall of each axis (world units).
     pub hi: f64,
+    /// Strength of the push: each wall's term is `scale / distance to the wall`.
     pub scale: f64,
+    /// Distance from a wall below which its push stops growing, which bounds it at `scale / eps`
+    /// (world units).
     pub eps: f64,
+    /// Distance from a wall beyond which its push stops falling off, so that the two walls' terms
+    /// cancel inside `[lo + far, hi - far]` (world units).
     pub far: f64,
 }
 

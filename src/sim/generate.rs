@@ -6,11 +6,8 @@
 //! assembled under a temporary name beside `OUT` and renamed into place at the end, so a
 //! failure (or Ctrl-C) never leaves a half-written dataset under the requested name.
 
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
-use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-use image::{ImageEncoder, RgbImage};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -20,12 +17,16 @@ use super::multibody::{self, MultiBodyConfig};
 use super::render::{self, View};
 use crate::data::episode::Episode;
 use crate::error::{Error, Result};
+use crate::io::{encode_png, write_file, StagingDir};
 
 /// What to generate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GenerateOptions {
+    /// The world every episode is drawn from.
     pub config: MultiBodyConfig,
+    /// Episodes to generate (at least 1).
     pub episodes: usize,
+    /// Dataset seed; episode `N` is simulated with [`episode_seed`]`(seed, N)`.
     pub seed: u64,
     /// Frame size in pixels (square).
     pub size: u32,
@@ -36,11 +37,15 @@ pub struct GenerateOptions {
 /// What was generated, written as `manifest.json` (`O`: the environment's options).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest<O = GenerateOptions> {
+    /// The program that wrote the dataset, `vcdn VERSION`.
     pub generator: String,
+    /// The world: `ball` (Multi-Body) or `cloth` (Fabric).
     pub env: String,
+    /// The options it was generated with, which regenerate it byte for byte.
     pub options: O,
     /// Episode indices per split folder (`"."` for a flat dataset).
     pub splits: Vec<(String, Vec<usize>)>,
+    /// Frames over all episodes.
     pub num_frames_total: usize,
 }
 
@@ -54,26 +59,6 @@ pub fn episode_seed(seed: u64, index: usize) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
-}
-
-/// Encodes a frame as PNG (fast deflate; deterministic).
-pub fn encode_png(img: &RgbImage) -> Vec<u8> {
-    let mut bytes = Vec::with_capacity(img.len() / 2);
-    PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, FilterType::Sub)
-        .write_image(
-            img.as_raw(),
-            img.width(),
-            img.height(),
-            image::ExtendedColorType::Rgb8,
-        )
-        .expect("PNG encoding into memory cannot fail");
-    bytes
-}
-
-/// Writes `bytes` to `path`, naming the path in the error.
-pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-    f.write_all(bytes).map_err(|e| Error::io(path, e))
 }
 
 /// Renders every frame of `episode` into `dir` as `fig_T.png` (the folder must exist).
@@ -197,11 +182,15 @@ pub fn generate(
 /// What to generate in the Fabric world.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ClothGenerateOptions {
+    /// The Fabric world every episode is drawn from.
     pub config: ClothConfig,
+    /// Episodes to generate (at least 1).
     pub episodes: usize,
+    /// Dataset seed; episode `N` is simulated with [`episode_seed`]`(seed, N)`.
     pub seed: u64,
     /// Frame size in pixels (square).
     pub size: u32,
+    /// Fraction of episodes written to `valid/` (the rest to `train/`); 0 writes a flat folder.
     pub valid_fraction: f64,
 }
 
@@ -233,87 +222,4 @@ pub fn generate_cloth(
         write_file(&dir.join(format!("{index}.json")), &episode.to_json())
     })?;
     Ok(manifest)
-}
-
-/// A folder built under a temporary name beside its destination and renamed into place by
-/// [`StagingDir::commit`]; dropped uncommitted, it is removed.
-pub struct StagingDir {
-    tmp: PathBuf,
-    dest: PathBuf,
-    overwrite: bool,
-    committed: bool,
-}
-
-impl StagingDir {
-    /// Prepares a staging folder for `dest`.
-    pub fn new(dest: &Path, overwrite: bool) -> Result<Self> {
-        if dest.exists() && !overwrite {
-            let empty = dest.is_dir()
-                && std::fs::read_dir(dest)
-                    .map_err(|e| Error::io(dest, e))?
-                    .next()
-                    .is_none();
-            if !empty {
-                return Err(Error::invalid(format!(
-                    "output folder {} exists and is not empty (pass --overwrite to replace it)",
-                    dest.display()
-                )));
-            }
-        }
-        let name = dest.file_name().ok_or_else(|| {
-            Error::invalid(format!("output path {} has no folder name", dest.display()))
-        })?;
-        let parent = match dest.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-            _ => PathBuf::from("."),
-        };
-        std::fs::create_dir_all(&parent).map_err(|e| Error::io(&parent, e))?;
-        let tmp = parent.join(format!(
-            ".{}.partial-{}",
-            name.to_string_lossy(),
-            std::process::id()
-        ));
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        }
-        std::fs::create_dir(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        Ok(StagingDir {
-            tmp,
-            dest: dest.to_path_buf(),
-            overwrite,
-            committed: false,
-        })
-    }
-
-    /// The folder to write into.
-    pub fn path(&self) -> &Path {
-        &self.tmp
-    }
-
-    /// Moves the finished folder to its destination.
-    pub fn commit(mut self) -> Result<()> {
-        if self.dest.exists() {
-            if self.dest.is_dir() {
-                // Either empty, or `overwrite` was asked for.
-                debug_assert!(
-                    self.overwrite
-                        || std::fs::read_dir(&self.dest).map_or(true, |mut d| d.next().is_none())
-                );
-                std::fs::remove_dir_all(&self.dest).map_err(|e| Error::io(&self.dest, e))?;
-            } else {
-                std::fs::remove_file(&self.dest).map_err(|e| Error::io(&self.dest, e))?;
-            }
-        }
-        std::fs::rename(&self.tmp, &self.dest).map_err(|e| Error::io(&self.dest, e))?;
-        self.committed = true;
-        Ok(())
-    }
-}
-
-impl Drop for StagingDir {
-    fn drop(&mut self) {
-        if !self.committed {
-            let _ = std::fs::remove_dir_all(&self.tmp);
-        }
-    }
 }

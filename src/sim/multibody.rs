@@ -33,13 +33,20 @@ use crate::error::{Error, Result};
 /// Everything that defines a Multi-Body episode distribution.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MultiBodyConfig {
+    /// Balls per episode (at least 2).
     pub num_balls: usize,
+    /// Frames per episode.
     pub num_frames: usize,
+    /// Seconds per frame, one rapier step (the reference: 1/50).
     pub dt_secs: f64,
+    /// Ball radius (world units): drawn in the frames and used for the moment of inertia; balls do
+    /// not collide.
     pub radius: f64,
+    /// Mass of every ball.
     pub mass: f64,
     /// Probability of none, spring, rod for each pair; sums to 1.
     pub relation_probs: [f64; 3],
+    /// Stiffness `k` of every spring, in Hooke's law `F = -k (|d| - L) d / |d|`.
     pub spring_stiffness: f64,
     /// Rest lengths are drawn uniformly from this range.
     pub spring_rest_range: [f64; 2],
@@ -51,7 +58,9 @@ pub struct MultiBodyConfig {
     pub min_init_distance: f64,
     /// The initial impulse is uniform in `[-init_impulse, init_impulse]` per axis.
     pub init_impulse: f64,
+    /// The random force process ("action") on the actuated balls.
     pub forces: ForceProcess,
+    /// The soft walls that keep the balls in view.
     pub boundary: SoftBoundary,
 }
 
@@ -140,8 +149,12 @@ impl MultiBodyConfig {
 /// how they are pushed. Counterfactuals re-simulate from the same scene with edited relations.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scene {
+    /// Initial ball positions (world units, y up).
     pub positions: Vec<DVec2>,
+    /// Initial impulse of each ball; it starts with velocity `impulse / mass`.
     pub impulses: Vec<DVec2>,
+    /// The relation of every pair, in the reference's pair order (a rod's length is its pair's
+    /// initial distance).
     pub relations: Vec<Relation>,
 }
 

@@ -43,6 +43,7 @@ const SUB_COLUMNS: usize = 8;
 /// Maps world coordinates to the pixels of a square frame of `size` pixels.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct View {
+    /// Side of the square frame in pixels.
     pub size: u32,
 }
 

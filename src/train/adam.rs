@@ -11,9 +11,13 @@ use candle_core::{backprop::GradStore, Result, Tensor, Var};
 /// Adam's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct AdamConfig {
+    /// Learning rate.
     pub lr: f64,
+    /// Decay of the first-moment (gradient mean) estimate.
     pub beta1: f64,
+    /// Decay of the second-moment (squared gradient) estimate.
     pub beta2: f64,
+    /// Added to the second moment's square root, so that the step stays finite.
     pub eps: f64,
 }
 
@@ -30,6 +34,7 @@ impl Default for AdamConfig {
 
 /// Adam over a set of named variables.
 pub struct Adam {
+    /// The hyper-parameters.
     pub config: AdamConfig,
     /// Steps taken so far.
     pub step: usize,

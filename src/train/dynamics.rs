@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use super::adam::{Adam, AdamConfig};
 use crate::data::relation::RelationKind;
 use crate::error::{Error, Result};
-use crate::model::checkpoint::{self, safetensors_bytes, CheckpointConfig};
+use crate::model::checkpoint::{self, safetensors_bytes, Checkpoint, CheckpointConfig};
 use crate::model::discovery::{
     infer_graphs, sample, CausalConfig, CausalModel, CausalSection, Variant,
 };
@@ -34,11 +34,19 @@ use crate::stats::{best_names, ParamCalibration};
 /// Everything that defines a run (stored in `config.json` so that `--resume` needs nothing).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DynamicsTrainOptions {
+    /// The model to train, with its graph prior.
     pub architecture: CausalConfig,
+    /// Inference + dynamics, or the no-inference baseline.
     pub variant: Variant,
+    /// Optimiser steps in all (a resumed run continues up to it).
     pub steps: usize,
+    /// Windows per step, each from a random track (the tracks of one step share their number of
+    /// keypoints).
     pub batch: usize,
+    /// Adam's learning rate.
     pub lr: f64,
+    /// Seed of the initialisation and of every step's draws (step `s` draws from its own stream, so
+    /// a resumed run continues the same sequence).
     pub seed: u64,
     /// Fewest observed frames drawn for the inference module.
     pub min_observed: usize,
@@ -94,25 +102,38 @@ pub struct DynamicsTrainOptions {
     /// steps on detected keypoints).
     #[serde(default)]
     pub freeze_dynamics: bool,
+    /// Validate every this many optimiser steps (0: only at the end).
     pub valid_every: usize,
+    /// Save every this many optimiser steps (0: none by count); a run also saves every 10 minutes,
+    /// at the end and on Ctrl-C.
     pub checkpoint_every: usize,
 }
 
 /// Counts and losses of a run, stored in `config.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DynamicsSummary {
+    /// Optimiser steps taken so far, over every session of the run.
     pub steps_done: usize,
+    /// The training loss (10 times the negative log-likelihood, plus the weighted KL and other
+    /// terms) of the last optimiser step (NaN before the first).
     pub last_train_loss: f64,
+    /// Mean negative log-likelihood over fixed windows of the validation tracks at the last
+    /// validation (`None` before the first, or without long enough validation tracks).
     pub last_valid_nll: Option<f64>,
     /// Edge accuracy on the validation tracks under the current naming (when they have truth).
     pub last_valid_edge_accuracy: Option<f64>,
+    /// Seconds spent training, summed over every session of the run (pauses not counted).
     pub train_secs: f64,
+    /// Whether the session stopped on Ctrl-C before `steps`.
     pub interrupted: bool,
 }
 
 /// Progress callbacks.
 pub trait DynamicsObserver {
+    /// Called after every optimiser step `step` of `total`, with that step's training loss.
     fn on_step(&mut self, step: usize, total: usize, loss: f64);
+    /// Called after each validation at step `step`, with the validation NLL and the edge accuracy
+    /// (`None` for the baseline or without ground truth).
     fn on_validation(&mut self, step: usize, nll: f64, edge_accuracy: Option<f64>);
 }
 
@@ -133,18 +154,31 @@ pub fn optimizer_file(variant: Variant) -> String {
 
 /// A training run in progress.
 pub struct DynamicsRun {
+    /// The run's folder: weights, optimizer state and `config.json`.
     pub out: PathBuf,
+    /// The run's options (saved in `config.json`, so that `--resume` needs nothing else).
     pub options: DynamicsTrainOptions,
+    /// The trained variables (`inference.*`, `dynamics.*`).
     pub varmap: VarMap,
+    /// The model the variables back.
     pub model: CausalModel,
+    /// The optimiser with its state.
     pub adam: Adam,
+    /// What each learned edge type is, once named on the training data (`None` before, and for the
+    /// baseline).
     pub relation_names: Option<Vec<RelationKind>>,
+    /// The edge parameter's calibration to world units per relation kind, fitted with the naming.
     pub param_calibration: Option<Vec<ParamCalibration>>,
+    /// The other keys of the variant's `config.json` section (training options, summary, recorded
+    /// metrics), kept across saves.
     pub record: serde_json::Map<String, serde_json::Value>,
+    /// Seconds trained in earlier sessions of this run (read back from `config.json` on resume).
     pub train_secs: f64,
 }
 
 impl DynamicsRun {
+    /// A fresh run writing into `out`: the model initialised from `options.seed`, Adam at
+    /// `options.lr`, nothing named yet; nothing is written until [`DynamicsRun::save`].
     pub fn new(out: &Path, options: DynamicsTrainOptions, device: &Device) -> Result<Self> {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
@@ -187,7 +221,8 @@ impl DynamicsRun {
     ) -> Result<Self> {
         let cfg = CheckpointConfig::read(out)?;
         let config_path = out.join(checkpoint::CONFIG_FILE);
-        let section = CausalSection::read(&cfg, variant, out)?.ok_or_else(|| {
+        let section = CausalSection::read(&cfg, variant, &Checkpoint::Folder(out.to_path_buf()))?
+            .ok_or_else(|| {
             Error::format(
                 &config_path,
                 format!("no {} section to resume", variant.section()),
@@ -240,7 +275,7 @@ impl DynamicsRun {
             &self.adam.state(),
             HashMap::from([("step".to_string(), step.to_string())]),
         )?;
-        checkpoint::write_atomic(&self.out.join(optimizer_file(variant)), &opt)?;
+        crate::io::write_atomic(&self.out.join(optimizer_file(variant)), &opt)?;
         let weights: HashMap<String, Tensor> = self
             .varmap
             .data()
@@ -249,12 +284,14 @@ impl DynamicsRun {
             .iter()
             .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
             .collect();
-        checkpoint::write_atomic(
+        crate::io::write_atomic(
             &self.out.join(variant.file()),
             &safetensors_bytes(&weights, meta)?,
         )?;
         let mut cfg = CheckpointConfig::read(&self.out).unwrap_or_default();
-        if let Ok(Some(old)) = CausalSection::read(&cfg, variant, &self.out) {
+        if let Ok(Some(old)) =
+            CausalSection::read(&cfg, variant, &Checkpoint::Folder(self.out.clone()))
+        {
             if let Some(m) = old.record.get("metrics") {
                 self.record.insert("metrics".into(), m.clone());
             }
@@ -600,9 +637,13 @@ impl DynamicsRun {
 /// One pair with ground truth: what the model inferred and what is true.
 #[derive(Debug, Clone, Copy)]
 pub struct EdgeSample {
+    /// The learned edge type inferred for the pair.
     pub learned: usize,
+    /// The pair's true relation.
     pub kind: RelationKind,
+    /// The inferred edge parameter (model units).
     pub param: f64,
+    /// The true parameter (world units: a spring's rest length, a rod's length; 0 for none).
     pub true_param: f64,
 }
 

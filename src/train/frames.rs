@@ -11,6 +11,7 @@ use crate::model::perception::{model_bytes, normalise_byte};
 
 /// Frames of several episodes.
 pub struct FrameBank {
+    /// Side of every frame in pixels (the model input size `S`).
     pub size: usize,
     /// `frames[k]` holds `3 * size * size` bytes.
     pub frames: Vec<Vec<u8>>,

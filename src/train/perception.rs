@@ -22,7 +22,7 @@ use super::adam::{Adam, AdamConfig};
 use super::frames::FrameBank;
 use crate::error::{Error, Result};
 use crate::model::checkpoint::{
-    self, safetensors_bytes, CheckpointConfig, PerceptionSection, PERCEPTION_FILE,
+    safetensors_bytes, CheckpointConfig, PerceptionSection, PERCEPTION_FILE,
 };
 use crate::model::perception::{with_batch_norm_momentum, PerceptionConfig, Transporter};
 
@@ -32,14 +32,21 @@ pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 /// Everything a perception training run needs.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PerceptionTrainOptions {
+    /// The Transporter to train.
     pub architecture: PerceptionConfig,
+    /// Optimiser steps in all (a resumed run continues up to it).
     pub steps: usize,
+    /// (source, target) pairs per step.
     pub batch: usize,
+    /// Adam's learning rate.
     pub lr: f64,
+    /// Seed of the initialisation and of every step's pairs (step `s` draws from its own stream, so
+    /// a resumed run continues the same sequence).
     pub seed: u64,
     /// Validation every this many steps (0: only at the end).
     pub valid_every: usize,
-    /// Checkpoint every this many steps (0: only at the end).
+    /// Checkpoint every this many steps (0: none by count); a run also saves every 10
+    /// minutes, at the end and on Ctrl-C.
     pub checkpoint_every: usize,
     /// Number of fixed validation pairs.
     pub valid_pairs: usize,
@@ -93,8 +100,11 @@ impl PerceptionTrainOptions {
 /// loss; narrowing it afterwards gives the sharp keypoints of the final model.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct InvStdWarmup {
+    /// The `inv_std` up to step `from_step`.
     pub start: f64,
+    /// Step at which the growth starts.
     pub from_step: usize,
+    /// Steps over which it grows to the architecture's value (0: no warm-up).
     pub steps: usize,
 }
 
@@ -139,11 +149,17 @@ impl Pairing {
 /// What a finished or interrupted run reports.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RunSummary {
+    /// Optimiser steps taken so far, over every session of the run.
     pub steps_done: usize,
+    /// The reference loss (`10 * MSE`) of the last training step, without the extra terms (NaN
+    /// before the first step).
     pub last_train_loss: f64,
+    /// The validation loss of the last validation (`None` before the first, or without validation
+    /// frames).
     pub last_valid_loss: Option<f64>,
     /// Wall-clock seconds spent training, summed over resumed sessions.
     pub train_secs: f64,
+    /// Whether the session stopped on Ctrl-C before `steps`.
     pub interrupted: bool,
 }
 
@@ -173,6 +189,7 @@ pub struct KeypointUsage {
 /// Why a keypoint is restarted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Restart {
+    /// It barely moves over the probe frames (spread below [`DEAD_SPREAD`]).
     Dead,
     /// Follows the given lower-numbered keypoint.
     Duplicate(usize),
@@ -342,13 +359,19 @@ fn metadata(cfg: &PerceptionConfig, step: usize) -> HashMap<String, String> {
 
 /// A training run in progress.
 pub struct PerceptionRun {
+    /// The run's folder: weights, optimizer state and `config.json`.
     pub out: PathBuf,
+    /// The run's options (saved in `config.json`, so that `--resume` needs nothing else).
     pub options: PerceptionTrainOptions,
+    /// The trained variables, under the reference's parameter names.
     pub varmap: VarMap,
+    /// The network the variables back.
     pub model: Transporter,
+    /// The optimiser with its state.
     pub adam: Adam,
     /// Free-form description stored in `config.json` (command, data, ...).
     pub record: serde_json::Map<String, serde_json::Value>,
+    /// Seconds trained in earlier sessions of this run (read back from `config.json` on resume).
     pub train_secs: f64,
 }
 
@@ -411,7 +434,8 @@ impl PerceptionRun {
         Ok(run)
     }
 
-    /// Writes weights, optimizer state and `config.json` (with `extra` merged into the record).
+    /// Writes weights, optimizer state and `config.json` (the options and `summary` merged
+    /// into the record, metrics recorded by `vcdn eval --record-as` kept).
     pub fn save(&mut self, summary: &RunSummary) -> Result<()> {
         std::fs::create_dir_all(&self.out).map_err(|e| Error::io(&self.out, e))?;
         let step = self.adam.step;
@@ -420,9 +444,9 @@ impl PerceptionRun {
             &self.adam.state(),
             HashMap::from([("step".to_string(), step.to_string())]),
         )?;
-        checkpoint::write_atomic(&self.out.join(OPTIMIZER_FILE), &opt_bytes)?;
+        crate::io::write_atomic(&self.out.join(OPTIMIZER_FILE), &opt_bytes)?;
         let weights = perception_tensors(&self.varmap, &self.model, step)?;
-        checkpoint::write_atomic(
+        crate::io::write_atomic(
             &self.out.join(PERCEPTION_FILE),
             &safetensors_bytes(&weights, meta)?,
         )?;

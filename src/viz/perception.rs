@@ -7,7 +7,7 @@ use rerun::RecordingStream;
 
 use super::{paths, style};
 use crate::error::{Error, Result};
-use crate::model::perception::keypoint_to_image_fraction;
+use crate::model::perception::{Detections, PixelMap};
 
 fn tensor_err(e: candle_core::Error) -> Error {
     Error::invalid(format!("tensor to image: {e}"))
@@ -72,19 +72,6 @@ pub fn peak_normalised(prob: &Tensor, side: usize) -> Result<Tensor> {
         .map_err(tensor_err)
 }
 
-/// Keypoints in [-1, 1] to pixel positions of a `width` x `height` frame for Rerun (pixel
-/// edges at integers), for a model whose heatmaps are `map_size` cells wide.
-pub fn keypoint_pixels(kp: &[[f64; 2]], width: u32, height: u32, map_size: usize) -> Vec<[f32; 2]> {
-    kp.iter()
-        .map(|p| {
-            [
-                (keypoint_to_image_fraction(p[0], map_size) * width as f64) as f32,
-                (keypoint_to_image_fraction(p[1], map_size) * height as f64) as f32,
-            ]
-        })
-        .collect()
-}
-
 /// Logs one frame's keypoints (and their trails) over the frame at `paths::KEYPOINTS`.
 pub fn log_keypoints(rec: &RecordingStream, history: &[Vec<[f32; 2]>], radius: f32) -> Result<()> {
     let Some(now) = history.last() else {
@@ -128,4 +115,49 @@ pub fn log_rgba(rec: &RecordingStream, path: &str, img: &RgbaImage) -> Result<()
             .with_draw_order(5.0),
     )
     .map_err(rr)
+}
+
+/// Logs a video's keypoint detection frame by frame (the `vcdn keypoints` recording): the
+/// frame, keypoints with their trails, the heatmaps over the frame (when `detections` holds
+/// them) and the reconstruction of each frame (`reconstructions[t]`, model scale); `on_frame`
+/// is called after each frame.
+pub fn log_keypoint_video(
+    rec: &RecordingStream,
+    frames: &[RgbImage],
+    detections: &Detections,
+    reconstructions: &[Tensor],
+    map: PixelMap,
+    on_frame: &mut dyn FnMut(),
+) -> Result<()> {
+    let radius = (map.width.max(map.height) as f32 / 64.0).max(1.0);
+    let mut history: Vec<Vec<[f32; 2]>> = Vec::new();
+    for (t, frame) in frames.iter().enumerate() {
+        rec.set_time_sequence(paths::TIMELINE_FRAME, t as i64);
+        log_rgb(rec, paths::FRAME, frame)?;
+        history.push(
+            detections.keypoints[t]
+                .iter()
+                .map(|p| map.keypoint(*p))
+                .collect(),
+        );
+        if history.len() > super::episode::TRAIL_FRAMES {
+            history.remove(0);
+        }
+        log_keypoints(rec, &history, radius)?;
+        if let Some(maps) = &detections.heatmaps {
+            let heat = peak_normalised(&maps[t], map.map_size)?;
+            let layer = image::imageops::resize(
+                &heatmap_image(&heat, map.map_size as u32)?,
+                map.width,
+                map.height,
+                image::imageops::FilterType::Triangle,
+            );
+            log_rgba(rec, paths::HEATMAPS, &layer)?;
+        }
+        if let Some(r) = reconstructions.get(t) {
+            log_rgb(rec, paths::RECONSTRUCTION, &model_image_to_rgb(r)?)?;
+        }
+        on_frame();
+    }
+    Ok(())
 }

@@ -30,6 +30,7 @@ pub enum Sink {
 
 /// An open recording stream and what finishing it entails.
 pub struct Recording {
+    /// The Rerun stream to log to.
     pub rec: RecordingStream,
     staged: Option<(PathBuf, PathBuf)>,
 }
@@ -104,18 +105,10 @@ impl Drop for Recording {
     }
 }
 
-/// A temporary path in the destination's folder (so the final rename stays on one file system).
+/// The staging path of `dest`, whose folder must exist (the final rename stays on one file
+/// system).
 fn temp_path_for(dest: &Path) -> Result<PathBuf> {
-    let name = dest.file_name().ok_or_else(|| {
-        Error::invalid(format!(
-            "recording path {} has no file name",
-            dest.display()
-        ))
-    })?;
-    let parent = match dest.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
+    let parent = crate::io::parent_dir(dest);
     if !parent.is_dir() {
         return Err(Error::io(
             &parent,
@@ -125,9 +118,5 @@ fn temp_path_for(dest: &Path) -> Result<PathBuf> {
             ),
         ));
     }
-    Ok(parent.join(format!(
-        ".{}.partial-{}",
-        name.to_string_lossy(),
-        std::process::id()
-    )))
+    crate::io::staging_path(dest)
 }

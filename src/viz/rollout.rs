@@ -10,7 +10,8 @@ use super::paths;
 use super::style;
 use crate::data::relation::{self, RelationKind};
 use crate::error::{Error, Result};
-use crate::model::dynamics::ACCELERATION_SCALE;
+use crate::model::features::ACCELERATION_SCALE;
+use crate::model::perception::PixelMap;
 use crate::sim::render::View;
 
 fn rr(e: rerun::RecordingStreamError) -> Error {
@@ -20,8 +21,11 @@ fn rr(e: rerun::RecordingStreamError) -> Error {
 /// One pair of an inferred (or edited) graph, ready to draw.
 #[derive(Debug, Clone)]
 pub struct DrawnPair {
+    /// The pair's larger keypoint index.
     pub i: usize,
+    /// The pair's smaller keypoint index.
     pub j: usize,
+    /// The relation drawn.
     pub kind: RelationKind,
     /// Probability of `kind` (1 for an edit).
     pub confidence: f32,
@@ -29,30 +33,11 @@ pub struct DrawnPair {
     pub param_world: Option<f64>,
 }
 
-/// Maps normalised keypoint coordinates (and world coordinates) to frame pixels.
-#[derive(Debug, Clone, Copy)]
-pub struct PixelMap {
-    pub width: u32,
-    pub height: u32,
-    /// Heatmap side of the perception model (keypoints are cell centres of that grid).
-    pub map_size: usize,
-}
-
-impl PixelMap {
-    /// Pixel position of a keypoint in [-1, 1].
-    pub fn keypoint(&self, p: [f32; 2]) -> [f32; 2] {
-        let f = |v: f32, len: u32| {
-            (crate::model::perception::keypoint_to_image_fraction(v as f64, self.map_size)
-                * len as f64) as f32
-        };
-        [f(p[0], self.width), f(p[1], self.height)]
-    }
-}
-
 /// One predicted future (factual or counterfactual) with its truth.
 pub struct Branch<'a> {
     /// Entity root name (`factual`, `counterfactual`, ...).
     pub name: &'a str,
+    /// The graph it was rolled out under (empty for the baseline).
     pub graph: &'a [DrawnPair],
     /// Frame index of the first predicted frame.
     pub first_frame: usize,

@@ -6,9 +6,10 @@
 use image::{Rgb, RgbImage};
 use imageproc::drawing::{draw_filled_circle_mut, draw_line_segment_mut};
 
-use super::rollout::{DrawnPair, PixelMap};
+use super::rollout::DrawnPair;
 use super::style;
 use crate::data::relation::RelationKind;
+use crate::model::perception::PixelMap;
 
 /// Draws the snapshot at `scale` times the frame size.
 pub fn rollout_snapshot(

@@ -35,11 +35,14 @@ pub fn assert_clean_failure(out: &Output, needle: &str) {
     );
 }
 
-/// `../shared/reference` beside the checkout, or `None` with a printed notice.
+/// `../shared/reference` beside the checkout, or `None` with a printed notice; under CI
+/// (`CI=true`) its absence fails the test instead, so that a CI run never passes by skipping.
 pub fn reference_dir(what: &str) -> Option<PathBuf> {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/reference");
     if dir.is_dir() {
         Some(dir)
+    } else if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("{what}: ../shared/reference is absent, and CI=true requires it");
     } else {
         eprintln!("NOTICE: skipping {what}: ../shared/reference is absent");
         None
@@ -128,10 +131,63 @@ pub fn ok(out: &std::process::Output) -> String {
 }
 
 /// A temporary folder with `data` (6 simulated 3-ball episodes of 40 frames at 32 px) and a
-/// tiny checkpoint `ckpt` (3 keypoints) with inference + dynamics and baseline weights.
+/// tiny checkpoint `ckpt` (3 keypoints) with inference + dynamics and baseline weights: a
+/// fresh copy of a fixture that is built once per `vcdn` binary (see [`tiny_fixture`]).
 pub fn tiny_inspection_checkpoint() -> tempfile::TempDir {
     let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path();
+    copy_tree(tiny_fixture(), tmp.path());
+    tmp
+}
+
+/// The tiny fixture, built at most once per build of the binary: in this test process (a
+/// `OnceLock`) and across test binaries (a folder in Cargo's target-tmp directory keyed by
+/// the binary's size and modification time, built under a staging name and renamed into
+/// place when complete, so that a concurrent or interrupted build never leaves half of it).
+pub fn tiny_fixture() -> &'static Path {
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let bin = assert_cmd::cargo::cargo_bin("vcdn");
+        let meta = std::fs::metadata(&bin).expect("vcdn binary is built");
+        let stamp = meta
+            .modified()
+            .unwrap()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .as_nanos();
+        let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("fixtures");
+        std::fs::create_dir_all(&root).unwrap();
+        let dir = root.join(format!("tiny-inspection-{}-{stamp}", meta.len()));
+        if dir.is_dir() {
+            return dir;
+        }
+        let staging = tempfile::tempdir_in(&root).unwrap();
+        build_tiny_fixture(staging.path());
+        let staged = staging.keep();
+        if std::fs::rename(&staged, &dir).is_err() {
+            // Another test binary finished the same fixture first.
+            let _ = std::fs::remove_dir_all(&staged);
+        }
+        assert!(dir.is_dir(), "fixture {} was not built", dir.display());
+        dir
+    })
+}
+
+/// Copies the files under `from` into `to` (which exists).
+pub fn copy_tree(from: &Path, to: &Path) {
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let target = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            std::fs::create_dir_all(&target).unwrap();
+            copy_tree(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), &target).unwrap();
+        }
+    }
+}
+
+/// Simulates the tiny dataset and trains the tiny checkpoint into `dir`.
+fn build_tiny_fixture(dir: &Path) {
     ok(&run_in(
         dir,
         &[
@@ -204,5 +260,6 @@ pub fn tiny_inspection_checkpoint() -> tempfile::TempDir {
             ],
         ));
     }
-    tmp
+    // The keypoint cache belongs to the run that filled it; copies start without one.
+    let _ = std::fs::remove_dir_all(dir.join("data/.vcdn-cache"));
 }

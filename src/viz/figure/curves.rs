@@ -17,38 +17,53 @@ use crate::viz::style;
 /// One point of the accuracy curve.
 #[derive(Debug, Clone, Copy)]
 pub struct AccuracyAt {
+    /// Frames observed to infer the graphs.
     pub observed: f64,
+    /// First quartile of the per-episode edge accuracy (a fraction in [0, 1]).
     pub q1: f64,
+    /// Median per-episode edge accuracy.
     pub median: f64,
+    /// Third quartile of the per-episode edge accuracy.
     pub q3: f64,
 }
 
 /// The scatter of one relation kind.
 #[derive(Debug, Clone)]
 pub struct Scatter {
+    /// The true relation kind (spring or rod) of the points.
     pub kind: RelationKind,
     /// `(true length in world units, inferred parameter)`.
     pub points: Vec<(f64, f64)>,
+    /// |Pearson correlation| of the points, as the eval reported it (NaN where it gave none).
     pub abs_pearson: f64,
 }
 
 /// One rollout-error curve.
 #[derive(Debug, Clone)]
 pub struct ErrorCurve {
+    /// Legend text.
     pub label: String,
+    /// Line colour, RGBA.
     pub color: [u8; 4],
+    /// Whether the line is dashed (the baseline).
     pub dashed: bool,
+    /// Mean squared error per rollout step (normalised keypoint units), step 1 first.
     pub errors: Vec<f64>,
 }
 
 /// What the curves figure shows; panels without data are left out.
 #[derive(Debug, Clone, Default)]
 pub struct CurvesFigure {
+    /// Title above the panels.
     pub title: String,
+    /// Edge accuracy against observed frames (one panel).
     pub accuracy: Vec<AccuracyAt>,
+    /// Inferred edge parameter against the true length, per relation kind (one panel).
     pub scatter: Vec<Scatter>,
+    /// Rollout error against horizon, model and baseline or one curve per branch (one panel; step 0
+    /// is the last history frame, so `errors[0]` is step 1).
     pub errors: Vec<ErrorCurve>,
-    /// Rollout error panel: the step the history ends at is 0.
+    /// Size `(width, height)` of one panel in logical pixels; the panels stand side by side.
     pub panel_size: (u32, u32),
 }
 

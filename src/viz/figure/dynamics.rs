@@ -18,6 +18,7 @@ use crate::viz::style;
 /// One branch of the figure.
 #[derive(Debug, Clone)]
 pub struct FigureBranch {
+    /// Label of the row (or column): `truth`, `V-CDN`, `baseline`, `factual`, `counterfactual`.
     pub label: String,
     /// The branch's graph.
     pub graph: Vec<DrawnPair>,
@@ -38,17 +39,21 @@ pub struct FigureBranch {
 /// The figure.
 #[derive(Debug, Clone)]
 pub struct RolloutFigure {
+    /// Title above the figure (the source's name).
     pub title: String,
     /// A second, smaller title line.
     pub subtitle: String,
     /// The frame where the rollout starts (the last history frame).
     pub start_frame: RgbImage,
+    /// Frame index of `start_frame` in the source.
     pub start_index: usize,
     /// Keypoints at the start frame, frame pixels.
     pub start_keypoints: Vec<[f32; 2]>,
+    /// The branches, in rows (or, `side_by_side`, in columns), top (left) first.
     pub branches: Vec<FigureBranch>,
     /// Rollout steps shown in the still figure (1-based).
     pub steps: Vec<usize>,
+    /// Side of one image cell, in logical pixels.
     pub cell: f64,
     /// Branches side by side (columns) instead of in rows.
     pub side_by_side: bool,

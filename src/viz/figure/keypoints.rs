@@ -13,7 +13,9 @@ use super::{DrawResult, Figure, Scale};
 /// What the panel shows of one frame.
 #[derive(Debug, Clone)]
 pub struct KeypointColumn {
+    /// Index of the frame in the video.
     pub frame_index: usize,
+    /// The input frame.
     pub frame: RgbImage,
     /// Keypoints in frame pixels.
     pub keypoints: Vec<[f32; 2]>,
@@ -26,11 +28,13 @@ pub struct KeypointColumn {
 /// The keypoint figure.
 #[derive(Debug, Clone)]
 pub struct KeypointFigure {
+    /// Title above the figure.
     pub title: String,
     /// Columns of the still figure.
     pub columns: Vec<KeypointColumn>,
     /// Frames of the animation (one column each).
     pub animation: Vec<KeypointColumn>,
+    /// Keypoints per frame (one colour each in the legend).
     pub num_keypoints: usize,
     /// Frame the reconstructions start from.
     pub reference_frame: usize,

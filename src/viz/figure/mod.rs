@@ -3,13 +3,14 @@
 //! animated GIF (the format comes from the file extension).
 //!
 //! A figure is a [`Figure`]: a logical size in pixels and a `draw` over any plotters
-//! backend, optionally at one animation frame. [`write`] renders it at a scale (PNG, GIF) or
+//! backend, optionally at one animation frame. [`write()`] renders it at a scale (PNG, GIF) or
 //! as vectors (SVG) and writes the file atomically. Colours are the recordings' own
 //! ([`super::style`]), so a keypoint or a relation kind looks the same in Rerun and on paper.
 //! Text is drawn by plotters with the bundled DejaVu Sans (no system fonts needed).
 
 pub mod curves;
 pub mod dynamics;
+pub mod inspection;
 pub mod keypoints;
 pub mod panel;
 
@@ -22,7 +23,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::model::checkpoint::write_atomic;
+use crate::io::write_atomic;
 
 /// The font every figure's text uses, registered once as plotters' "sans-serif".
 const FONT: &[u8] = include_bytes!("DejaVuSans.ttf");
@@ -43,12 +44,18 @@ pub fn ensure_font() -> Result<()> {
 /// Output format, from the file extension.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
+    /// A still image, drawn at the write options' scale.
     Png,
+    /// A still vector image, at logical size.
     Svg,
+    /// An animation, one image per animation frame at the write options' scale (figures with a time
+    /// axis only).
     Gif,
 }
 
 impl Format {
+    /// The format of `path`'s extension (`.png`, `.svg` or `.gif`, any case); any other is an
+    /// error.
     pub fn from_path(path: &Path) -> Result<Self> {
         let ext = path
             .extension()
@@ -150,7 +157,7 @@ pub fn render_svg(fig: &impl Figure) -> Result<String> {
     Ok(out)
 }
 
-/// Options of [`write`].
+/// Options of [`write()`].
 #[derive(Debug, Clone, Copy)]
 pub struct WriteOptions {
     /// Device pixels per logical pixel (PNG, GIF).
@@ -170,7 +177,7 @@ pub fn write(fig: &impl Figure, path: &Path, options: WriteOptions) -> Result<()
     let bytes = match Format::from_path(path)? {
         Format::Png => {
             let img = render_rgb(fig, options.scale, None)?;
-            crate::sim::generate::encode_png(&img)
+            crate::io::encode_png(&img)
         }
         Format::Svg => render_svg(fig)?.into_bytes(),
         Format::Gif => {

@@ -17,9 +17,13 @@ use crate::viz::style;
 /// A rectangle in logical pixels.
 #[derive(Debug, Clone, Copy)]
 pub struct Rect {
+    /// Left edge, from the figure's left.
     pub x: f64,
+    /// Top edge, from the figure's top (y grows downward).
     pub y: f64,
+    /// Width, rightward from `x`.
     pub w: f64,
+    /// Height, downward from `y`.
     pub h: f64,
 }
 
@@ -39,8 +43,11 @@ pub const EDIT_HIGHLIGHT: [u8; 4] = [255, 193, 7, 255];
 /// A frame of `frame_w` x `frame_h` pixels shown in `rect`.
 #[derive(Debug, Clone, Copy)]
 pub struct ImagePanel {
+    /// Where the frame is drawn (logical pixels).
     pub rect: Rect,
+    /// Width of the frame in its own pixels.
     pub frame_w: u32,
+    /// Height of the frame in its own pixels.
     pub frame_h: u32,
 }
 
@@ -337,13 +344,20 @@ pub fn text_at<DB: DrawingBackend>(
 /// How a legend entry is drawn.
 #[derive(Debug, Clone, Copy)]
 pub enum Swatch {
+    /// A filled dot of this RGBA colour (a keypoint).
     Dot([u8; 4]),
+    /// A short line (a trajectory or curve).
     Line {
+        /// RGBA colour.
         color: [u8; 4],
+        /// Line width in logical pixels.
         width: f64,
+        /// Whether the line is dashed.
         dashed: bool,
     },
+    /// A short edge drawn in the relation's colour and line style.
     Relation(RelationKind),
+    /// A translucent bar of this RGBA colour (the edited-edge highlight).
     Band([u8; 4]),
 }
 

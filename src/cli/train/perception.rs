@@ -4,10 +4,10 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context as _};
 use candle_core::{Device, IndexOp};
-use clap::{Args, Subcommand};
+use clap::Args;
 use indicatif::ProgressBar;
 
-use super::common::{progress, RecordingArgs};
+use super::super::common::{progress, recorded_command, RecordingArgs};
 use crate::data::dataset::Dataset;
 use crate::model::perception::{PerceptionConfig, Transporter};
 use crate::train::frames::FrameBank;
@@ -15,22 +15,6 @@ use crate::train::perception::{
     fixed_pairs, InvStdWarmup, Pairing, PerceptionRun, PerceptionTrainOptions, TrainObserver,
 };
 use crate::viz::{self, paths, recording::Recording};
-
-/// Arguments of `vcdn train`.
-#[derive(Debug, Args)]
-pub struct TrainArgs {
-    #[command(subcommand)]
-    pub what: TrainWhat,
-}
-
-/// What to train.
-#[derive(Debug, Subcommand)]
-pub enum TrainWhat {
-    /// The perception module (Transporter keypoints).
-    Perception(TrainPerceptionArgs),
-    /// The inference and dynamics modules (or the no-inference baseline) on keypoint tracks.
-    Dynamics(super::train_dynamics::TrainDynamicsArgs),
-}
 
 /// Arguments of `vcdn train perception`.
 #[derive(Debug, Args)]
@@ -108,16 +92,10 @@ pub struct TrainPerceptionArgs {
     /// Continue the run saved in --out (its options are kept; --steps may extend it).
     #[arg(long)]
     pub resume: bool,
+    /// Where to send the Rerun recording of the training and validation losses and sample
+    /// reconstructions (none by default).
     #[command(flatten)]
     pub recording: RecordingArgs,
-}
-
-/// Runs `vcdn train`.
-pub fn run(args: TrainArgs) -> anyhow::Result<()> {
-    match args.what {
-        TrainWhat::Perception(a) => perception(a),
-        TrainWhat::Dynamics(a) => super::train_dynamics::run(a),
-    }
 }
 
 struct Observer {
@@ -215,7 +193,8 @@ impl TrainObserver for Observer {
     }
 }
 
-fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
+/// Runs `vcdn train perception`.
+pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
     let dataset = Dataset::open(&args.data)?;
     let mut run = if args.resume {
@@ -245,7 +224,7 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         if let Some(list) = resumed.as_array_mut() {
             list.push(serde_json::json!({
                 "at_step": run.adam.step,
-                "command": std::env::args().collect::<Vec<_>>().join(" "),
+                "command": recorded_command(),
             }));
         }
         eprintln!(
@@ -296,14 +275,10 @@ fn perception(args: TrainPerceptionArgs) -> anyhow::Result<()> {
             appearance: args.appearance.unwrap_or(0.0),
         };
         let mut run = PerceptionRun::new(&args.out, options, &device)?;
-        run.record.insert(
-            "command".into(),
-            std::env::args().collect::<Vec<_>>().join(" ").into(),
-        );
-        run.record.insert(
-            "data".into(),
-            describe_data(&dataset, args.frames_per_episode),
-        );
+        run.record
+            .insert("command".into(), recorded_command().into());
+        run.record
+            .insert("data".into(), dataset.describe(args.frames_per_episode));
         run
     };
     run.options.validate()?;
@@ -379,17 +354,4 @@ fn parse_inv_std_warmup(s: &str) -> Result<(f64, usize), String> {
         return Err(format!("START must be positive, got {start}"));
     }
     Ok((start, steps))
-}
-
-pub fn describe_data(dataset: &Dataset, frames_per_episode: Option<usize>) -> serde_json::Value {
-    let manifest = std::fs::read(dataset.root.join("manifest.json"))
-        .ok()
-        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok());
-    serde_json::json!({
-        "root": dataset.root.display().to_string(),
-        "train_episodes": dataset.train.len(),
-        "valid_episodes": dataset.valid.len(),
-        "frames_per_episode": frames_per_episode,
-        "manifest": manifest,
-    })
 }

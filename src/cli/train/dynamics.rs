@@ -1,32 +1,25 @@
 //! `vcdn train dynamics`: train the inference + dynamics modules (or the no-inference
 //! baseline) on keypoint tracks of a dataset folder, resumably.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Context as _};
 use candle_core::Device;
-use clap::{Args, ValueEnum};
+use clap::Args;
 use indicatif::ProgressBar;
 
-use super::common::{progress, RecordingArgs};
-use super::train::describe_data;
-use crate::data::dataset::{Dataset, EpisodeEntry};
-use crate::model::checkpoint::{load_perception, PERCEPTION_FILE};
+use super::super::common::{
+    perception_source, progress, recorded_command, tracks_with_progress, KeypointsFrom,
+    RecordingArgs,
+};
+use crate::data::dataset::Dataset;
+use crate::model::checkpoint::Checkpoint;
 use crate::model::discovery::{CausalConfig, Variant};
 use crate::model::dynamics::RelationForm;
 use crate::model::inference::DEFAULT_PARAM_OFFSET;
-use crate::model::tracks::{load_tracks, Track};
+use crate::model::tracks::Track;
 use crate::train::dynamics::{DynamicsObserver, DynamicsRun, DynamicsTrainOptions};
 use crate::viz::{self, paths, recording::Recording};
-
-/// Where the keypoints come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum KeypointsFrom {
-    /// Detected on the frames by the perception checkpoint (--perception, or the one in --out).
-    Perception,
-    /// The episodes' true ball positions (ablation).
-    GroundTruth,
-}
 
 /// Arguments of `vcdn train dynamics`.
 #[derive(Debug, Args)]
@@ -143,6 +136,8 @@ pub struct TrainDynamicsArgs {
     /// Continue the run saved in --out (its options are kept; --steps may extend it).
     #[arg(long)]
     pub resume: bool,
+    /// Where to send the Rerun recording of the training loss, validation NLL and edge accuracy
+    /// (none by default).
     #[command(flatten)]
     pub recording: RecordingArgs,
 }
@@ -203,46 +198,15 @@ impl DynamicsObserver for Observer {
     }
 }
 
-/// The perception checkpoint to detect with, if keypoints come from perception.
-pub fn perception_path(
-    from: KeypointsFrom,
-    explicit: Option<&Path>,
-    checkpoint: &Path,
-) -> anyhow::Result<Option<PathBuf>> {
-    Ok(match from {
-        KeypointsFrom::GroundTruth => None,
-        KeypointsFrom::Perception => match explicit {
-            Some(p) => Some(p.to_path_buf()),
-            None if checkpoint.join(PERCEPTION_FILE).exists() => Some(checkpoint.to_path_buf()),
-            None => bail!(
-                "no perception checkpoint: pass --perception CKPT, or --keypoints ground-truth ({} has no {PERCEPTION_FILE})",
-                checkpoint.display()
-            ),
-        },
-    })
-}
-
-/// Tracks of `entries` with a progress bar.
-pub fn tracks_with_progress(
-    entries: &[EpisodeEntry],
-    perception: Option<&Path>,
-    cache_dir: &Path,
-    device: &Device,
-) -> anyhow::Result<Vec<Track>> {
-    let loaded = perception.map(|p| load_perception(p, device)).transpose()?;
-    let bar = progress(entries.len() as u64, "keypoint tracks");
-    let tracks = load_tracks(entries, loaded.as_ref(), cache_dir, device, &mut || {
-        bar.inc(1)
-    })?;
-    bar.finish_and_clear();
-    Ok(tracks)
-}
-
 /// Runs `vcdn train dynamics`.
 pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
     let dataset = Dataset::open(&args.data)?;
-    let perception = perception_path(args.keypoints, args.perception.as_deref(), &args.out)?;
+    let perception = perception_source(
+        args.keypoints,
+        args.perception.as_deref(),
+        &Checkpoint::Folder(args.out.clone()),
+    )?;
     let mut run = if args.resume {
         let mut run = DynamicsRun::resume(&args.out, args.variant, Some(args.steps), &device)
             .with_context(|| format!("cannot resume from {}", args.out.display()))?;
@@ -338,26 +302,23 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
             checkpoint_every: args.checkpoint_every,
         };
         let mut run = DynamicsRun::new(&args.out, options, &device)?;
-        run.record.insert(
-            "command".into(),
-            std::env::args().collect::<Vec<_>>().join(" ").into(),
-        );
         run.record
-            .insert("data".into(), describe_data(&dataset, None));
+            .insert("command".into(), recorded_command().into());
+        run.record.insert("data".into(), dataset.describe(None));
         run
     };
     run.record.insert(
         "keypoints".into(),
         match &perception {
-            Some(p) => format!("detected by perception checkpoint {}", p.display()),
+            Some(p) => format!("detected by perception checkpoint {}", p.label()),
             None => "ground truth".to_string(),
         }
         .into(),
     );
     let (train_entries, valid_entries) = dataset.split();
     let cache = dataset.root.join(".vcdn-cache");
-    let train = tracks_with_progress(&train_entries, perception.as_deref(), &cache, &device)?;
-    let valid = tracks_with_progress(&valid_entries, perception.as_deref(), &cache, &device)?;
+    let train = tracks_with_progress(&train_entries, perception.as_ref(), &cache, &device)?;
+    let valid = tracks_with_progress(&valid_entries, perception.as_ref(), &cache, &device)?;
     match mean_keypoint_mse(&train) {
         Some(mse) => eprintln!(
             "{} training and {} validation tracks (keypoint MSE against the balls {mse:.4})",

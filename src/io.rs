@@ -1,0 +1,184 @@
+//! Output that is never left half-written, and PNG encoding: the file-system primitives every
+//! layer that writes uses (datasets, checkpoints, caches, recordings, figures, JSON).
+//!
+//! Every file or folder is first written under a hidden staging name beside its destination
+//! (`.NAME.partial-PID`, on the same file system) and renamed into place only when complete,
+//! so a failure or an interruption never leaves a truncated file under the requested name.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::{ImageEncoder, RgbImage};
+
+use crate::error::{Error, Result};
+
+/// The folder `path` lives in (`.` for a bare file name).
+pub fn parent_dir(path: &Path) -> PathBuf {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    }
+}
+
+/// The hidden staging name of `dest` for this process: `.NAME.partial-PID` in the same folder.
+pub fn staging_path(dest: &Path) -> Result<PathBuf> {
+    let name = dest.file_name().ok_or_else(|| {
+        Error::invalid(format!("output path {} has no file name", dest.display()))
+    })?;
+    Ok(parent_dir(dest).join(format!(
+        ".{}.partial-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    )))
+}
+
+/// Writes `bytes` to `path` through a staging file in the same folder and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = staging_path(path)?;
+    std::fs::write(&tmp, bytes).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        Error::io(path, e)
+    })?;
+    std::fs::rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        Error::io(path, e)
+    })
+}
+
+/// Writes `value` as pretty-printed JSON to `path`, atomically.
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    let bytes = serde_json::to_vec_pretty(value)
+        .map_err(|e| Error::invalid(format!("cannot serialise {}: {e}", path.display())))?;
+    write_atomic(path, &bytes)
+}
+
+/// Writes `bytes` to a new file `path` directly (for files inside a staging folder, which is
+/// atomic as a whole).
+pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
+    f.write_all(bytes).map_err(|e| Error::io(path, e))
+}
+
+/// Encodes an RGB image as PNG in memory (fast compression: frames are written by the
+/// thousand).
+pub fn encode_png(img: &RgbImage) -> Vec<u8> {
+    let mut bytes = Vec::with_capacity(img.len() / 2);
+    PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, FilterType::Sub)
+        .write_image(
+            img.as_raw(),
+            img.width(),
+            img.height(),
+            image::ExtendedColorType::Rgb8,
+        )
+        .expect("PNG encoding of a non-empty RGB image into memory cannot fail");
+    bytes
+}
+
+/// A folder built under a staging name beside its destination and renamed into place by
+/// [`StagingDir::commit`]; dropped uncommitted, it is removed.
+pub struct StagingDir {
+    tmp: PathBuf,
+    dest: PathBuf,
+    overwrite: bool,
+    committed: bool,
+}
+
+impl StagingDir {
+    /// Prepares a staging folder for `dest`, which must be absent or empty unless `overwrite`.
+    pub fn new(dest: &Path, overwrite: bool) -> Result<Self> {
+        if dest.exists() && !overwrite {
+            let empty = dest.is_dir()
+                && std::fs::read_dir(dest)
+                    .map_err(|e| Error::io(dest, e))?
+                    .next()
+                    .is_none();
+            if !empty {
+                return Err(Error::invalid(format!(
+                    "output folder {} exists and is not empty (pass --overwrite to replace it)",
+                    dest.display()
+                )));
+            }
+        }
+        let tmp = staging_path(dest)?;
+        let parent = parent_dir(dest);
+        std::fs::create_dir_all(&parent).map_err(|e| Error::io(&parent, e))?;
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(dest, e))?;
+        }
+        std::fs::create_dir(&tmp).map_err(|e| Error::io(dest, e))?;
+        Ok(StagingDir {
+            tmp,
+            dest: dest.to_path_buf(),
+            overwrite,
+            committed: false,
+        })
+    }
+
+    /// The folder to write into.
+    pub fn path(&self) -> &Path {
+        &self.tmp
+    }
+
+    /// Moves the finished folder to its destination.
+    pub fn commit(mut self) -> Result<()> {
+        if self.dest.exists() {
+            if self.dest.is_dir() {
+                // Either empty, or `overwrite` was asked for.
+                debug_assert!(
+                    self.overwrite
+                        || std::fs::read_dir(&self.dest).map_or(true, |mut d| d.next().is_none())
+                );
+                std::fs::remove_dir_all(&self.dest).map_err(|e| Error::io(&self.dest, e))?;
+            } else {
+                std::fs::remove_file(&self.dest).map_err(|e| Error::io(&self.dest, e))?;
+            }
+        }
+        std::fs::rename(&self.tmp, &self.dest).map_err(|e| Error::io(&self.dest, e))?;
+        self.committed = true;
+        Ok(())
+    }
+}
+
+impl Drop for StagingDir {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_dir_all(&self.tmp);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn atomic_writes_leave_only_the_destination() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("out.json");
+        write_json(&path, &serde_json::json!({"a": 1})).unwrap();
+        write_atomic(&path, b"second").unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), b"second");
+        let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+        assert_eq!(names.len(), 1);
+        // A destination in a missing folder fails, naming the destination, and leaves nothing.
+        let err = write_atomic(&dir.path().join("no/such/file"), b"x").unwrap_err();
+        assert!(err.to_string().contains("no/such/file"), "{err}");
+    }
+
+    #[test]
+    fn an_uncommitted_staging_folder_is_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let dest = dir.path().join("data");
+        {
+            let staging = StagingDir::new(&dest, false).unwrap();
+            write_file(&staging.path().join("f"), b"1").unwrap();
+        }
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        let staging = StagingDir::new(&dest, false).unwrap();
+        write_file(&staging.path().join("f"), b"1").unwrap();
+        staging.commit().unwrap();
+        assert_eq!(std::fs::read(dest.join("f")).unwrap(), b"1");
+        assert!(StagingDir::new(&dest, false).is_err());
+    }
+}

@@ -1,0 +1,150 @@
+//! The shipped checkpoints still do what the README says: regression bounds just outside the
+//! README's figures, measured the way `vcdn eval` measures them (from pixels).
+
+mod common;
+
+use std::path::Path;
+
+use candle_core::Device;
+use vcdn::data::dataset::Dataset;
+use vcdn::eval::discovery::{evaluate, Protocol};
+use vcdn::eval::keypoints::evaluate_keypoints;
+use vcdn::model::checkpoint::{load_perception, Checkpoint};
+use vcdn::model::discovery::{load_causal, Variant};
+use vcdn::model::tracks::load_tracks;
+
+fn shipped(name: &str) -> Checkpoint {
+    Checkpoint::Folder(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("checkpoints")
+            .join(name),
+    )
+}
+
+/// On the five reference demos (the reference's own engine and renderer), from pixels: the
+/// README reports keypoint MSE 0.00097 over the first 100 frames, edge accuracy 90% median
+/// and 92% mean at 100 observed frames, and a step-40 error of 0.098 against the baseline's
+/// 0.214.
+#[test]
+fn the_shipped_ball_checkpoint_on_the_reference_demos() {
+    let Some(reference) = common::reference_dir("the shipped Ball checkpoint regression") else {
+        return;
+    };
+    let dev = Device::Cpu;
+    let ckpt = shipped("ball");
+    let demos = reference.join("ball/demo");
+    let dataset = Dataset::open(&demos).unwrap();
+    let perception = load_perception(&ckpt, &dev).unwrap();
+    let keypoints = evaluate_keypoints(
+        &perception,
+        &dataset.train,
+        Some(100),
+        "demos",
+        &dev,
+        &mut || (),
+    )
+    .unwrap();
+    eprintln!("keypoint MSE, first 100 frames: {:.5}", keypoints.mean_mse);
+    assert!(keypoints.mean_mse <= 0.00105, "{}", keypoints.mean_mse);
+
+    let cache = tempfile::tempdir().unwrap();
+    let tracks = load_tracks(
+        &dataset.train,
+        Some(&perception),
+        cache.path(),
+        &dev,
+        &mut || (),
+    )
+    .unwrap();
+    let model = load_causal(&ckpt, Variant::Full, &dev).unwrap();
+    let baseline = load_causal(&ckpt, Variant::Baseline, &dev).unwrap();
+    let report = evaluate(
+        &model.model,
+        &model.relation_names,
+        Some(&baseline.model),
+        &tracks,
+        &Protocol::default(),
+        &dev,
+    )
+    .unwrap();
+    let at100 = report
+        .edge_accuracy
+        .iter()
+        .find(|p| p.observed_frames == 100)
+        .unwrap();
+    let (model_40, baseline_40) = (
+        *report.rollout_model.last().unwrap(),
+        *report.rollout_baseline.as_ref().unwrap().last().unwrap(),
+    );
+    eprintln!(
+        "edge accuracy at 100 frames: median {:.3}, mean {:.3}; step-40 error {model_40:.4} vs baseline {baseline_40:.4}",
+        at100.median, at100.mean
+    );
+    assert!(at100.median >= 0.9, "{at100:?}");
+    assert!(at100.mean >= 0.91, "{at100:?}");
+    assert!(model_40 <= 0.105, "{model_40}");
+    assert!(
+        model_40 <= 0.55 * baseline_40,
+        "{model_40} vs {baseline_40}"
+    );
+}
+
+/// On the first five of the README's 20 held-out cloth episodes (`vcdn simulate --env cloth
+/// --episodes 20 --frames 150 --seed 12`), from pixels: the model predicts far better than
+/// the baseline at step 40 (README, 20 episodes: 0.0394 against 0.1659).
+#[test]
+fn the_shipped_cloth_checkpoint_predicts_held_out_episodes() {
+    let dev = Device::Cpu;
+    let data = tempfile::tempdir().unwrap();
+    let out = common::run_in(
+        data.path(),
+        &[
+            "simulate",
+            "--env",
+            "cloth",
+            "--episodes",
+            "5",
+            "--frames",
+            "150",
+            "--seed",
+            "12",
+            "--size",
+            "64",
+            "--out",
+            "test",
+        ],
+    );
+    common::ok(&out);
+    let ckpt = shipped("cloth");
+    let dataset = Dataset::open(&data.path().join("test")).unwrap();
+    let perception = load_perception(&ckpt, &dev).unwrap();
+    let tracks = load_tracks(
+        &dataset.train,
+        Some(&perception),
+        &data.path().join("cache"),
+        &dev,
+        &mut || (),
+    )
+    .unwrap();
+    let model = load_causal(&ckpt, Variant::Full, &dev).unwrap();
+    let baseline = load_causal(&ckpt, Variant::Baseline, &dev).unwrap();
+    let report = evaluate(
+        &model.model,
+        &model.relation_names,
+        Some(&baseline.model),
+        &tracks,
+        &Protocol::default(),
+        &dev,
+    )
+    .unwrap();
+    let (model_40, baseline_40) = (
+        *report.rollout_model.last().unwrap(),
+        *report.rollout_baseline.as_ref().unwrap().last().unwrap(),
+    );
+    eprintln!("cloth step-40 error {model_40:.4} vs baseline {baseline_40:.4}");
+    assert!(model_40 <= CLOTH_STEP_40_BOUND, "{model_40}");
+    assert!(model_40 <= 0.4 * baseline_40, "{model_40} vs {baseline_40}");
+}
+
+/// Just above what these five episodes measure, 0.0430 (the baseline: 0.1594).
+const CLOTH_STEP_40_BOUND: f64 = 0.047;
