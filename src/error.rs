@@ -23,9 +23,17 @@ pub enum Error {
         /// What its contents lack or contradict, in words.
         message: String,
     },
-    /// An argument or configuration value is out of its valid range.
+    /// The input does not allow what was asked (an episode too short for the observed
+    /// frames, a video without motion, a checkpoint without the weights a command needs, ...).
     #[error("{0}")]
     Invalid(String),
+    /// A command-line value is out of its valid range or malformed (exit code 2, as for
+    /// clap's own usage errors).
+    #[error("{0}")]
+    Usage(String),
+    /// A signal (Ctrl-C, SIGTERM, SIGHUP) stopped the work; what was staged has been removed.
+    #[error("interrupted by {0}")]
+    Interrupted(String),
     /// A required external program is not installed.
     #[error("{0}")]
     MissingTool(String),
@@ -60,6 +68,20 @@ impl Error {
         Error::Invalid(message.into())
     }
 
+    /// A command-line value that cannot be used.
+    pub fn usage(message: impl Into<String>) -> Self {
+        Error::Usage(message.into())
+    }
+
+    /// The exit code this error ends the process with: 2 for usage errors (as clap's own), 1
+    /// for everything else (interruptions exit with 128 + the signal's number instead).
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            Error::Usage(_) => 2,
+            _ => 1,
+        }
+    }
+
     /// An internal failure.
     pub fn internal(message: impl std::fmt::Display) -> Self {
         Error::Internal(message.to_string())
@@ -88,8 +110,11 @@ pub fn candle_message(e: &candle_core::Error) -> String {
     }
 }
 
+/// A tensor operation that fails is vcdn's fault, not the input's: inputs are checked (shapes,
+/// frame counts, checkpoint tensors) before they reach the models, and loading maps the
+/// errors a file can cause to [`Error::Format`] naming it.
 impl From<candle_core::Error> for Error {
     fn from(e: candle_core::Error) -> Self {
-        Error::Invalid(candle_message(&e))
+        Error::Internal(candle_message(&e))
     }
 }

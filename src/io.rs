@@ -3,7 +3,9 @@
 //!
 //! Every file or folder is first written under a hidden staging name beside its destination
 //! (`.NAME.partial-PID`, on the same file system) and renamed into place only when complete,
-//! so a failure or an interruption never leaves a truncated file under the requested name.
+//! so a failure or an interruption never leaves a truncated file under the requested name. A
+//! process killed outright (SIGKILL) cannot remove its staging; the next run into the same
+//! destination does, recognising it as stale by its process number ([`remove_stale_staging`]).
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -22,15 +24,59 @@ pub fn parent_dir(path: &Path) -> PathBuf {
 }
 
 /// The hidden staging name of `dest` for this process: `.NAME.partial-PID` in the same folder.
+/// Stale stagings of `dest` left by processes that no longer run are removed first.
 pub fn staging_path(dest: &Path) -> Result<PathBuf> {
     let name = dest.file_name().ok_or_else(|| {
         Error::invalid(format!("output path {} has no file name", dest.display()))
     })?;
+    remove_stale_staging(dest);
     Ok(parent_dir(dest).join(format!(
-        ".{}.partial-{}",
-        name.to_string_lossy(),
+        "{}{}",
+        staging_prefix(&name.to_string_lossy()),
         std::process::id()
     )))
+}
+
+fn staging_prefix(name: &str) -> String {
+    format!(".{name}.partial-")
+}
+
+/// Removes the stagings of `dest` (`.NAME.partial-PID`, files or folders) whose process no
+/// longer runs: what a killed run left behind. Best effort: what cannot be removed stays.
+pub fn remove_stale_staging(dest: &Path) {
+    let (Some(name), Ok(entries)) = (dest.file_name(), std::fs::read_dir(parent_dir(dest))) else {
+        return;
+    };
+    let prefix = staging_prefix(&name.to_string_lossy());
+    for entry in entries.flatten() {
+        let file_name = entry.file_name();
+        let Some(pid) = file_name
+            .to_str()
+            .and_then(|n| n.strip_prefix(&prefix))
+            .and_then(|p| p.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid == std::process::id() || process_alive(pid) {
+            continue;
+        }
+        let path = entry.path();
+        let _ = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+    }
+}
+
+/// Whether process `pid` exists (signal 0 probes without delivering anything).
+fn process_alive(pid: u32) -> bool {
+    let Ok(pid) = libc::pid_t::try_from(pid) else {
+        return false;
+    };
+    // SAFETY: kill with signal 0 only checks that the process exists and may be signalled.
+    let r = unsafe { libc::kill(pid, 0) };
+    r == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
 }
 
 /// Writes `bytes` to `path` through a staging file in the same folder and a rename.
@@ -46,11 +92,37 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
-/// Writes `value` as pretty-printed JSON to `path`, atomically.
+/// Writes `value` as pretty-printed JSON to `path`, atomically. Output holds numbers only:
+/// a `null` (what JSON makes of a NaN or an infinity, or an absent value that should have
+/// been left out) is refused as an internal error, so that no command succeeds with an
+/// undefined number in its output.
 pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
-    let bytes = serde_json::to_vec_pretty(value)
-        .map_err(|e| Error::invalid(format!("cannot serialise {}: {e}", path.display())))?;
+    let value = serde_json::to_value(value)
+        .map_err(|e| Error::internal(format!("cannot serialise {}: {e}", path.display())))?;
+    if let Some(at) = first_null(&value, "") {
+        return Err(Error::internal(format!(
+            "{}: the output would hold an undefined number at {at}",
+            path.display()
+        )));
+    }
+    let bytes = serde_json::to_vec_pretty(&value)
+        .map_err(|e| Error::internal(format!("cannot serialise {}: {e}", path.display())))?;
     write_atomic(path, &bytes)
+}
+
+/// The JSON path of the first `null` in `value` (`at` is the path of `value` itself).
+pub fn first_null(value: &serde_json::Value, at: &str) -> Option<String> {
+    match value {
+        serde_json::Value::Null => Some(if at.is_empty() { ".".into() } else { at.into() }),
+        serde_json::Value::Array(items) => items
+            .iter()
+            .enumerate()
+            .find_map(|(i, v)| first_null(v, &format!("{at}[{i}]"))),
+        serde_json::Value::Object(map) => map
+            .iter()
+            .find_map(|(k, v)| first_null(v, &format!("{at}.{k}"))),
+        _ => None,
+    }
 }
 
 /// Writes `bytes` to a new file `path` directly (for files inside a staging folder, which is
@@ -58,6 +130,27 @@ pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
 pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
     let mut f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
     f.write_all(bytes).map_err(|e| Error::io(path, e))
+}
+
+/// Refuses work that would need more than the memory this machine has available (Linux's
+/// `MemAvailable`; elsewhere nothing is checked): `bytes` is the estimate, `what` names the
+/// work in the error. Without it, an allocation that cannot be met aborts the process.
+pub fn check_memory(bytes: f64, what: &str) -> Result<()> {
+    let available = std::fs::read_to_string("/proc/meminfo").ok().and_then(|m| {
+        m.lines()
+            .find(|l| l.starts_with("MemAvailable:"))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|kib| kib.parse::<f64>().ok())
+            .map(|kib| kib * 1024.0)
+    });
+    match available {
+        Some(avail) if bytes > avail => Err(Error::invalid(format!(
+            "{what} would need about {:.1} GB of memory, {:.1} GB are available: ask for less",
+            bytes / 1e9,
+            avail / 1e9
+        ))),
+        _ => Ok(()),
+    }
 }
 
 /// Encodes an RGB image as PNG in memory (fast compression: frames are written by the
@@ -164,6 +257,37 @@ mod tests {
         // A destination in a missing folder fails, naming the destination, and leaves nothing.
         let err = write_atomic(&dir.path().join("no/such/file"), b"x").unwrap_err();
         assert!(err.to_string().contains("no/such/file"), "{err}");
+    }
+
+    #[test]
+    fn json_with_an_undefined_number_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("out.json");
+        let err = write_json(&path, &serde_json::json!({"errors": [0.5, f64::NAN]})).unwrap_err();
+        assert!(err.to_string().contains(".errors[1]"), "{err}");
+        assert!(!path.exists());
+        let err = write_json(&path, &serde_json::json!({"a": {"b": null}})).unwrap_err();
+        assert!(err.to_string().contains(".a.b"), "{err}");
+    }
+
+    #[test]
+    fn stale_staging_of_dead_processes_is_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let dest = dir.path().join("data");
+        // A process number beyond the kernel's limit never runs; ours does.
+        let dead = dir.path().join(".data.partial-4294967");
+        std::fs::create_dir(&dead).unwrap();
+        let dead_file = dir.path().join(".data.partial-4294966");
+        std::fs::write(&dead_file, b"x").unwrap();
+        let ours = dir
+            .path()
+            .join(format!(".data.partial-{}", std::process::id()));
+        std::fs::write(&ours, b"x").unwrap();
+        let other = dir.path().join(".other.partial-4294967");
+        std::fs::write(&other, b"x").unwrap();
+        remove_stale_staging(&dest);
+        assert!(!dead.exists() && !dead_file.exists());
+        assert!(ours.exists() && other.exists());
     }
 
     #[test]

@@ -1,14 +1,47 @@
 //! The `vcdn` binary: parse arguments, run, turn any error into one line and an exit code.
 
-use clap::Parser;
+use clap::Parser as _;
 
 fn main() {
     tune_allocator();
-    let cli = vcdn::cli::Cli::parse();
-    if let Err(err) = vcdn::cli::run(cli) {
-        eprintln!("error: {}", one_line(&err));
-        std::process::exit(1);
+    let cli = match vcdn::cli::Cli::try_parse() {
+        Ok(cli) => cli,
+        // Help and version go to stdout as clap prints them; a usage error is one line.
+        Err(e) if !e.use_stderr() => e.exit(),
+        Err(e) => {
+            // clap's first paragraph says what is wrong (the rest is usage and tips).
+            let text = e.render().to_string();
+            let first: Vec<&str> = text
+                .trim_start()
+                .lines()
+                .take_while(|l| !l.trim().is_empty())
+                .map(str::trim)
+                .collect();
+            let line = first.join(" ");
+            eprintln!("error: {}", line.trim_start_matches("error: "));
+            std::process::exit(2);
+        }
+    };
+    let result = vcdn::cli::run(cli);
+    // A signal ends the process with 128 + its number once the work has stopped cleanly
+    // (staging removed, a training run's final checkpoint written), whatever it returned.
+    if let Some(sig) = vcdn::interrupt::received() {
+        if let Err(err) = &result {
+            eprintln!("error: {}", one_line(err));
+        }
+        std::process::exit(vcdn::interrupt::exit_code(sig));
     }
+    if let Err(err) = result {
+        eprintln!("error: {}", one_line(&err));
+        std::process::exit(exit_code(&err));
+    }
+}
+
+/// 2 for usage errors (as clap's own), 1 for everything else.
+fn exit_code(err: &anyhow::Error) -> i32 {
+    err.chain()
+        .find_map(|e| e.downcast_ref::<vcdn::Error>())
+        .map_or(1, vcdn::Error::exit_code)
 }
 
 /// The whole context chain on one line; candle errors without their backtraces.

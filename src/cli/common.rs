@@ -3,7 +3,6 @@
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use anyhow::Context as _;
 use candle_core::Device;
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -70,23 +69,31 @@ pub fn checkpoint_or_shipped(path: Option<&Path>) -> anyhow::Result<Checkpoint> 
     Ok(Checkpoint::or_shipped(path)?)
 }
 
-/// Parses `A..B` against `len` frames into a half-open range (either end may be left out).
+/// Parses `A..B` against `len` frames into a half-open range (either end may be left out); a
+/// malformed or impossible range is a usage error.
 pub fn parse_range(spec: &str, len: usize) -> anyhow::Result<Range<usize>> {
-    let (a, b) = spec
-        .split_once("..")
-        .with_context(|| format!("malformed frame range '{spec}' (expected A..B, e.g. 0..100)"))?;
+    let usage = |m: String| -> anyhow::Error { crate::Error::usage(m).into() };
+    let (a, b) = spec.split_once("..").ok_or_else(|| {
+        usage(format!(
+            "malformed frame range '{spec}' (expected A..B, e.g. 0..100)"
+        ))
+    })?;
     let num = |s: &str, default: usize| -> anyhow::Result<usize> {
         if s.trim().is_empty() {
             Ok(default)
         } else {
-            s.trim().parse().with_context(|| {
-                format!("malformed frame range '{spec}': '{s}' is not a frame number")
+            s.trim().parse().map_err(|_| {
+                usage(format!(
+                    "malformed frame range '{spec}': '{s}' is not a frame number"
+                ))
             })
         }
     };
     let (a, b) = (num(a, 0)?, num(b, len)?);
     if a >= b || b > len {
-        anyhow::bail!("frame range {a}..{b} is empty or beyond the video's {len} frames");
+        return Err(usage(format!(
+            "frame range {a}..{b} is empty or beyond the video's {len} frames"
+        )));
     }
     Ok(a..b)
 }
@@ -105,13 +112,13 @@ pub struct SourceArgs {
     #[arg(long, default_value_t = 0, requires = "simulate")]
     pub seed: u64,
     /// Balls of the simulated episode.
-    #[arg(long, default_value_t = 5, requires = "simulate")]
+    #[arg(long, default_value_t = 5, requires = "simulate", value_parser = ranges::count(2, crate::sim::multibody::MAX_BALLS as u64))]
     pub balls: usize,
     /// Frames of the simulated episode.
-    #[arg(long, default_value_t = 150, requires = "simulate")]
+    #[arg(long, default_value_t = 150, requires = "simulate", value_parser = ranges::count(1, crate::sim::multibody::MAX_FRAMES as u64))]
     pub sim_frames: usize,
     /// Frame size of the simulated episode (pixels).
-    #[arg(long, default_value_t = 110, requires = "simulate")]
+    #[arg(long, default_value_t = 110, requires = "simulate", value_parser = ranges::frame_size())]
     pub size: u32,
     /// World of the simulated episode: ball (Multi-Body, with ground truth and
     /// re-simulated counterfactuals) or cloth (a garment dragged on a table; the drags are
@@ -161,24 +168,29 @@ pub struct InspectArgs {
     #[arg(long, value_name = "A..B")]
     pub observe: Option<String>,
     /// History frames before the rollout (must be the model's; default the model's).
-    #[arg(long)]
+    #[arg(long, value_parser = ranges::count(2, 50))]
     pub history: Option<usize>,
     /// Predicted frames.
-    #[arg(long, default_value_t = 40)]
+    #[arg(long, default_value_t = 40, value_parser = ranges::count(1, 10_000))]
     pub steps: usize,
 }
 
 impl InspectArgs {
-    /// Loads the models, opens the source, detects keypoints and infers the graph.
-    pub fn prepare(&self) -> anyhow::Result<Inspection> {
-        self.prepare_with(true)
+    /// Loads the models of `--checkpoint` (the shipped Ball checkpoint by default): quick, so
+    /// that commands check what depends on them before the source is opened.
+    pub fn models(&self) -> anyhow::Result<Models> {
+        let checkpoint = checkpoint_or_shipped(self.checkpoint.as_deref())?;
+        Ok(Models::load(&checkpoint, &candle_core::Device::Cpu)?)
     }
 
-    /// As [`InspectArgs::prepare`], with or without the checkpoint's graph refinement.
-    pub fn prepare_with(&self, refine: bool) -> anyhow::Result<Inspection> {
-        let device = Device::Cpu;
-        let checkpoint = checkpoint_or_shipped(self.checkpoint.as_deref())?;
-        let models = Models::load(&checkpoint, &device)?;
+    /// Loads the models, opens the source, detects keypoints and infers the graph.
+    pub fn prepare(&self) -> anyhow::Result<Inspection> {
+        self.inspect(self.models()?, true)
+    }
+
+    /// Opens the source, detects keypoints with `models` and infers the graph, with or
+    /// without the checkpoint's refinement.
+    pub fn inspect(&self, models: Models, refine: bool) -> anyhow::Result<Inspection> {
         let source = self.source.open()?;
         let observe = match &self.observe {
             Some(spec) => Some(parse_range(spec, source.frames.len())?),
@@ -192,6 +204,32 @@ impl InspectArgs {
         };
         prepare(models, source, &options)
     }
+}
+
+/// The edits `specs` (`I-J=RELATION[:KEY=VALUE]`) over the keypoints `models` detect.
+pub fn parse_edits(
+    specs: &[String],
+    models: &Models,
+) -> anyhow::Result<Vec<crate::data::edit::Edit>> {
+    let nodes = models.perception.config.num_keypoints;
+    specs
+        .iter()
+        .map(|e| {
+            crate::data::edit::Edit::parse(e, nodes)
+                .map_err(|err| crate::Error::usage(err.to_string()).into())
+        })
+        .collect()
+}
+
+/// An error before any work when `--baseline` is asked of a checkpoint without one.
+pub fn require_baseline(models: &Models) -> anyhow::Result<()> {
+    if models.baseline.is_none() {
+        anyhow::bail!(
+            "{} has no baseline weights (train them with `vcdn train dynamics --variant baseline`)",
+            models.checkpoint.label()
+        );
+    }
+    Ok(())
 }
 
 /// [`Inspection::prepare`] with a progress bar over the keypoint detection.
@@ -309,6 +347,38 @@ pub fn recorded_command() -> String {
         .join(" ")
 }
 
+/// On `--resume`: an option given on the command line must agree with the run's recorded
+/// value, which the resumed run keeps.
+pub fn agree<T: PartialEq + std::fmt::Debug>(
+    flag: &str,
+    given: Option<T>,
+    recorded: T,
+) -> anyhow::Result<T> {
+    match given {
+        Some(v) if v != recorded => Err(crate::Error::usage(format!(
+            "{flag} {v:?} conflicts with the resumed run's {recorded:?} (a resumed run keeps its recorded options; start a new run to change it)"
+        ))
+        .into()),
+        _ => Ok(recorded),
+    }
+}
+
+/// [`agree`] for an option whose recorded value may be absent (its default).
+pub fn agree_optional<T: PartialEq + std::fmt::Debug>(
+    flag: &str,
+    given: Option<T>,
+    recorded: Option<T>,
+) -> anyhow::Result<Option<T>> {
+    match (given, recorded) {
+        (Some(v), r) if Some(&v) != r.as_ref() => Err(crate::Error::usage(format!(
+            "{flag} {v:?} conflicts with the resumed run's {} (a resumed run keeps its recorded options)",
+            r.map_or("default".to_string(), |r| format!("{r:?}"))
+        ))
+        .into()),
+        (_, r) => Ok(r),
+    }
+}
+
 /// Prints where a recording was written, when it was written to a file.
 pub fn report_saved(sink: &Sink) {
     if let Sink::Save(path) = sink {
@@ -317,5 +387,57 @@ pub fn report_saved(sink: &Sink) {
             path.display(),
             path.display()
         );
+    }
+}
+
+/// Command-line values that are numbers within a range: each parser refuses what the work
+/// could not use (exit code 2, before any work starts).
+pub mod ranges {
+    use clap::builder::RangedU64ValueParser;
+
+    /// A whole number from `min` to `max`.
+    pub fn count(min: u64, max: u64) -> RangedU64ValueParser<usize> {
+        RangedU64ValueParser::new().range(min..=max)
+    }
+
+    /// A frame side in pixels (8 to 4096).
+    pub fn frame_size() -> RangedU64ValueParser<u32> {
+        RangedU64ValueParser::new().range(
+            *crate::data::video::FRAME_SIDES.start() as u64
+                ..=*crate::data::video::FRAME_SIDES.end() as u64,
+        )
+    }
+
+    /// A finite number in `[min, max]`.
+    pub fn number(min: f64, max: f64) -> impl Fn(&str) -> Result<f64, String> + Clone {
+        move |s: &str| {
+            let v: f64 = s
+                .trim()
+                .parse()
+                .map_err(|_| format!("'{s}' is not a number"))?;
+            if !v.is_finite() {
+                Err(format!("'{s}' is not a finite number"))
+            } else if (min..=max).contains(&v) {
+                Ok(v)
+            } else {
+                Err(format!(
+                    "{v} is out of range: give a number from {min} to {max}"
+                ))
+            }
+        }
+    }
+
+    /// A finite number in `(0, max]`.
+    pub fn positive(max: f64) -> impl Fn(&str) -> Result<f64, String> + Clone {
+        move |s: &str| {
+            let v = number(0.0, max)(s)?;
+            if v > 0.0 {
+                Ok(v)
+            } else {
+                Err(format!(
+                    "{v} is out of range: give a positive number up to {max}"
+                ))
+            }
+        }
     }
 }

@@ -7,9 +7,8 @@ use std::path::PathBuf;
 use clap::Args;
 
 use super::common::{
-    print_errors, print_graph, report_saved, InspectArgs, RecordingArgs, EDIT_HELP,
+    parse_edits, print_errors, print_graph, report_saved, InspectArgs, RecordingArgs, EDIT_HELP,
 };
-use crate::data::edit::Edit;
 use crate::io::write_json;
 use crate::viz::{self, recording::Recording};
 
@@ -38,13 +37,9 @@ pub struct CounterfactualArgs {
 
 /// Runs `vcdn counterfactual`.
 pub fn run(args: CounterfactualArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.inspect.steps > 0, "--steps must be at least 1");
-    let ins = args.inspect.prepare()?;
-    let edits: Vec<Edit> = args
-        .edits
-        .iter()
-        .map(|e| Edit::parse(e, ins.nodes()))
-        .collect::<Result<_, _>>()?;
+    let models = args.inspect.models()?;
+    let edits = parse_edits(&args.edits, &models)?;
+    let ins = args.inspect.inspect(models, true)?;
     let factual = ins.branch("factual", &ins.inferred_graph(), None)?;
     let counterfactual = ins.counterfactual("counterfactual", &edits)?;
     let sink = args.recording.sink(None);

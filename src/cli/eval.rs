@@ -9,7 +9,7 @@ use candle_core::Device;
 use clap::Args;
 
 use super::common::{
-    checkpoint_or_shipped, perception_source, progress, tracks_with_progress, KeypointsFrom,
+    checkpoint_or_shipped, perception_source, progress, ranges, tracks_with_progress, KeypointsFrom,
 };
 use crate::data::dataset::{list_episodes, Dataset, EpisodeEntry};
 use crate::eval::discovery::{evaluate, markdown, DiscoveryReport, Protocol};
@@ -29,7 +29,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub data: PathBuf,
     /// Frames per episode to evaluate (from the start; default all).
-    #[arg(long)]
+    #[arg(long, value_parser = ranges::count(1, 100_000))]
     pub frames: Option<usize>,
     /// Write every number to this JSON file.
     #[arg(long, value_name = "OUT.json")]

@@ -7,8 +7,10 @@ use std::path::PathBuf;
 use anyhow::Context as _;
 use clap::{Args, Subcommand};
 
-use super::common::{checkpoint_or_shipped, parse_range, InspectArgs, SourceArgs, EDIT_HELP};
-use crate::data::edit::Edit;
+use super::common::{
+    checkpoint_or_shipped, parse_edits, parse_range, ranges, require_baseline, InspectArgs,
+    SourceArgs, EDIT_HELP,
+};
 use crate::model::checkpoint::load_perception;
 use crate::viz::figure::curves::CurvesFigure;
 use crate::viz::figure::inspection::{
@@ -46,13 +48,13 @@ pub struct OutputArgs {
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
     /// Device pixels per logical pixel for PNG and GIF (2 for print, like a higher dpi).
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = 2.0, value_parser = ranges::number(0.25, 8.0))]
     pub scale: f64,
     /// Frames per second of a GIF.
-    #[arg(long, default_value_t = 8.0)]
+    #[arg(long, default_value_t = 8.0, value_parser = ranges::number(0.5, 60.0))]
     pub fps: f64,
     /// Side of one image cell, in logical pixels.
-    #[arg(long, default_value_t = 128.0)]
+    #[arg(long, default_value_t = 128.0, value_parser = ranges::number(32.0, 1024.0))]
     pub cell: f64,
 }
 
@@ -90,7 +92,7 @@ pub struct KeypointsFigureArgs {
     #[arg(long, value_delimiter = ',', value_name = "T,T,...")]
     pub frames: Vec<usize>,
     /// Frame the reconstructions are made from (the Transporter's source frame).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = ranges::count(0, 100_000))]
     pub reference: usize,
     /// Frames of the GIF, `A..B` (default: the first 60).
     #[arg(long, value_name = "A..B")]
@@ -161,22 +163,21 @@ pub fn run(args: FigureArgs) -> anyhow::Result<()> {
         }
         FigureKind::Dynamics(a) => {
             Format::from_path(&a.output.out)?;
-            anyhow::ensure!(a.inspect.steps > 0, "--steps must be at least 1");
-            let ins = a.inspect.prepare()?;
-            let steps = rollout_steps(&a.at, ins.steps)?;
+            let models = a.inspect.models()?;
+            if a.baseline {
+                require_baseline(&models)?;
+            }
+            let steps = rollout_steps(&a.at, a.inspect.steps)?;
+            let ins = a.inspect.inspect(models, true)?;
             let fig = dynamics_figure(&ins, steps, a.baseline, a.output.cell)?;
             a.output.write(&fig)
         }
         FigureKind::Counterfactual(a) => {
             Format::from_path(&a.output.out)?;
-            anyhow::ensure!(a.inspect.steps > 0, "--steps must be at least 1");
-            let ins = a.inspect.prepare()?;
-            let edits: Vec<Edit> = a
-                .edits
-                .iter()
-                .map(|e| Edit::parse(e, ins.nodes()))
-                .collect::<Result<_, _>>()?;
-            let steps = rollout_steps(&a.at, ins.steps)?;
+            let models = a.inspect.models()?;
+            let edits = parse_edits(&a.edits, &models)?;
+            let steps = rollout_steps(&a.at, a.inspect.steps)?;
+            let ins = a.inspect.inspect(models, true)?;
             let fig =
                 counterfactual_figure(&ins, &edits, &a.edits.join(", "), steps, a.output.cell)?;
             a.output.write(&fig)

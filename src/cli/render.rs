@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use super::common::ranges;
 use clap::Args;
 
 use crate::data::episode::Episode;
@@ -19,7 +20,7 @@ pub struct RenderArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Frame size in pixels (square).
-    #[arg(long, default_value_t = 110)]
+    #[arg(long, default_value_t = 110, value_parser = ranges::frame_size())]
     pub size: u32,
     /// Replace an existing output folder once the new one is complete.
     #[arg(long)]

@@ -6,7 +6,9 @@ use std::path::PathBuf;
 
 use clap::Args;
 
-use super::common::{print_errors, print_graph, report_saved, InspectArgs, RecordingArgs};
+use super::common::{
+    print_errors, print_graph, report_saved, require_baseline, InspectArgs, RecordingArgs,
+};
 use crate::io::write_json;
 use crate::viz::{self, recording::Recording};
 
@@ -29,8 +31,11 @@ pub struct RolloutArgs {
 
 /// Runs `vcdn rollout`.
 pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.inspect.steps > 0, "--steps must be at least 1");
-    let ins = args.inspect.prepare()?;
+    let models = args.inspect.models()?;
+    if args.baseline {
+        require_baseline(&models)?;
+    }
+    let ins = args.inspect.inspect(models, true)?;
     let sink = args.recording.sink(None);
     let rec = match &sink {
         Some(sink) => Some(Recording::open(sink, "rollout", viz::blueprint::rollout())?),
@@ -58,20 +63,20 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     print_graph(&branches[0].graph);
     print_errors(&branches.iter().collect::<Vec<_>>());
     if let Some(path) = &args.json {
-        write_json(
-            path,
-            &serde_json::json!({
-                "source": ins.source.name,
-                "checkpoint": ins.models.checkpoint.label(),
-                "observed": [ins.observe.start, ins.observe.end],
-                "history": [ins.history.start, ins.history.end],
-                "steps": ins.steps,
-                "keypoints": ins.track.keypoints,
-                "inferred_graph": branches[0].graph,
-                "true_graph": ins.source.ball_truth().map(|(e, _)| e.relations.clone()),
-                "branches": branches,
-            }),
-        )?;
+        let mut json = serde_json::json!({
+            "source": ins.source.name,
+            "checkpoint": ins.models.checkpoint.label(),
+            "observed": [ins.observe.start, ins.observe.end],
+            "history": [ins.history.start, ins.history.end],
+            "steps": ins.steps,
+            "keypoints": ins.track.keypoints,
+            "inferred_graph": branches[0].graph,
+            "branches": branches,
+        });
+        if let Some((episode, _)) = ins.source.ball_truth() {
+            json["true_graph"] = serde_json::json!(episode.relations);
+        }
+        write_json(path, &json)?;
     }
     if let Some(rec) = rec {
         rec.finish()?;

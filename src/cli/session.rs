@@ -22,9 +22,14 @@ pub struct SessionArgs {
     /// The checkpoint, source, observed frames, history and rollout length of the session.
     #[command(flatten)]
     pub inspect: InspectArgs,
-    /// Read commands from this file (one per line) instead of the terminal or a pipe.
+    /// Read commands from this file (one per line) instead of the terminal or a pipe; the
+    /// session stops at the first command that fails (exit code 1).
     #[arg(long, value_name = "FILE")]
     pub script: Option<PathBuf>,
+    /// With --script: run every command even after one fails (the exit code is still 1 if
+    /// any failed).
+    #[arg(long, requires = "script")]
+    pub keep_going: bool,
     /// Where to send the Rerun recording of the observation and every re-rolled branch (none by
     /// default).
     #[command(flatten)]
@@ -161,13 +166,13 @@ impl Repl {
         Ok(())
     }
 
-    /// Runs `line`, printing its error; true when the session should end.
-    fn run_line(&mut self, line: &str) -> Flow {
+    /// Runs `line`, printing its error; what the loop does next, and whether it failed.
+    fn run_line(&mut self, line: &str) -> (Flow, bool) {
         match self.execute(line) {
-            Ok(flow) => flow,
+            Ok(flow) => (flow, false),
             Err(e) => {
                 println!("error: {e:#}");
-                Flow::Continue
+                (Flow::Continue, true)
             }
         }
     }
@@ -175,7 +180,14 @@ impl Repl {
 
 /// Runs `vcdn session`.
 pub fn run(args: SessionArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.inspect.steps > 0, "--steps must be at least 1");
+    // A script is read before any work, so that a missing one fails at once.
+    let script = match &args.script {
+        Some(path) => Some(
+            std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read the script {}", path.display()))?,
+        ),
+        None => None,
+    };
     let ins = args.inspect.prepare()?;
     let rec = match args.recording.sink(None) {
         Some(sink) => {
@@ -195,14 +207,14 @@ pub fn run(args: SessionArgs) -> anyhow::Result<()> {
         s.ins.source.name, s.ins.observe.start, s.ins.observe.end
     );
     print_graph(&s.ins.pairs_of(&s.base));
-    match &args.script {
-        Some(path) => {
-            let file = std::fs::File::open(path)
-                .with_context(|| format!("cannot read {}", path.display()))?;
-            for line in std::io::BufReader::new(file).lines() {
-                let line = line?;
+    let mut failed = 0usize;
+    match &script {
+        Some(text) => {
+            for line in text.lines() {
                 println!("> {line}");
-                if repl.run_line(&line) == Flow::Quit {
+                let (flow, bad) = repl.run_line(line);
+                failed += bad as usize;
+                if flow == Flow::Quit || (bad && !args.keep_going) {
                     break;
                 }
             }
@@ -213,7 +225,7 @@ pub fn run(args: SessionArgs) -> anyhow::Result<()> {
                 match editor.readline("vcdn> ") {
                     Ok(line) => {
                         let _ = editor.add_history_entry(line.as_str());
-                        if repl.run_line(&line) == Flow::Quit {
+                        if repl.run_line(&line).0 == Flow::Quit {
                             break;
                         }
                     }
@@ -229,7 +241,7 @@ pub fn run(args: SessionArgs) -> anyhow::Result<()> {
             for line in std::io::stdin().lock().lines() {
                 let line = line?;
                 println!("> {line}");
-                if repl.run_line(&line) == Flow::Quit {
+                if repl.run_line(&line).0 == Flow::Quit {
                     break;
                 }
             }
@@ -237,6 +249,12 @@ pub fn run(args: SessionArgs) -> anyhow::Result<()> {
     }
     if let Some(r) = repl.rec {
         r.finish()?;
+    }
+    if failed > 0 {
+        anyhow::bail!(
+            "{failed} command{} of the script failed",
+            if failed == 1 { "" } else { "s" }
+        );
     }
     Ok(())
 }

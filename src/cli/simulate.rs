@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context as _};
 use clap::Args;
 
-use super::common::{progress, RecordingArgs};
+use super::common::{progress, ranges, RecordingArgs};
 use crate::data::cloth::GarmentKind;
 use crate::data::episode::Episode;
 use crate::sim::cloth::ClothConfig;
@@ -22,20 +22,20 @@ pub struct SimulateArgs {
     #[arg(long, default_value = "ball")]
     pub env: String,
     /// Number of episodes.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = ranges::count(1, crate::sim::generate::MAX_EPISODES as u64))]
     pub episodes: usize,
     /// Frames per episode (default: 500 for ball, 300 for cloth, as the reference).
-    #[arg(long)]
+    #[arg(long, value_parser = ranges::count(1, crate::sim::multibody::MAX_FRAMES as u64))]
     pub frames: Option<usize>,
     /// Balls per episode.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, value_parser = ranges::count(2, crate::sim::multibody::MAX_BALLS as u64))]
     pub balls: usize,
     /// Dataset seed; the same arguments and seed give byte-identical files.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Frame size in pixels (square; default 110 for ball, the reference's, and 64 for
     /// cloth, the model's input).
-    #[arg(long)]
+    #[arg(long, value_parser = ranges::frame_size())]
     pub size: Option<u32>,
     /// Cloth: garments to draw from, comma-separated.
     #[arg(
@@ -46,7 +46,7 @@ pub struct SimulateArgs {
     )]
     pub garments: Vec<GarmentKind>,
     /// Cloth: a new control point is dragged every this many frames.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, value_parser = ranges::count(1, 1000))]
     pub drag_every: usize,
     /// Output folder (must be absent or empty, unless --overwrite).
     #[arg(long)]
@@ -62,13 +62,13 @@ pub struct SimulateArgs {
     )]
     pub relation_probs: String,
     /// Spring stiffness.
-    #[arg(long, default_value_t = 20.0)]
+    #[arg(long, default_value_t = 20.0, value_parser = ranges::positive(1e4))]
     pub stiffness: f64,
     /// Range of spring rest lengths, comma-separated (world units).
     #[arg(long, value_name = "MIN,MAX", default_value = "10,120")]
     pub rest_range: String,
     /// A rod keeps its pair within its initial distance +- this slack (world units).
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = 5.0, value_parser = ranges::number(0.0, crate::data::relation::MAX_LENGTH))]
     pub rod_slack: f64,
     /// Which balls receive the random force: first (ball 0, as the reference's released data), all, none.
     #[arg(long, value_enum, default_value_t = Actuated::First)]
@@ -77,13 +77,13 @@ pub struct SimulateArgs {
     #[arg(long)]
     pub no_boundary: bool,
     /// Fraction of episodes held out into OUT/valid (the rest into OUT/train); 0 writes a flat folder.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = ranges::number(0.0, 0.99))]
     pub valid_fraction: f64,
     /// Worker threads (default: all cores).
-    #[arg(long)]
+    #[arg(long, value_parser = ranges::count(1, 1024))]
     pub threads: Option<usize>,
     /// Which episode a recording (--save/--spawn/--connect) shows.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = ranges::count(0, crate::sim::generate::MAX_EPISODES as u64))]
     pub record_episode: usize,
     /// Where to send a Rerun recording of episode --record-episode (Multi-Body only; none by
     /// default).

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use clap::Args;
 
-use super::common::RecordingArgs;
+use super::common::{ranges, RecordingArgs};
 use crate::data::episode::{self, Episode};
 use crate::data::video;
 use crate::io::encode_png;
@@ -20,7 +20,7 @@ pub struct ViewArgs {
     #[arg(long)]
     pub episode: PathBuf,
     /// Size of rendered frames when the episode has no frame folder.
-    #[arg(long, default_value_t = 110)]
+    #[arg(long, default_value_t = 110, value_parser = ranges::frame_size())]
     pub size: u32,
     /// Where to send the recording (default: spawn a Rerun viewer).
     #[command(flatten)]

@@ -10,7 +10,7 @@
 //! relation, a parameter a relation does not take, or a malformed number is an error naming
 //! the problem.
 
-use crate::data::relation::RelationKind;
+use crate::data::relation::{RelationKind, MAX_LENGTH};
 use crate::error::{Error, Result};
 
 /// One edit.
@@ -84,9 +84,9 @@ impl Edit {
                     .trim()
                     .parse()
                     .map_err(|_| bad(format!("'{value}' is not a number")))?;
-                if !(v.is_finite() && v > 0.0) {
+                if !(v.is_finite() && v > 0.0 && v <= MAX_LENGTH) {
                     return Err(bad(format!(
-                        "{expected} must be a positive length, got {v}"
+                        "{expected} must be a length in (0, {MAX_LENGTH}] world units (the frame spans 160), got {v}"
                     )));
                 }
                 Some(v)
@@ -161,7 +161,8 @@ mod tests {
             ("13=spring", "not a pair"),
             ("1-3", "expected I-J=RELATION"),
             ("x-3=rod", "not a keypoint number"),
-            ("1-3=rod:length=-2", "positive"),
+            ("1-3=rod:length=-2", "a length in (0, 320]"),
+            ("1-3=rod:length=1000", "a length in (0, 320]"),
         ] {
             let e = Edit::parse(spec, 5).unwrap_err().to_string();
             assert!(e.contains(needle), "{spec}: {e}");

@@ -93,26 +93,36 @@ impl Episode {
                 self.actions[t].len()
             ));
         }
-        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        // Finite, and within what a physical episode can hold: positions within 10,000 world
+        // units of the centre (the view spans +-80), speeds and forces below 10^6.
+        let finite = |v: &[f64]| {
+            v.iter().enumerate().all(|(k, x)| {
+                x.is_finite() && x.abs() <= if k < 2 && v.len() == 4 { 1e4 } else { 1e6 }
+            })
+        };
         if let Some(t) = self
             .states
             .iter()
             .position(|s| !s.iter().all(|v| finite(v)))
         {
-            return fail(format!("frame {t} holds a non-finite state"));
+            return fail(format!(
+                "frame {t} holds a non-finite or out-of-range state (positions within 10000, speeds below 1e6)"
+            ));
         }
         if let Some(t) = self
             .actions
             .iter()
             .position(|s| !s.iter().all(|v| finite(v)))
         {
-            return fail(format!("action frame {t} holds a non-finite value"));
+            return fail(format!(
+                "action frame {t} holds a non-finite or out-of-range force (below 1e6)"
+            ));
         }
-        if !(self.dt_secs.is_finite() && self.dt_secs > 0.0) {
-            return fail(format!("dt_secs must be positive, got {}", self.dt_secs));
+        if !(self.dt_secs.is_finite() && self.dt_secs > 0.0 && self.dt_secs <= 1.0) {
+            return fail(format!("dt_secs must be in (0, 1], got {}", self.dt_secs));
         }
-        if !(self.radius.is_finite() && self.radius > 0.0) {
-            return fail(format!("radius must be positive, got {}", self.radius));
+        if !(self.radius.is_finite() && self.radius > 0.0 && self.radius <= 100.0) {
+            return fail(format!("radius must be in (0, 100], got {}", self.radius));
         }
         relation::validate(&self.relations, n).or_else(|e| fail(e.to_string()))
     }

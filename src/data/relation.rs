@@ -72,6 +72,10 @@ impl std::fmt::Display for RelationKind {
     }
 }
 
+/// The longest length (world units) a spring's rest length, a rod or an edit may have: twice
+/// the span of the frame (160).
+pub const MAX_LENGTH: f64 = 320.0;
+
 /// One unordered pair `(i, j)`, `i > j`, and what connects it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Relation {
@@ -145,9 +149,10 @@ pub fn validate(relations: &[Relation], num_balls: usize) -> Result<()> {
                 rel.i, rel.j
             )));
         }
-        if !rel.param.is_finite() {
+        if !(rel.param.is_finite() && (0.0..=1e4).contains(&rel.param)) {
             return Err(Error::invalid(format!(
-                "relation ({i}, {j}) has a non-finite parameter"
+                "relation ({i}, {j}) has a parameter of {} (a length in [0, 10000] is expected)",
+                rel.param
             )));
         }
     }

@@ -29,6 +29,10 @@ pub enum VideoKind {
     Ffmpeg,
 }
 
+/// The frame sides vcdn renders and reads (pixels): below 8 a ball is a speck, above 4096 an
+/// episode of a few hundred frames no longer fits in memory.
+pub const FRAME_SIDES: std::ops::RangeInclusive<u32> = 8..=4096;
+
 /// A decoded video: frames in order, all of one size.
 #[derive(Debug, Clone)]
 pub struct Video {
@@ -87,6 +91,18 @@ impl Video {
             return Err(Error::format(&self.path, "video holds no frames"));
         };
         let size = first.dimensions();
+        if !FRAME_SIDES.contains(&size.0) || !FRAME_SIDES.contains(&size.1) {
+            return Err(Error::format(
+                &self.path,
+                format!(
+                    "frames are {}x{}; vcdn reads frames of {} to {} pixels a side",
+                    size.0,
+                    size.1,
+                    FRAME_SIDES.start(),
+                    FRAME_SIDES.end()
+                ),
+            ));
+        }
         if let Some(k) = self.frames.iter().position(|f| f.dimensions() != size) {
             let (w, h) = self.frames[k].dimensions();
             return Err(Error::format(
@@ -106,6 +122,11 @@ impl Video {
         if files.is_empty() {
             return Err(Error::format(dir, "folder holds no PNG or JPEG frames"));
         }
+        let (w, h) = load_image(&files[0])?.dimensions();
+        crate::io::check_memory(
+            files.len() as f64 * w as f64 * h as f64 * 3.0,
+            &format!("decoding the {} frames of {}", files.len(), dir.display()),
+        )?;
         let frames = files
             .par_iter()
             .map(|f| load_image(f))

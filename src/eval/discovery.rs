@@ -14,7 +14,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::data::relation::RelationKind;
+use crate::data::relation::{self, RelationKind};
 use crate::error::{Error, Result};
 use crate::model::discovery::{infer_graphs, CausalModel, InferredGraph};
 use crate::model::dynamics::EdgeGraph;
@@ -72,8 +72,39 @@ pub struct Correlation {
     /// Pairs of that kind over all episodes (both keypoints on a ball).
     pub pairs: usize,
     /// |Pearson correlation| between the inferred parameter (model units) and the true one (world
-    /// units) over those pairs; NaN with fewer than 3 pairs or no variance.
+    /// units) over those pairs (a kind without two distinct pairs is left out of the report).
     pub abs_pearson: f64,
+}
+
+/// One episode's edge accuracy at one number of observed frames.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeAccuracy {
+    /// Frames observed (from frame 0).
+    pub observed_frames: usize,
+    /// Fraction of the scored pairs whose inferred relation is the true one.
+    pub accuracy: f64,
+}
+
+/// One unordered keypoint pair of an episode, at `graph_frames`.
+#[derive(Debug, Clone, Serialize)]
+pub struct PairResult {
+    /// The pair's keypoints, `i > j`.
+    pub i: usize,
+    /// See `i`.
+    pub j: usize,
+    /// The inferred relation.
+    pub inferred: RelationKind,
+    /// The inferred edge parameter (model units).
+    pub param: f32,
+    /// The probability of each learned edge type (type `k` is the evaluation's
+    /// `relation_names[k]`).
+    pub probabilities: Vec<f32>,
+    /// The true relation, where both keypoints follow a ball.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub truth: Option<RelationKind>,
+    /// The true parameter (world units: rest length or rod length; 0 for none), where known.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub true_param: Option<f64>,
 }
 
 /// Per-episode numbers.
@@ -84,20 +115,13 @@ pub struct EpisodeResult {
     /// Keypoint-to-ball mean squared error of the episode's matching (normalised coordinates; 0 for
     /// ground-truth keypoints).
     pub keypoint_mse: f64,
-    /// Edge accuracy at each entry of `Protocol::observed` (None when too short).
-    pub edge_accuracy: Vec<Option<f64>>,
-    /// Inferred kind per pair at `graph_frames` (reference pair order).
-    pub inferred: Vec<RelationKind>,
-    /// True kind per pair (None where a keypoint follows no ball).
-    pub truth: Vec<Option<RelationKind>>,
-    /// Inferred edge parameter per pair at `graph_frames` (model units).
-    pub params: Vec<f32>,
-    /// Probability of each learned edge type per pair at `graph_frames` (type `k` is the
-    /// evaluation's `relation_names[k]`).
-    pub probabilities: Vec<Vec<f32>>,
-    /// True parameter per pair (world units: rest length or rod length; 0 for none).
-    pub true_params: Vec<Option<f64>>,
+    /// Edge accuracy at each entry of `Protocol::observed` the episode is long enough for and
+    /// has scored pairs at.
+    pub edge_accuracy: Vec<EpisodeAccuracy>,
+    /// Every pair at `graph_frames` (reference pair order).
+    pub pairs: Vec<PairResult>,
     /// Final-step rollout error of the model, when the episode is long enough.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub rollout_final_error: Option<f64>,
 }
 
@@ -120,6 +144,7 @@ pub struct DiscoveryReport {
     /// Mean over episodes of the per-step error, model.
     pub rollout_model: Vec<f64>,
     /// Same for the baseline, when one is given.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub rollout_baseline: Option<Vec<f64>>,
     /// Episodes long enough for the rollout (`graph_frames + history + steps` frames), over which
     /// the rollout curves are averaged.
@@ -166,19 +191,12 @@ pub fn evaluate(
     };
     let mut per_episode: Vec<EpisodeResult> = tracks
         .iter()
-        .map(|t| {
-            let truth = t.truth.as_ref().expect("checked");
-            EpisodeResult {
-                episode: t.name.clone(),
-                keypoint_mse: truth.keypoint_mse,
-                edge_accuracy: Vec::new(),
-                inferred: Vec::new(),
-                truth: truth.pairs.iter().map(|x| x.map(|(k, _)| k)).collect(),
-                params: Vec::new(),
-                probabilities: Vec::new(),
-                true_params: truth.pairs.iter().map(|x| x.map(|(_, v)| v)).collect(),
-                rollout_final_error: None,
-            }
+        .map(|t| EpisodeResult {
+            episode: t.name.clone(),
+            keypoint_mse: t.truth.as_ref().expect("checked").keypoint_mse,
+            edge_accuracy: Vec::new(),
+            pairs: Vec::new(),
+            rollout_final_error: None,
         })
         .collect();
     let mut curve = Vec::new();
@@ -196,8 +214,11 @@ pub fn evaluate(
                 .and_then(|k| accuracy(&graphs[k], &tracks[i]));
             if let Some(a) = a {
                 accs.push(a);
+                ep.edge_accuracy.push(EpisodeAccuracy {
+                    observed_frames: obs,
+                    accuracy: a,
+                });
             }
-            ep.edge_accuracy.push(a);
         }
         if !accs.is_empty() {
             let [q1, median, q3] = quartiles(&accs);
@@ -225,10 +246,20 @@ pub fn evaluate(
         }
         graphs.push(infer_graphs(model, &[t], 0, len, device)?.remove(0));
     }
-    for (ep, g) in per_episode.iter_mut().zip(&graphs) {
-        ep.inferred = g.types.iter().map(|&k| names[k]).collect();
-        ep.params = g.params.clone();
-        ep.probabilities = g.probs.clone();
+    for ((ep, g), t) in per_episode.iter_mut().zip(&graphs).zip(tracks) {
+        let truth = &t.truth.as_ref().expect("checked").pairs;
+        ep.pairs = relation::pairs(nodes)
+            .enumerate()
+            .map(|(p, (i, j))| PairResult {
+                i,
+                j,
+                inferred: names[g.types[p]],
+                param: g.params[p],
+                probabilities: g.probs[p].clone(),
+                truth: truth[p].map(|(k, _)| k),
+                true_param: truth[p].map(|(_, v)| v),
+            })
+            .collect();
     }
     for kind in [RelationKind::Spring, RelationKind::Rod] {
         let (mut x, mut y) = (Vec::new(), Vec::new());
@@ -242,11 +273,14 @@ pub fn evaluate(
                 }
             }
         }
-        correlation.push(Correlation {
-            kind,
-            pairs: x.len(),
-            abs_pearson: abs_pearson(&x, &y),
-        });
+        let r = abs_pearson(&x, &y);
+        if r.is_finite() {
+            correlation.push(Correlation {
+                kind,
+                pairs: x.len(),
+                abs_pearson: r,
+            });
+        }
     }
     // Rollouts.
     // The history window is `G..G + history`; a model that needs fewer frames reads the last

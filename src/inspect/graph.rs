@@ -24,7 +24,9 @@ pub struct NamedPair {
     /// The model's edge parameter.
     pub param: f32,
     /// The parameter in world units (rest length of a spring, length of a rod), through the
-    /// calibration fitted on the training data; None for "none" or without a calibration.
+    /// calibration fitted on the training data; None (left out of JSON) for "none" or without a
+    /// calibration.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub param_world: Option<f64>,
 }
 

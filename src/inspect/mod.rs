@@ -343,16 +343,19 @@ impl Inspection {
         )
     }
 
-    /// Rolls the dynamics out under `graph` from the history window.
+    /// Rolls the dynamics out under `graph` from the history window; a rollout that leaves
+    /// the finite numbers (an edit far outside what the model was trained on) is an error.
     pub fn roll(&self, graph: &PairGraph) -> Result<Rollout> {
-        rollout_track(
+        let rollout = rollout_track(
             &self.models.causal.model,
             &self.track,
             self.history.start,
             self.steps,
             graph,
             &self.device,
-        )
+        )?;
+        check_finite(&rollout)?;
+        Ok(rollout)
     }
 
     /// The true position of every keypoint over the frames of `rollout`, where known: the
@@ -554,6 +557,7 @@ impl Inspection {
             &prior_graph,
             &self.device,
         )?;
+        check_finite(&rollout)?;
         let truth = self.truth(&rollout, None);
         Ok(Branch {
             name: "baseline".into(),
@@ -607,6 +611,28 @@ pub fn track_of(source: &Source, keypoints: Vec<Vec<[f32; 2]>>, k: usize) -> Res
         Some(Truth::Cloth(c)) => Track::cloth_detected(source.name.clone(), keypoints, c),
         None => Track::from_keypoints(source.name.clone(), keypoints),
     })
+}
+
+/// An error naming the first step of `rollout` whose prediction is not finite.
+fn check_finite(rollout: &Rollout) -> Result<()> {
+    let bad = rollout
+        .means
+        .iter()
+        .zip(&rollout.cholesky)
+        .position(|(m, c)| {
+            m.iter()
+                .flatten()
+                .chain(c.iter().flatten())
+                .any(|v| !v.is_finite())
+        });
+    match bad {
+        Some(s) => Err(Error::invalid(format!(
+            "the rollout diverged at step {} (frame {}): the predicted positions are not finite numbers",
+            s + 1,
+            rollout.first_frame + s
+        ))),
+        None => Ok(()),
+    }
 }
 
 /// Mean squared error per step of `rollout` against `truth` (empty without truth).

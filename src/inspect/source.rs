@@ -125,6 +125,22 @@ impl Source {
 
     /// A fresh episode.
     pub fn simulate(spec: &SimulationSpec) -> Result<Self> {
+        let sides = crate::data::video::FRAME_SIDES;
+        if !sides.contains(&spec.size) {
+            return Err(Error::invalid(format!(
+                "frames of {} pixels: give a size from {} to {}",
+                spec.size,
+                sides.start(),
+                sides.end()
+            )));
+        }
+        crate::io::check_memory(
+            spec.frames as f64 * (spec.size as f64).powi(2) * 3.0,
+            &format!(
+                "{} frames of {}x{} pixels",
+                spec.frames, spec.size, spec.size
+            ),
+        )?;
         match spec.world {
             World::Cloth => {
                 let config = ClothConfig {

@@ -230,6 +230,40 @@ pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<Safetensors> {
     Ok((tensors, metadata))
 }
 
+/// Checks that every weight of `tensors` (read from `path`) is f32 and finite, naming the first
+/// that is not. PyTorch's integer BatchNorm counters (`*.num_batches_tracked`) are not weights
+/// and are skipped.
+pub fn check_weights(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
+    let mut names: Vec<&String> = tensors.keys().collect();
+    names.sort();
+    for name in names {
+        if name.ends_with("num_batches_tracked") {
+            continue;
+        }
+        let t = &tensors[name];
+        if t.dtype() != DType::F32 {
+            return Err(Error::format(
+                path,
+                format!(
+                    "tensor {name} is stored as {:?}; vcdn reads f32 weights",
+                    t.dtype()
+                ),
+            ));
+        }
+        let values: Vec<f32> = t
+            .flatten_all()
+            .and_then(|v| v.to_vec1())
+            .map_err(|e| Error::format(path, crate::error::candle_message(&e)))?;
+        if let Some(bad) = values.iter().find(|v| !v.is_finite()) {
+            return Err(Error::format(
+                path,
+                format!("tensor {name} holds a non-finite value ({bad})"),
+            ));
+        }
+    }
+    Ok(())
+}
+
 fn dim(tensors: &HashMap<String, Tensor>, path: &Path, name: &str, axis: usize) -> Result<usize> {
     let t = tensors
         .get(name)
@@ -347,9 +381,13 @@ pub fn load_perception(checkpoint: &Checkpoint, device: &Device) -> Result<Loade
         )
     })?;
     let (tensors, metadata) = parse_safetensors(&bytes, &weights)?;
+    check_weights(&tensors, &weights)?;
     let mut config = infer_config(&tensors, &metadata, &weights)?;
     if let Some(section) = CheckpointConfig::read_from(checkpoint)?.perception {
         let a = section.architecture;
+        a.validate().map_err(|m| {
+            Error::format(checkpoint.path_of(CONFIG_FILE), format!("perception: {m}"))
+        })?;
         if (a.num_keypoints, a.nf) != (config.num_keypoints, config.nf) {
             return Err(Error::format(
                 checkpoint.path_of(CONFIG_FILE),
@@ -363,7 +401,7 @@ pub fn load_perception(checkpoint: &Checkpoint, device: &Device) -> Result<Loade
     }
     let tensors: HashMap<String, Tensor> = tensors
         .into_iter()
-        .filter(|(_, t)| t.dtype() == DType::F32)
+        .filter(|(name, _)| !name.ends_with("num_batches_tracked"))
         .map(|(k, t)| (k, t.to_device(device).unwrap_or(t)))
         .collect();
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);

@@ -9,7 +9,9 @@ use candle_nn::VarBuilder;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{parse_safetensors, Checkpoint, CheckpointConfig, CONFIG_FILE};
+use super::checkpoint::{
+    check_weights, parse_safetensors, Checkpoint, CheckpointConfig, CONFIG_FILE,
+};
 use super::dynamics::{hard_types, DynamicsConfig, DynamicsModule, EdgeGraph, RelationForm};
 use super::graph::{one_hot, Topology};
 use super::inference::{EdgePosterior, InferenceConfig, InferenceModule};
@@ -112,17 +114,42 @@ impl CausalConfig {
                 self.prior.len()
             ));
         }
-        if i.edge_types < 2 || i.hidden == 0 || d.hidden == 0 || i.kernel < 1 {
-            return Err("edge types must be at least 2 and sizes positive".into());
+        if !(2..=3).contains(&i.edge_types)
+            || !(1..=1024).contains(&i.hidden)
+            || !(1..=1024).contains(&d.hidden)
+            || !(1..=15).contains(&i.kernel)
+            || i.temporal_layers > 8
+            || i.steps > 8
+            || d.steps > 8
+        {
+            return Err(format!(
+                "sizes out of range: 2 or 3 edge types, widths 1..=1024, kernel 1..=15, at most 8 layers or steps (got {i:?}, {d:?})"
+            ));
         }
-        if d.history < 2 {
-            return Err("the dynamics history must be at least 2 frames".into());
+        if !(2..=50).contains(&d.history) {
+            return Err(format!(
+                "the dynamics history must be 2 to 50 frames, got {}",
+                d.history
+            ));
+        }
+        if i.smoothing > 50 || i.param_offset.is_some_and(|o| !(o.is_finite() && o >= 0.0)) {
+            return Err(format!(
+                "smoothing must be at most 50 frames and the parameter offset a length >= 0, got {} and {:?}",
+                i.smoothing, i.param_offset
+            ));
+        }
+        if !(d.log_std_max.is_finite() && self.temperature.is_finite() && self.temperature > 0.0) {
+            return Err(format!(
+                "log_std_max and the temperature must be finite (the temperature positive), got {} and {}",
+                d.log_std_max, self.temperature
+            ));
         }
         if let Some(r) = &self.refine {
             r.validate()?;
         }
         let sum: f64 = self.prior.iter().sum();
-        if (sum - 1.0).abs() > 1e-6 || self.prior.iter().any(|&p| p <= 0.0) {
+        let finite = sum.is_finite() && self.prior.iter().all(|p| p.is_finite());
+        if !finite || (sum - 1.0).abs() > 1e-6 || self.prior.iter().any(|&p| p <= 0.0) {
             return Err(format!(
                 "the prior must be positive and sum to 1, got {:?}",
                 self.prior
@@ -340,7 +367,14 @@ pub fn load_causal(
             variant.file()
         ))
     })?;
+    section.architecture.validate().map_err(|m| {
+        Error::format(
+            checkpoint.path_of(CONFIG_FILE),
+            format!("{}: {m}", variant.section()),
+        )
+    })?;
     let (tensors, _) = parse_safetensors(&bytes, &weights)?;
+    check_weights(&tensors, &weights)?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
     let model = CausalModel::new(section.architecture.clone(), variant, vb).map_err(|e| {
         Error::format(

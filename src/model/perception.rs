@@ -68,24 +68,34 @@ impl PerceptionConfig {
 
     /// Checks the configuration.
     pub fn validate(&self) -> std::result::Result<(), String> {
-        if self.num_keypoints == 0 || self.nf == 0 {
+        if !(1..=MAX_KEYPOINTS).contains(&self.num_keypoints) || !(1..=MAX_NF).contains(&self.nf) {
             return Err(format!(
-                "num_keypoints and nf must be positive, got {} and {}",
+                "num_keypoints must be 1..={MAX_KEYPOINTS} and nf 1..={MAX_NF}, got {} and {}",
                 self.num_keypoints, self.nf
             ));
         }
-        if self.image_size < 8 || !self.image_size.is_multiple_of(4) {
+        if !(8..=MAX_IMAGE_SIZE).contains(&self.image_size) || !self.image_size.is_multiple_of(4) {
             return Err(format!(
-                "image_size must be a multiple of 4 and at least 8, got {}",
+                "image_size must be a multiple of 4 from 8 to {MAX_IMAGE_SIZE}, got {}",
                 self.image_size
             ));
         }
-        if !(self.inv_std.is_finite() && self.inv_std > 0.0) {
-            return Err(format!("inv_std must be positive, got {}", self.inv_std));
+        if !(self.inv_std.is_finite() && self.inv_std > 0.0 && self.inv_std <= 1000.0) {
+            return Err(format!(
+                "inv_std must be a number in (0, 1000], got {}",
+                self.inv_std
+            ));
         }
         Ok(())
     }
 }
+
+/// The most keypoints a perception model may have.
+pub const MAX_KEYPOINTS: usize = 64;
+/// The widest base width of the CNNs.
+pub const MAX_NF: usize = 512;
+/// The largest model input (pixels per side).
+pub const MAX_IMAGE_SIZE: usize = 1024;
 
 const BN_EPS: f64 = 1e-5;
 const BN_MOMENTUM: f64 = 0.1;
@@ -594,13 +604,19 @@ impl Transporter {
         heatmaps: bool,
         device: &Device,
         on_frames: &mut dyn FnMut(usize),
-    ) -> Result<Detections> {
+    ) -> crate::Result<Detections> {
         let mut keypoints = Vec::with_capacity(frames.len());
         let mut maps = heatmaps.then(|| Vec::with_capacity(frames.len()));
         for chunk in frames.chunks(DETECT_BATCH) {
+            crate::interrupt::check()?;
             let x = preprocess(chunk, self.config.image_size, device)?;
             let (kp, prob) = self.keypoint_predictor.keypoints_and_softmax(&x, false)?;
             let kp: Vec<Vec<Vec<f32>>> = kp.to_vec3()?;
+            if kp.iter().flatten().flatten().any(|v| !v.is_finite()) {
+                return Err(crate::Error::internal(
+                    "the perception model gave non-finite keypoints",
+                ));
+            }
             keypoints.extend(
                 kp.into_iter()
                     .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect::<Vec<_>>()),

@@ -59,9 +59,13 @@ impl Default for RefineConfig {
 impl RefineConfig {
     /// Checks that the rollout, the sweep count and the stride are positive.
     pub fn validate(&self) -> std::result::Result<(), String> {
-        if self.rollout == 0 || self.sweeps == 0 || self.stride == 0 {
+        if !(1..=100).contains(&self.rollout)
+            || !(1..=100).contains(&self.sweeps)
+            || !(1..=100).contains(&self.stride)
+            || self.smoothing > 50
+        {
             return Err(format!(
-                "graph refinement needs a positive rollout, sweep count and stride, got {self:?}"
+                "graph refinement needs a rollout, sweep count and stride of 1 to 100 and a smoothing of at most 50 frames, got {self:?}"
             ));
         }
         Ok(())
@@ -206,6 +210,7 @@ pub fn refine_types(
     for _ in 0..=config.sweeps {
         let mut changed = false;
         for p in 0..pairs {
+            crate::interrupt::check()?;
             let candidates: Vec<Vec<usize>> = (0..k)
                 .map(|t| {
                     let mut c = types.clone();

@@ -337,11 +337,18 @@ pub fn load_tracks(
             })
             .collect());
     };
-    let mut key = perception.fingerprint;
+    let mut key = fnv1a(CACHE_FORMAT.as_bytes(), perception.fingerprint);
     for e in entries {
         key = fnv1a(e.path.to_string_lossy().as_bytes(), key);
     }
     let cache = cache_dir.join(format!("keypoints-{key:016x}.safetensors"));
+    // Cached detections are found by episode and by the episode's contents, so that an episode
+    // rewritten in place (e.g. `vcdn simulate --overwrite`) is detected again.
+    let names: Vec<String> = entries
+        .iter()
+        .zip(names)
+        .map(|(e, n)| Ok(format!("{n}-{:016x}", content_fingerprint(e)?)))
+        .collect::<Result<_>>()?;
     let mut cached: HashMap<String, Tensor> = if cache.exists() {
         read_safetensors(&cache).map(|(t, _)| t).unwrap_or_default()
     } else {
@@ -349,8 +356,8 @@ pub fn load_tracks(
     };
     let mut fresh = false;
     let mut tracks = Vec::with_capacity(entries.len());
-    for ((entry, episode), name) in entries.iter().zip(&episodes).zip(names) {
-        let kp: Vec<Vec<[f32; 2]>> = match cached.get(&name) {
+    for ((entry, episode), key) in entries.iter().zip(&episodes).zip(&names) {
+        let kp: Vec<Vec<[f32; 2]>> = match cached.get(key) {
             Some(t) => t
                 .to_vec3::<f32>()
                 .map_err(|e| Error::format(&cache, crate::error::candle_message(&e)))?
@@ -364,23 +371,61 @@ pub fn load_tracks(
                     .detect(&video.frames, false, device, &mut |_| ())?
                     .keypoints;
                 let t = frames_tensor(&kp, device)?.squeeze(0)?;
-                cached.insert(name.clone(), t);
+                cached.insert(key.clone(), t);
                 fresh = true;
                 kp
             }
         };
+        let name = entry.index.to_string();
         tracks.push(match episode {
             EpisodeTruth::Ball(e) => Track::detected(name, kp, e)?,
             EpisodeTruth::Cloth(e) => Track::cloth_detected(name, kp, e),
         });
         on_episode();
     }
-    if fresh {
-        std::fs::create_dir_all(cache_dir).map_err(|e| Error::io(cache_dir, e))?;
+    if fresh && writable(cache_dir) {
+        // Entries of episodes that changed since are dropped with the rewrite.
+        cached.retain(|k, _| names.contains(k));
         let meta = HashMap::from([("perception".to_string(), perception.checkpoint.label())]);
-        write_atomic(&cache, &safetensors_bytes(&cached, meta)?)?;
+        // The cache only saves time: a dataset folder that cannot take it is used without one.
+        let _ = std::fs::create_dir_all(cache_dir)
+            .map_err(|e| Error::io(cache_dir, e))
+            .and_then(|_| write_atomic(&cache, &safetensors_bytes(&cached, meta)?));
     }
     Ok(tracks)
+}
+
+/// Bumped when what the cache holds changes meaning.
+const CACHE_FORMAT: &str = "keypoints v2";
+
+/// A fingerprint of what detection reads of an episode: its ground-truth file's bytes and its
+/// frames (names, sizes and modification times).
+fn content_fingerprint(entry: &EpisodeEntry) -> Result<u64> {
+    let bytes = std::fs::read(&entry.path).map_err(|e| Error::io(&entry.path, e))?;
+    let mut h = fnv1a(&bytes, crate::model::checkpoint::FNV_OFFSET);
+    for f in crate::data::video::frame_files(&entry.frames)? {
+        let meta = std::fs::metadata(&f).map_err(|e| Error::io(&f, e))?;
+        let modified = meta
+            .modified()
+            .ok()
+            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+            .map_or(0, |d| d.as_nanos());
+        h = fnv1a(f.file_name().unwrap_or_default().as_encoded_bytes(), h);
+        h = fnv1a(&meta.len().to_le_bytes(), h);
+        h = fnv1a(&modified.to_le_bytes(), h);
+    }
+    Ok(h)
+}
+
+/// Whether `dir` (or, when it does not exist yet, the folder it would be made in) may be
+/// written: read-only data (the reference's) gets no cache.
+fn writable(dir: &Path) -> bool {
+    let probe = if dir.exists() {
+        dir
+    } else {
+        dir.parent().unwrap_or(dir)
+    };
+    std::fs::metadata(probe).is_ok_and(|m| !m.permissions().readonly())
 }
 
 #[cfg(test)]

@@ -146,8 +146,12 @@ impl ClothConfig {
     /// and drag.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::invalid(m));
-        if self.num_frames == 0 {
-            return bad("an episode needs at least 1 frame, got 0".into());
+        if !(1..=crate::sim::multibody::MAX_FRAMES).contains(&self.num_frames) {
+            return bad(format!(
+                "an episode has 1 to {} frames, got {}",
+                crate::sim::multibody::MAX_FRAMES,
+                self.num_frames
+            ));
         }
         if self.garments.is_empty() {
             return bad("at least one garment kind is needed".into());
@@ -158,8 +162,14 @@ impl ClothConfig {
                 self.spacing
             ));
         }
-        if self.drag_every == 0 || self.substeps == 0 || self.iterations == 0 {
-            return bad("drag interval, substeps and iterations must be at least 1".into());
+        if !(1..=1000).contains(&self.drag_every)
+            || !(1..=100).contains(&self.substeps)
+            || !(1..=1000).contains(&self.iterations)
+        {
+            return bad(format!(
+                "drag interval 1..=1000, substeps 1..=100 and iterations 1..=1000, got {}, {} and {}",
+                self.drag_every, self.substeps, self.iterations
+            ));
         }
         for (name, r) in [
             ("structural", self.structural_range),

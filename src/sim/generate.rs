@@ -105,14 +105,24 @@ pub fn split_indices(episodes: usize, valid_fraction: f64) -> Vec<(String, Vec<u
     ]
 }
 
+/// The most episodes one dataset may hold.
+pub const MAX_EPISODES: usize = 1_000_000;
+
 /// Checks what every environment's generation needs.
 fn validate_common(episodes: usize, size: u32, valid_fraction: f64) -> Result<()> {
     if episodes == 0 {
         return Err(Error::invalid("at least 1 episode is needed, got 0"));
     }
-    if size < 8 {
+    if !crate::data::video::FRAME_SIDES.contains(&size) {
         return Err(Error::invalid(format!(
-            "frame size must be at least 8 pixels, got {size}"
+            "frame size must be {} to {} pixels, got {size}",
+            crate::data::video::FRAME_SIDES.start(),
+            crate::data::video::FRAME_SIDES.end()
+        )));
+    }
+    if episodes > MAX_EPISODES {
+        return Err(Error::invalid(format!(
+            "at most {MAX_EPISODES} episodes, got {episodes}"
         )));
     }
     if !(0.0..1.0).contains(&valid_fraction) {

@@ -27,8 +27,13 @@ use serde::{Deserialize, Serialize};
 
 use super::forces::{ForceProcess, SoftBoundary};
 use crate::data::episode::Episode;
-use crate::data::relation::{self, Relation, RelationKind};
+use crate::data::relation::{self, Relation, RelationKind, MAX_LENGTH};
 use crate::error::{Error, Result};
+
+/// The most balls a world may hold (more do not fit 30 apart in the initial square).
+pub const MAX_BALLS: usize = 20;
+/// The longest episode (frames).
+pub const MAX_FRAMES: usize = 100_000;
 
 /// Everything that defines a Multi-Body episode distribution.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -95,17 +100,23 @@ impl MultiBodyConfig {
     /// Checks every field; the error names the offending one.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::invalid(m));
-        if self.num_balls < 2 {
+        if !(2..=MAX_BALLS).contains(&self.num_balls) {
             return bad(format!(
-                "at least 2 balls are needed, got {}",
+                "2 to {MAX_BALLS} balls are simulated, got {}",
                 self.num_balls
             ));
         }
-        if self.num_frames == 0 {
-            return bad("an episode needs at least 1 frame, got 0".into());
+        if !(1..=MAX_FRAMES).contains(&self.num_frames) {
+            return bad(format!(
+                "an episode has 1 to {MAX_FRAMES} frames, got {}",
+                self.num_frames
+            ));
         }
-        if !(self.dt_secs.is_finite() && self.dt_secs > 0.0) {
-            return bad(format!("time step must be positive, got {}", self.dt_secs));
+        if !(self.dt_secs.is_finite() && self.dt_secs > 0.0 && self.dt_secs <= 1.0) {
+            return bad(format!(
+                "time step must be in (0, 1] s, got {}",
+                self.dt_secs
+            ));
         }
         let p = self.relation_probs;
         if p.iter().any(|v| !v.is_finite() || *v < 0.0)
@@ -120,9 +131,9 @@ impl MultiBodyConfig {
             ));
         }
         let [lo, hi] = self.spring_rest_range;
-        if !(lo.is_finite() && hi.is_finite() && 0.0 < lo && lo <= hi) {
+        if !(lo.is_finite() && hi.is_finite() && 0.0 < lo && lo <= hi && hi <= MAX_LENGTH) {
             return bad(format!(
-                "spring rest length range must satisfy 0 < min <= max, got [{lo}, {hi}]"
+                "spring rest length range must satisfy 0 < min <= max <= {MAX_LENGTH}, got [{lo}, {hi}]"
             ));
         }
         for (name, v) in [
@@ -131,13 +142,21 @@ impl MultiBodyConfig {
             ("spring stiffness", self.spring_stiffness),
             ("init range", self.init_range),
         ] {
-            if !(v.is_finite() && v > 0.0) {
-                return bad(format!("{name} must be positive, got {v}"));
+            if !(v.is_finite() && v > 0.0 && v <= 1e4) {
+                return bad(format!("{name} must be in (0, 10000], got {v}"));
             }
         }
-        if !(self.rod_slack.is_finite() && self.rod_slack >= 0.0) {
+        for (name, v) in [
+            ("initial impulse", self.init_impulse),
+            ("initial distance", self.min_init_distance),
+        ] {
+            if !(v.is_finite() && (0.0..=1e4).contains(&v)) {
+                return bad(format!("{name} must be in [0, 10000], got {v}"));
+            }
+        }
+        if !(self.rod_slack.is_finite() && self.rod_slack >= 0.0 && self.rod_slack <= MAX_LENGTH) {
             return bad(format!(
-                "rod slack must be non-negative, got {}",
+                "rod slack must be in [0, {MAX_LENGTH}], got {}",
                 self.rod_slack
             ));
         }

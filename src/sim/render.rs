@@ -30,6 +30,7 @@ pub fn ball_color(b: usize) -> [u8; 3] {
 
 /// The reference frame size in pixels.
 pub const REFERENCE_SIZE: u32 = 110;
+
 /// Pixels per world unit at the reference size.
 const REFERENCE_SCALE: f64 = 0.706;
 /// Image-edge coordinate of the world origin at the reference size (pixel centre 53.5).

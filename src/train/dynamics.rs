@@ -180,6 +180,8 @@ impl DynamicsRun {
     /// A fresh run writing into `out`: the model initialised from `options.seed`, Adam at
     /// `options.lr`, nothing named yet; nothing is written until [`DynamicsRun::save`].
     pub fn new(out: &Path, options: DynamicsTrainOptions, device: &Device) -> Result<Self> {
+        // Fail before training, not at the first checkpoint.
+        CheckpointConfig::read(out)?;
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
         let model = CausalModel::new(options.architecture.clone(), options.variant, vb)?;
@@ -213,12 +215,7 @@ impl DynamicsRun {
     }
 
     /// Continues the run of `variant` saved in `out`; `steps` replaces the planned total.
-    pub fn resume(
-        out: &Path,
-        variant: Variant,
-        steps: Option<usize>,
-        device: &Device,
-    ) -> Result<Self> {
+    pub fn resume(out: &Path, variant: Variant, device: &Device) -> Result<Self> {
         let cfg = CheckpointConfig::read(out)?;
         let config_path = out.join(checkpoint::CONFIG_FILE);
         let section = CausalSection::read(&cfg, variant, &Checkpoint::Folder(out.to_path_buf()))?
@@ -236,10 +233,11 @@ impl DynamicsRun {
                 .ok_or_else(|| Error::format(&config_path, "no training options to resume"))?,
         )
         .map_err(|e| Error::format(&config_path, format!("training options: {e}")))?;
+        options
+            .architecture
+            .validate()
+            .map_err(|m| Error::format(&config_path, format!("architecture: {m}")))?;
         let mut run = Self::new(out, options, device)?;
-        if let Some(s) = steps {
-            run.options.steps = s;
-        }
         super::resume::restore(
             &run.varmap,
             &mut run.adam,
@@ -258,8 +256,29 @@ impl DynamicsRun {
         Ok(run)
     }
 
+    /// Sets the planned total of a resumed run; it must lie beyond the current step.
+    pub fn set_steps(&mut self, steps: usize) -> Result<()> {
+        if steps <= self.adam.step {
+            return Err(Error::usage(format!(
+                "--steps {steps} is not beyond the run's current step {}: give a total above it",
+                self.adam.step
+            )));
+        }
+        self.options.steps = steps;
+        Ok(())
+    }
+
+    /// Sets the learning rate from the next step on.
+    pub fn set_lr(&mut self, lr: f64) {
+        self.options.lr = lr;
+        self.adam.config.lr = lr;
+    }
+
     /// Writes weights, optimizer state and this variant's `config.json` section.
     pub fn save(&mut self, summary: &DynamicsSummary) -> Result<()> {
+        // A config.json that cannot be read is an error, not a blank to overwrite (its other
+        // sections would be lost); read before any weights are written.
+        let mut cfg = CheckpointConfig::read(&self.out)?;
         std::fs::create_dir_all(&self.out).map_err(|e| Error::io(&self.out, e))?;
         let variant = self.options.variant;
         let step = self.adam.step;
@@ -288,9 +307,8 @@ impl DynamicsRun {
             &self.out.join(variant.file()),
             &safetensors_bytes(&weights, meta)?,
         )?;
-        let mut cfg = CheckpointConfig::read(&self.out).unwrap_or_default();
-        if let Ok(Some(old)) =
-            CausalSection::read(&cfg, variant, &Checkpoint::Folder(self.out.clone()))
+        if let Some(old) =
+            CausalSection::read(&cfg, variant, &Checkpoint::Folder(self.out.clone()))?
         {
             if let Some(m) = old.record.get("metrics") {
                 self.record.insert("metrics".into(), m.clone());

@@ -22,6 +22,18 @@ pub struct FrameBank {
 impl FrameBank {
     /// Loads up to `max_frames` frames (evenly spaced) of every episode's frame folder.
     pub fn load(entries: &[EpisodeEntry], size: usize, max_frames: Option<usize>) -> Result<Self> {
+        let counts: Vec<usize> = entries
+            .iter()
+            .map(|e| video::frame_files(&e.frames).map(|f| f.len()))
+            .collect::<Result<_>>()?;
+        let total: usize = counts
+            .iter()
+            .map(|&n| max_frames.map_or(n, |m| m.min(n)))
+            .sum();
+        crate::io::check_memory(
+            total as f64 * (3 * size * size) as f64,
+            &format!("keeping {total} frames of {size}x{size} in memory"),
+        )?;
         let per_episode: Vec<Vec<Vec<u8>>> = entries
             .par_iter()
             .map(|e| -> Result<Vec<Vec<u8>>> {

@@ -71,6 +71,13 @@ pub struct PerceptionTrainOptions {
 impl PerceptionTrainOptions {
     /// Checks the loss weights against each other and the batch.
     pub fn validate(&self) -> Result<()> {
+        self.architecture.validate().map_err(Error::invalid)?;
+        if !(self.batch >= 1 && self.steps >= 1 && self.lr.is_finite() && self.lr > 0.0) {
+            return Err(Error::invalid(format!(
+                "training needs a batch and steps of at least 1 and a positive learning rate, got {}, {} and {}",
+                self.batch, self.steps, self.lr
+            )));
+        }
         for (name, w) in [
             ("consistency", self.consistency),
             ("appearance", self.appearance),
@@ -81,6 +88,16 @@ impl PerceptionTrainOptions {
                 )));
             }
         }
+        // A training step keeps about twenty feature maps of `nf` channels at the input size
+        // for the source and the target of every pair (forward and backward).
+        let a = &self.architecture;
+        crate::io::check_memory(
+            (self.batch * 2 * a.image_size * a.image_size * a.nf * 4 * 20) as f64,
+            &format!(
+                "a training step at batch {} on {}x{} inputs with nf {}",
+                self.batch, a.image_size, a.image_size, a.nf
+            ),
+        )?;
         if self.consistency > 0.0 && !self.batch.is_multiple_of(2) {
             return Err(Error::invalid(format!(
                 "the consistency term pairs batch items: the batch must be even, not {}",
@@ -378,6 +395,8 @@ pub struct PerceptionRun {
 impl PerceptionRun {
     /// A fresh run writing into `out`.
     pub fn new(out: &Path, options: PerceptionTrainOptions, device: &Device) -> Result<Self> {
+        // Fail before training, not at the first checkpoint.
+        CheckpointConfig::read(out)?;
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
         let model = Transporter::new(options.architecture, vb).map_err(Error::from)?;
@@ -402,7 +421,7 @@ impl PerceptionRun {
     }
 
     /// Continues the run saved in `out`; `steps` (when given) replaces the planned total.
-    pub fn resume(out: &Path, steps: Option<usize>, device: &Device) -> Result<Self> {
+    pub fn resume(out: &Path, device: &Device) -> Result<Self> {
         let cfg = CheckpointConfig::read(out)?;
         let section = cfg.perception.ok_or_else(|| {
             Error::format(out.join("config.json"), "no perception section to resume")
@@ -414,10 +433,10 @@ impl PerceptionRun {
             .map_err(|e| {
                 Error::format(out.join("config.json"), format!("training options: {e}"))
             })?;
+        options.validate().map_err(|e| {
+            Error::format(out.join("config.json"), format!("training options: {e}"))
+        })?;
         let mut run = Self::new(out, options, device)?;
-        if let Some(s) = steps {
-            run.options.steps = s;
-        }
         super::resume::restore(
             &run.varmap,
             &mut run.adam,
@@ -434,9 +453,30 @@ impl PerceptionRun {
         Ok(run)
     }
 
+    /// Sets the planned total of a resumed run; it must lie beyond the current step.
+    pub fn set_steps(&mut self, steps: usize) -> Result<()> {
+        if steps <= self.adam.step {
+            return Err(Error::usage(format!(
+                "--steps {steps} is not beyond the run's current step {}: give a total above it",
+                self.adam.step
+            )));
+        }
+        self.options.steps = steps;
+        Ok(())
+    }
+
+    /// Sets the learning rate from the next step on.
+    pub fn set_lr(&mut self, lr: f64) {
+        self.options.lr = lr;
+        self.adam.config.lr = lr;
+    }
+
     /// Writes weights, optimizer state and `config.json` (the options and `summary` merged
     /// into the record, metrics recorded by `vcdn eval --record-as` kept).
     pub fn save(&mut self, summary: &RunSummary) -> Result<()> {
+        // A config.json that cannot be read is an error, not a blank to overwrite (its other
+        // sections would be lost); read before any weights are written.
+        let mut cfg = CheckpointConfig::read(&self.out)?;
         std::fs::create_dir_all(&self.out).map_err(|e| Error::io(&self.out, e))?;
         let step = self.adam.step;
         let meta = metadata(&self.options.architecture, step);
@@ -450,7 +490,6 @@ impl PerceptionRun {
             &self.out.join(PERCEPTION_FILE),
             &safetensors_bytes(&weights, meta)?,
         )?;
-        let mut cfg = CheckpointConfig::read(&self.out).unwrap_or_default();
         // Metrics recorded by `vcdn eval --record-as` stay.
         if let Some(metrics) = cfg
             .perception

@@ -132,6 +132,7 @@ pub fn log_keypoint_video(
     let radius = (map.width.max(map.height) as f32 / 64.0).max(1.0);
     let mut history: Vec<Vec<[f32; 2]>> = Vec::new();
     for (t, frame) in frames.iter().enumerate() {
+        crate::interrupt::check()?;
         rec.set_time_sequence(paths::TIMELINE_FRAME, t as i64);
         log_rgb(rec, paths::FRAME, frame)?;
         history.push(

@@ -90,7 +90,10 @@ impl Recording {
             RecordingStream::disabled(),
         ));
         if let Some((tmp, dest)) = staged {
-            std::fs::rename(&tmp, &dest).map_err(|e| Error::io(&dest, e))?;
+            std::fs::rename(&tmp, &dest).map_err(|e| {
+                let _ = std::fs::remove_file(&tmp);
+                Error::io(&dest, e)
+            })?;
         }
         Ok(())
     }

@@ -60,6 +60,7 @@ pub fn log_observation(
 ) -> Result<()> {
     let trail = super::episode::TRAIL_FRAMES;
     for (t, png) in frames_png.iter().enumerate() {
+        crate::interrupt::check()?;
         rec.set_time_sequence(paths::TIMELINE_FRAME, t as i64);
         rec.set_duration_secs(paths::TIMELINE_SIM_TIME, t as f64 * dt_secs);
         rec.log(

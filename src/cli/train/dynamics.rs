@@ -9,8 +9,8 @@ use clap::Args;
 use indicatif::ProgressBar;
 
 use super::super::common::{
-    perception_source, progress, recorded_command, tracks_with_progress, KeypointsFrom,
-    RecordingArgs,
+    agree, agree_optional, perception_source, progress, ranges, recorded_command,
+    tracks_with_progress, KeypointsFrom, RecordingArgs,
 };
 use crate::data::dataset::Dataset;
 use crate::model::checkpoint::Checkpoint;
@@ -21,7 +21,10 @@ use crate::model::tracks::Track;
 use crate::train::dynamics::{DynamicsObserver, DynamicsRun, DynamicsTrainOptions};
 use crate::viz::{self, paths, recording::Recording};
 
-/// Arguments of `vcdn train dynamics`.
+/// Arguments of `vcdn train dynamics`. Options left out take their default on a new run and
+/// the run's recorded value on `--resume`; given with `--resume`, `--steps` (a new total beyond
+/// the current step) and `--lr` change the run (and are recorded), `--targets-from-truth` and
+/// `--freeze-dynamics` switch on, any other option must agree with the record.
 #[derive(Debug, Args)]
 pub struct TrainDynamicsArgs {
     /// Dataset folder with ground truth and frames.
@@ -30,94 +33,97 @@ pub struct TrainDynamicsArgs {
     /// Checkpoint folder to write (and to resume from with --resume).
     #[arg(long)]
     pub out: PathBuf,
-    /// Perception checkpoint whose keypoints to train on (default: the one in --out).
+    /// Perception checkpoint whose keypoints to train on [default: the one in --out].
     #[arg(long)]
     pub perception: Option<PathBuf>,
-    /// Keypoint source.
-    #[arg(long, value_enum, default_value_t = KeypointsFrom::Perception)]
-    pub keypoints: KeypointsFrom,
+    /// Keypoint source [default: perception].
+    #[arg(long, value_enum)]
+    pub keypoints: Option<KeypointsFrom>,
     /// full: inference + dynamics; baseline: dynamics with the graph drawn from the prior.
     #[arg(long, value_enum, default_value_t = Variant::Full)]
     pub variant: Variant,
-    /// Total optimiser steps.
-    #[arg(long, default_value_t = 6000)]
-    pub steps: usize,
-    /// Episodes per step.
-    #[arg(long, default_value_t = 16)]
-    pub batch: usize,
-    /// Adam learning rate.
-    #[arg(long, default_value_t = 5e-4)]
-    pub lr: f64,
-    /// Seed of initialisation and sampling.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Width of every graph network.
-    #[arg(long, default_value_t = 64)]
-    pub hidden: usize,
-    /// Rollout steps of the loss. One step (the default) is what made the Ball edge types
-    /// discoverable here: over 5 or 20 steps the error compounding from the velocity
-    /// dominates the likelihood and the relations barely move it (see the README).
-    #[arg(long, default_value_t = 1)]
-    pub rollout: usize,
+    /// Total optimiser steps [default: 6000].
+    #[arg(long, value_parser = ranges::count(1, 10_000_000))]
+    pub steps: Option<usize>,
+    /// Episodes per step [default: 16].
+    #[arg(long, value_parser = ranges::count(1, 4096))]
+    pub batch: Option<usize>,
+    /// Adam learning rate [default: 0.0005].
+    #[arg(long, value_parser = ranges::positive(1.0))]
+    pub lr: Option<f64>,
+    /// Seed of initialisation and sampling [default: 0].
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Width of every graph network [default: 64].
+    #[arg(long, value_parser = ranges::count(1, 1024))]
+    pub hidden: Option<usize>,
+    /// Rollout steps of the loss [default: 1]. One step is what made the Ball edge types
+    /// discoverable: over 5 or 20 steps the error compounding from the velocity dominates the
+    /// likelihood and the relations barely move it (see docs/training-notes.md).
+    #[arg(long, value_parser = ranges::count(1, 1000))]
+    pub rollout: Option<usize>,
     /// How edges act in the dynamics: central (a learned restoring force along the line
     /// between two keypoints, from the stretch against the edge parameter) or message (an
-    /// interaction network with learned messages, as the cloth checkpoint).
-    #[arg(long, value_enum, default_value_t = RelationForm::Central)]
-    pub relations: RelationForm,
+    /// interaction network with learned messages, as the cloth checkpoint) [default: central].
+    #[arg(long, value_enum)]
+    pub relations: Option<RelationForm>,
     /// The edge parameter as a length: the pair's mean observed distance plus a learned
     /// offset of at most this much, in keypoint units (default with --relations central:
     /// 0.3, 24 world units; 0, or the default with message: unbounded).
-    #[arg(long)]
+    #[arg(long, value_parser = ranges::number(0.0, 10.0))]
     pub param_offset: Option<f64>,
     /// Half-width in frames of a moving average over the keypoints the inference module
-    /// observes (0: none); detected keypoints jitter.
-    #[arg(long, default_value_t = 0)]
-    pub smoothing: usize,
+    /// observes (0: none) [default: 0]; detected keypoints jitter.
+    #[arg(long, value_parser = ranges::count(0, 50))]
+    pub smoothing: Option<usize>,
     /// Ablation: keep the edge parameter out of the dynamics.
     #[arg(long)]
     pub no_edge_param: bool,
     /// Upper bound of the predicted log standard deviation (units of 1/200 of the keypoint
-    /// range); lower makes the mean explain the interactions instead of the variance.
-    #[arg(long, default_value_t = crate::model::dynamics::LOG_STD_RANGE.1)]
-    pub log_std_max: f64,
+    /// range), in (-4, 6] [default: 3]; lower makes the mean explain the interactions instead
+    /// of the variance.
+    #[arg(long, value_parser = ranges::number(-3.99, 6.0))]
+    pub log_std_max: Option<f64>,
     /// Prior over the edge types, comma-separated, type 0 ("no relation") first; its length
-    /// is the number of edge types (default: the Ball world's 0.4,0.3,0.3; the reference's
-    /// cloth model uses 0.85,0.15).
+    /// is the number of edge types [default: the Ball world's 0.4,0.3,0.3; the reference's
+    /// cloth model uses 0.85,0.15].
     #[arg(long, value_name = "P0,P1,...")]
     pub prior: Option<String>,
-    /// History frames of the dynamics (2: position and velocity).
-    #[arg(long, default_value_t = 2)]
-    pub history: usize,
-    /// Rollout curriculum: start at 2 steps, one more every this many steps (0: off).
-    #[arg(long, default_value_t = 100)]
-    pub curriculum_every: usize,
-    /// Fewest observed frames given to the inference module in training.
-    #[arg(long, default_value_t = 20)]
-    pub min_observed: usize,
-    /// Most observed frames given to the inference module in training (default: the
-    /// episode length).
-    #[arg(long)]
+    /// History frames of the dynamics (2: position and velocity) [default: 2].
+    #[arg(long, value_parser = ranges::count(2, 50))]
+    pub history: Option<usize>,
+    /// Rollout curriculum: start at 2 steps, one more every this many steps (0: off)
+    /// [default: 100].
+    #[arg(long, value_parser = ranges::count(0, 10_000_000))]
+    pub curriculum_every: Option<usize>,
+    /// Fewest observed frames given to the inference module in training [default: 20].
+    #[arg(long, value_parser = ranges::count(1, 100_000))]
+    pub min_observed: Option<usize>,
+    /// Most observed frames given to the inference module in training [default: the episode
+    /// length].
+    #[arg(long, value_parser = ranges::count(1, 100_000))]
     pub max_observed: Option<usize>,
-    /// Weight of KL(posterior || prior).
-    #[arg(long, default_value_t = 1.0)]
-    pub kl_weight: f64,
+    /// Weight of KL(posterior || prior) [default: 1].
+    #[arg(long, value_parser = ranges::number(0.0, 1e4))]
+    pub kl_weight: Option<f64>,
     /// Steps during which the dynamics sees the edge parameter as 0, so that the edge types
-    /// must carry the relations (without it one type took every pair).
-    #[arg(long, default_value_t = 0)]
-    pub param_warmup: usize,
+    /// must carry the relations [default: 0].
+    #[arg(long, value_parser = ranges::count(0, 10_000_000))]
+    pub param_warmup: Option<usize>,
     /// Weight of KL(average posterior || prior) over each batch: keeps one edge type from
-    /// taking every pair (0: off).
-    #[arg(long, default_value_t = 0.0)]
-    pub marginal_kl: f64,
+    /// taking every pair (0: off) [default: 0].
+    #[arg(long, value_parser = ranges::number(0.0, 1e4))]
+    pub marginal_kl: Option<f64>,
     /// Weight of the mean per-pair entropy of the edge-type posterior: with --marginal-kl
-    /// (and a small --kl-weight) it rewards confident, diverse edge types (0: off).
-    #[arg(long, default_value_t = 0.0)]
-    pub type_entropy: f64,
+    /// (and a small --kl-weight) it rewards confident, diverse edge types (0: off)
+    /// [default: 0].
+    #[arg(long, value_parser = ranges::number(0.0, 1e4))]
+    pub type_entropy: Option<f64>,
     /// Diagnostic probe (not discovery): add this weight times the cross-entropy between the
     /// edge-type logits and the training tracks' true relations, to measure whether the
-    /// inference module can separate them at all (0: off).
-    #[arg(long, default_value_t = 0.0)]
-    pub supervise_types: f64,
+    /// inference module can separate them at all (0: off) [default: 0].
+    #[arg(long, value_parser = ranges::number(0.0, 1e4))]
+    pub supervise_types: Option<f64>,
     /// With detected keypoints: the dynamics trains on the true positions of the balls the
     /// keypoints follow, while the inference module observes the detected keypoints (the
     /// simulated positions are used, never the graph). Kept on --resume once set.
@@ -127,17 +133,18 @@ pub struct TrainDynamicsArgs {
     /// detected keypoints after one on true positions). Kept on --resume once set.
     #[arg(long)]
     pub freeze_dynamics: bool,
-    /// Validate every this many steps.
-    #[arg(long, default_value_t = 200)]
-    pub valid_every: usize,
-    /// Checkpoint every this many steps (and every 10 minutes, at the end and on Ctrl-C).
-    #[arg(long, default_value_t = 500)]
-    pub checkpoint_every: usize,
-    /// Continue the run saved in --out (its options are kept; --steps may extend it).
+    /// Validate every this many steps [default: 200].
+    #[arg(long, value_parser = ranges::count(0, 10_000_000))]
+    pub valid_every: Option<usize>,
+    /// Checkpoint every this many steps (and every 10 minutes, at the end and on a signal)
+    /// [default: 500].
+    #[arg(long, value_parser = ranges::count(0, 10_000_000))]
+    pub checkpoint_every: Option<usize>,
+    /// Continue the run saved in --out with its recorded options.
     #[arg(long)]
     pub resume: bool,
-    /// Where to send the Rerun recording of the training loss, validation NLL and edge accuracy
-    /// (none by default).
+    /// Where to send the Rerun recording of the training loss and the validation likelihood
+    /// and edge accuracy (none by default).
     #[command(flatten)]
     pub recording: RecordingArgs,
 }
@@ -202,24 +209,8 @@ impl DynamicsObserver for Observer {
 pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
     let dataset = Dataset::open(&args.data)?;
-    let perception = perception_source(
-        args.keypoints,
-        args.perception.as_deref(),
-        &Checkpoint::Folder(args.out.clone()),
-    )?;
-    let mut run = if args.resume {
-        let mut run = DynamicsRun::resume(&args.out, args.variant, Some(args.steps), &device)
-            .with_context(|| format!("cannot resume from {}", args.out.display()))?;
-        run.options.targets_from_truth |= args.targets_from_truth;
-        run.options.freeze_dynamics |= args.freeze_dynamics;
-        eprintln!(
-            "resuming {} ({}) at step {} of {}",
-            args.out.display(),
-            args.variant.section(),
-            run.adam.step,
-            run.options.steps
-        );
-        run
+    let (mut run, from) = if args.resume {
+        resume(&args, &device)?
     } else {
         if args.out.join(args.variant.file()).exists() {
             bail!(
@@ -228,85 +219,46 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
                 args.variant.file()
             );
         }
-        if args.batch == 0 || args.steps == 0 || args.rollout == 0 || args.hidden == 0 {
-            bail!("--batch, --steps, --rollout and --hidden must be positive");
-        }
-        let mut architecture = CausalConfig::ball();
-        architecture.inference.hidden = args.hidden;
-        architecture.dynamics.hidden = args.hidden;
-        architecture.dynamics.history = args.history;
-        architecture.dynamics.edge_param = !args.no_edge_param;
-        architecture.dynamics.relations = args.relations;
-        architecture.inference.smoothing = args.smoothing;
-        architecture.inference.param_offset = match (args.param_offset, args.relations) {
-            (Some(o), _) if !(o.is_finite() && o >= 0.0) => {
-                bail!("--param-offset {o}: give a length of at least 0 (0: unbounded)")
-            }
-            (Some(0.0), _) => None,
-            (Some(o), _) => Some(o),
-            (None, RelationForm::Central) => Some(DEFAULT_PARAM_OFFSET),
-            (None, RelationForm::Message) => None,
-        };
-        if !(args.log_std_max > crate::model::dynamics::LOG_STD_RANGE.0 && args.log_std_max <= 6.0)
-        {
-            anyhow::bail!(
-                "--log-std-max {}: give a bound in ({}, 6]",
-                args.log_std_max,
-                crate::model::dynamics::LOG_STD_RANGE.0
-            );
-        }
-        architecture.dynamics.log_std_max = args.log_std_max;
-        if let Some(text) = &args.prior {
-            let prior: Vec<f64> = text
-                .split(',')
-                .map(|v| v.trim().parse::<f64>())
-                .collect::<Result<_, _>>()
-                .map_err(|_| {
-                    anyhow::anyhow!(
-                        "--prior: '{text}' is not a comma-separated list of probabilities"
-                    )
-                })?;
-            let sum: f64 = prior.iter().sum();
-            if prior.len() < 2 || prior.iter().any(|&p| p <= 0.0) || (sum - 1.0).abs() > 1e-6 {
-                bail!("--prior {text}: give at least two positive probabilities that sum to 1");
-            }
-            if prior.len() > 3 {
-                bail!("--prior {text}: at most 3 edge types (none, spring, rod) can be named");
-            }
-            architecture.inference.edge_types = prior.len();
-            architecture.dynamics.edge_types = prior.len();
-            architecture.prior = prior;
-        }
-        if args.supervise_types > 0.0 && architecture.prior.len() != 3 {
-            bail!("--supervise-types needs the three edge types none, spring, rod");
-        }
+        let relations = args.relations.unwrap_or(RelationForm::Central);
         let options = DynamicsTrainOptions {
-            architecture,
+            architecture: architecture(&args, relations)?,
             variant: args.variant,
-            steps: args.steps,
-            batch: args.batch,
-            lr: args.lr,
-            seed: args.seed,
-            min_observed: args.min_observed,
+            steps: args.steps.unwrap_or(6000),
+            batch: args.batch.unwrap_or(16),
+            lr: args.lr.unwrap_or(5e-4),
+            seed: args.seed.unwrap_or(0),
+            min_observed: args.min_observed.unwrap_or(20),
             max_observed: args.max_observed,
-            rollout: args.rollout,
-            curriculum_every: args.curriculum_every,
-            kl_weight: args.kl_weight,
-            param_warmup: args.param_warmup,
-            marginal_kl_weight: args.marginal_kl,
-            type_entropy_weight: args.type_entropy,
-            supervise_types_weight: args.supervise_types,
+            rollout: args.rollout.unwrap_or(1),
+            curriculum_every: args.curriculum_every.unwrap_or(100),
+            kl_weight: args.kl_weight.unwrap_or(1.0),
+            param_warmup: args.param_warmup.unwrap_or(0),
+            marginal_kl_weight: args.marginal_kl.unwrap_or(0.0),
+            type_entropy_weight: args.type_entropy.unwrap_or(0.0),
+            supervise_types_weight: args.supervise_types.unwrap_or(0.0),
             targets_from_truth: args.targets_from_truth,
             freeze_dynamics: args.freeze_dynamics,
-            valid_every: args.valid_every,
-            checkpoint_every: args.checkpoint_every,
+            valid_every: args.valid_every.unwrap_or(200),
+            checkpoint_every: args.checkpoint_every.unwrap_or(500),
         };
+        if options.supervise_types_weight > 0.0 && options.architecture.prior.len() != 3 {
+            return Err(crate::Error::usage(
+                "--supervise-types needs the three edge types none, spring, rod",
+            )
+            .into());
+        }
+        let from = args.keypoints.unwrap_or(KeypointsFrom::Perception);
         let mut run = DynamicsRun::new(&args.out, options, &device)?;
         run.record
             .insert("command".into(), recorded_command().into());
         run.record.insert("data".into(), dataset.describe(None));
-        run
+        (run, from)
     };
+    let perception = perception_source(
+        from,
+        args.perception.as_deref(),
+        &Checkpoint::Folder(args.out.clone()),
+    )?;
     run.record.insert(
         "keypoints".into(),
         match &perception {
@@ -388,4 +340,176 @@ fn mean_keypoint_mse(tracks: &[Track]) -> Option<f64> {
         .map(|x| x.keypoint_mse)
         .collect();
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+/// The architecture a new run's options describe.
+fn architecture(args: &TrainDynamicsArgs, relations: RelationForm) -> anyhow::Result<CausalConfig> {
+    let mut architecture = CausalConfig::ball();
+    let hidden = args.hidden.unwrap_or(64);
+    architecture.inference.hidden = hidden;
+    architecture.dynamics.hidden = hidden;
+    architecture.dynamics.history = args.history.unwrap_or(2);
+    architecture.dynamics.edge_param = !args.no_edge_param;
+    architecture.dynamics.relations = relations;
+    architecture.inference.smoothing = args.smoothing.unwrap_or(0);
+    architecture.inference.param_offset = match (args.param_offset, relations) {
+        (Some(0.0), _) => None,
+        (Some(o), _) => Some(o),
+        (None, RelationForm::Central) => Some(DEFAULT_PARAM_OFFSET),
+        (None, RelationForm::Message) => None,
+    };
+    architecture.dynamics.log_std_max = args
+        .log_std_max
+        .unwrap_or(crate::model::dynamics::LOG_STD_RANGE.1);
+    if let Some(text) = &args.prior {
+        let prior = parse_prior(text)?;
+        architecture.inference.edge_types = prior.len();
+        architecture.dynamics.edge_types = prior.len();
+        architecture.prior = prior;
+    }
+    architecture.validate().map_err(crate::Error::usage)?;
+    Ok(architecture)
+}
+
+/// `--prior P0,P1,...`: two or three positive probabilities that sum to 1.
+fn parse_prior(text: &str) -> anyhow::Result<Vec<f64>> {
+    let prior: Vec<f64> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            crate::Error::usage(format!(
+                "--prior: '{text}' is not a comma-separated list of probabilities"
+            ))
+        })?;
+    let sum: f64 = prior.iter().sum();
+    if !(2..=3).contains(&prior.len())
+        || prior.iter().any(|&p| !(p.is_finite() && p > 0.0))
+        || !sum.is_finite()
+        || (sum - 1.0).abs() > 1e-6
+    {
+        return Err(crate::Error::usage(format!(
+            "--prior {text}: give two or three positive probabilities that sum to 1 (none, spring, rod)"
+        ))
+        .into());
+    }
+    Ok(prior)
+}
+
+/// Where a run's keypoints came from, as its record says.
+fn recorded_keypoints(run: &DynamicsRun) -> KeypointsFrom {
+    match run
+        .record
+        .get("keypoints")
+        .and_then(serde_json::Value::as_str)
+    {
+        Some(k) if k.starts_with("ground truth") => KeypointsFrom::GroundTruth,
+        _ => KeypointsFrom::Perception,
+    }
+}
+
+/// The run saved in `args.out` with its recorded options, changed where `args` may change
+/// them (and the change recorded), refused where they conflict; and its keypoint source.
+fn resume(
+    args: &TrainDynamicsArgs,
+    device: &Device,
+) -> anyhow::Result<(DynamicsRun, KeypointsFrom)> {
+    let mut run = DynamicsRun::resume(&args.out, args.variant, device)
+        .with_context(|| format!("cannot resume from {}", args.out.display()))?;
+    let o = run.options.clone();
+    let (inf, dynm) = (o.architecture.inference, o.architecture.dynamics);
+    let from = agree("--keypoints", args.keypoints, recorded_keypoints(&run))?;
+    agree("--batch", args.batch, o.batch)?;
+    agree("--seed", args.seed, o.seed)?;
+    agree("--hidden", args.hidden, dynm.hidden)?;
+    agree("--rollout", args.rollout, o.rollout)?;
+    agree("--relations", args.relations, dynm.relations)?;
+    agree_optional(
+        "--param-offset",
+        args.param_offset.filter(|v| *v != 0.0),
+        inf.param_offset,
+    )?;
+    agree("--smoothing", args.smoothing, inf.smoothing)?;
+    agree(
+        "--no-edge-param",
+        args.no_edge_param.then_some(false),
+        dynm.edge_param,
+    )?;
+    agree("--log-std-max", args.log_std_max, dynm.log_std_max)?;
+    agree(
+        "--prior",
+        args.prior.as_deref().map(parse_prior).transpose()?,
+        o.architecture.prior.clone(),
+    )?;
+    agree("--history", args.history, dynm.history)?;
+    agree(
+        "--curriculum-every",
+        args.curriculum_every,
+        o.curriculum_every,
+    )?;
+    agree("--min-observed", args.min_observed, o.min_observed)?;
+    agree_optional("--max-observed", args.max_observed, o.max_observed)?;
+    agree("--kl-weight", args.kl_weight, o.kl_weight)?;
+    agree("--param-warmup", args.param_warmup, o.param_warmup)?;
+    agree("--marginal-kl", args.marginal_kl, o.marginal_kl_weight)?;
+    agree("--type-entropy", args.type_entropy, o.type_entropy_weight)?;
+    agree(
+        "--supervise-types",
+        args.supervise_types,
+        o.supervise_types_weight,
+    )?;
+    agree("--valid-every", args.valid_every, o.valid_every)?;
+    agree(
+        "--checkpoint-every",
+        args.checkpoint_every,
+        o.checkpoint_every,
+    )?;
+    let mut changed = serde_json::Map::new();
+    if let Some(steps) = args.steps {
+        run.set_steps(steps)?;
+        changed.insert("steps".into(), serde_json::json!([o.steps, steps]));
+    }
+    if let Some(lr) = args.lr.filter(|lr| *lr != o.lr) {
+        run.set_lr(lr);
+        changed.insert("lr".into(), serde_json::json!([o.lr, lr]));
+    }
+    if args.targets_from_truth && !o.targets_from_truth {
+        run.options.targets_from_truth = true;
+        changed.insert(
+            "targets_from_truth".into(),
+            serde_json::json!([false, true]),
+        );
+    }
+    if args.freeze_dynamics && !o.freeze_dynamics {
+        run.options.freeze_dynamics = true;
+        changed.insert("freeze_dynamics".into(), serde_json::json!([false, true]));
+    }
+    if run.adam.step >= run.options.steps {
+        return Err(crate::Error::usage(format!(
+            "the run in {} is complete at step {} of {}: pass --steps with a larger total to continue it",
+            args.out.display(),
+            run.adam.step,
+            run.options.steps
+        ))
+        .into());
+    }
+    let resumed = run
+        .record
+        .entry("resume_commands")
+        .or_insert_with(|| serde_json::json!([]));
+    if let Some(list) = resumed.as_array_mut() {
+        list.push(serde_json::json!({
+            "at_step": run.adam.step,
+            "command": recorded_command(),
+            "changed": changed,
+        }));
+    }
+    eprintln!(
+        "resuming {} ({}) at step {} of {}",
+        args.out.display(),
+        args.variant.section(),
+        run.adam.step,
+        run.options.steps
+    );
+    Ok((run, from))
 }

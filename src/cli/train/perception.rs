@@ -7,16 +7,23 @@ use candle_core::{Device, IndexOp};
 use clap::Args;
 use indicatif::ProgressBar;
 
-use super::super::common::{progress, recorded_command, RecordingArgs};
+use super::super::common::{
+    agree, agree_optional, progress, ranges, recorded_command, RecordingArgs,
+};
 use crate::data::dataset::Dataset;
-use crate::model::perception::{PerceptionConfig, Transporter};
+use crate::model::perception::{
+    PerceptionConfig, Transporter, MAX_IMAGE_SIZE, MAX_KEYPOINTS, MAX_NF,
+};
 use crate::train::frames::FrameBank;
 use crate::train::perception::{
     fixed_pairs, InvStdWarmup, Pairing, PerceptionRun, PerceptionTrainOptions, TrainObserver,
 };
 use crate::viz::{self, paths, recording::Recording};
 
-/// Arguments of `vcdn train perception`.
+/// Arguments of `vcdn train perception`. Options left out take their default on a new run
+/// and the run's recorded value on `--resume`; given with `--resume`, `--steps` (a new total
+/// beyond the current step), `--lr` and the loss terms change the run (and are recorded),
+/// any other option must agree with the record.
 #[derive(Debug, Args)]
 pub struct TrainPerceptionArgs {
     /// Dataset folder (vcdn or reference layout; `train/` + `valid/`, or flat with the last 5%
@@ -26,46 +33,47 @@ pub struct TrainPerceptionArgs {
     /// Checkpoint folder to write (and to resume from with --resume).
     #[arg(long)]
     pub out: PathBuf,
-    /// Total optimiser steps.
-    #[arg(long, default_value_t = 5000)]
-    pub steps: usize,
-    /// Pairs per step.
-    #[arg(long, default_value_t = 16)]
-    pub batch: usize,
-    /// Adam learning rate.
-    #[arg(long, default_value_t = 1e-3)]
-    pub lr: f64,
-    /// Seed of initialisation and batch sampling.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Number of keypoints.
-    #[arg(long, default_value_t = 5)]
-    pub keypoints: usize,
-    /// Base width of the CNNs.
-    #[arg(long, default_value_t = 16)]
-    pub nf: usize,
-    /// Inverse standard deviation of the Gaussian heatmaps.
-    #[arg(long, default_value_t = 10.0)]
-    pub inv_std: f64,
-    /// Model input size in pixels.
-    #[arg(long, default_value_t = 64)]
-    pub image_size: usize,
-    /// Frames kept in memory per episode (evenly spaced; default: all).
+    /// Total optimiser steps [default: 5000].
+    #[arg(long, value_parser = ranges::count(1, 10_000_000))]
+    pub steps: Option<usize>,
+    /// Pairs per step [default: 16].
+    #[arg(long, value_parser = ranges::count(1, 4096))]
+    pub batch: Option<usize>,
+    /// Adam learning rate [default: 0.001].
+    #[arg(long, value_parser = ranges::positive(1.0))]
+    pub lr: Option<f64>,
+    /// Seed of initialisation and batch sampling [default: 0].
     #[arg(long)]
+    pub seed: Option<u64>,
+    /// Number of keypoints [default: 5].
+    #[arg(long, value_parser = ranges::count(1, MAX_KEYPOINTS as u64))]
+    pub keypoints: Option<usize>,
+    /// Base width of the CNNs [default: 16].
+    #[arg(long, value_parser = ranges::count(1, MAX_NF as u64))]
+    pub nf: Option<usize>,
+    /// Inverse standard deviation of the Gaussian heatmaps [default: 10].
+    #[arg(long, value_parser = ranges::positive(1000.0))]
+    pub inv_std: Option<f64>,
+    /// Model input size in pixels, a multiple of 4 [default: 64].
+    #[arg(long, value_parser = ranges::count(8, MAX_IMAGE_SIZE as u64))]
+    pub image_size: Option<usize>,
+    /// Frames kept in memory per episode (evenly spaced) [default: all].
+    #[arg(long, value_parser = ranges::count(1, 1_000_000))]
     pub frames_per_episode: Option<usize>,
-    /// Validate every this many steps.
-    #[arg(long, default_value_t = 250)]
-    pub valid_every: usize,
-    /// Checkpoint every this many steps (and every 10 minutes, at the end and on Ctrl-C).
-    #[arg(long, default_value_t = 250)]
-    pub checkpoint_every: usize,
-    /// Fixed validation pairs.
-    #[arg(long, default_value_t = 64)]
-    pub valid_pairs: usize,
+    /// Validate every this many steps (0: only at the end) [default: 250].
+    #[arg(long, value_parser = ranges::count(0, 10_000_000))]
+    pub valid_every: Option<usize>,
+    /// Checkpoint every this many steps (and every 10 minutes, at the end and on a signal)
+    /// [default: 250].
+    #[arg(long, value_parser = ranges::count(0, 10_000_000))]
+    pub checkpoint_every: Option<usize>,
+    /// Fixed validation pairs [default: 64].
+    #[arg(long, value_parser = ranges::count(0, 100_000))]
+    pub valid_pairs: Option<usize>,
     /// How training pairs are drawn: any (independent random frames, as the reference) or
-    /// same-episode (two frames of one episode).
-    #[arg(long, value_enum, default_value_t = Pairing::Any)]
-    pub pairs: Pairing,
+    /// same-episode (two frames of one episode) [default: any].
+    #[arg(long, value_enum)]
+    pub pairs: Option<Pairing>,
     /// Start the heatmaps broader: inv_std START at the first step of this run, growing
     /// geometrically to --inv-std over STEPS steps (so that keypoints far from every object
     /// still get a gradient). With --resume, the schedule starts at the resumed step.
@@ -74,9 +82,9 @@ pub struct TrainPerceptionArgs {
     /// Weight of a temporal keypoint-consistency term added to the reference loss: half of
     /// each batch's targets are the frame after another item's target, and the keypoints of
     /// the two are pulled together (so that a keypoint follows one ball instead of hopping
-    /// between look-alikes). 0 trains with the reference loss alone. With --resume, replaces
+    /// between look-alikes) [default: 0, the reference loss alone]. With --resume, replaces
     /// the run's weight.
-    #[arg(long)]
+    #[arg(long, value_parser = ranges::number(0.0, 1e4))]
     pub consistency: Option<f64>,
     /// At every validation, restart one keypoint that is dead (stays at one spot over the
     /// validation frames) or follows another one, as a detector of the object the model
@@ -85,11 +93,11 @@ pub struct TrainPerceptionArgs {
     pub revive_dead: bool,
     /// Weight of a keypoint-appearance term: source and target are also painted from their
     /// keypoints alone, one colour per keypoint shared by the batch, so that each keypoint
-    /// keeps to one object (for worlds of uniformly coloured objects such as Ball). 0 trains
-    /// without it. With --resume, replaces the run's weight.
-    #[arg(long)]
+    /// keeps to one object (for worlds of uniformly coloured objects such as Ball)
+    /// [default: 0]. With --resume, replaces the run's weight.
+    #[arg(long, value_parser = ranges::number(0.0, 1e4))]
     pub appearance: Option<f64>,
-    /// Continue the run saved in --out (its options are kept; --steps may extend it).
+    /// Continue the run saved in --out with its recorded options.
     #[arg(long)]
     pub resume: bool,
     /// Where to send the Rerun recording of the training and validation losses and sample
@@ -197,43 +205,8 @@ impl TrainObserver for Observer {
 pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
     let dataset = Dataset::open(&args.data)?;
-    let mut run = if args.resume {
-        let mut run = PerceptionRun::resume(&args.out, Some(args.steps), &device)
-            .with_context(|| format!("cannot resume from {}", args.out.display()))?;
-        if let Some((start, steps)) = args.inv_std_warmup {
-            run.options.inv_std_warmup = Some(InvStdWarmup {
-                start,
-                from_step: run.adam.step,
-                steps,
-            });
-        }
-        if let Some(w) = args.consistency {
-            run.options.consistency = w;
-        }
-        if args.revive_dead {
-            run.options.revive_dead = true;
-        }
-        if let Some(w) = args.appearance {
-            run.options.appearance = w;
-        }
-        // Every command that shaped the weights stays on record.
-        let resumed = run
-            .record
-            .entry("resume_commands")
-            .or_insert_with(|| serde_json::json!([]));
-        if let Some(list) = resumed.as_array_mut() {
-            list.push(serde_json::json!({
-                "at_step": run.adam.step,
-                "command": recorded_command(),
-            }));
-        }
-        eprintln!(
-            "resuming {} at step {} of {}",
-            args.out.display(),
-            run.adam.step,
-            run.options.steps
-        );
-        run
+    let (mut run, frames_per_episode) = if args.resume {
+        resume(&args, &device)?
     } else {
         if args
             .out
@@ -246,25 +219,22 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
             );
         }
         let architecture = PerceptionConfig {
-            num_keypoints: args.keypoints,
-            nf: args.nf,
-            inv_std: args.inv_std,
-            image_size: args.image_size,
+            num_keypoints: args.keypoints.unwrap_or(5),
+            nf: args.nf.unwrap_or(16),
+            inv_std: args.inv_std.unwrap_or(10.0),
+            image_size: args.image_size.unwrap_or(64),
         };
-        architecture.validate().map_err(anyhow::Error::msg)?;
-        if args.batch == 0 || args.steps == 0 {
-            bail!("--batch and --steps must be positive");
-        }
+        architecture.validate().map_err(crate::Error::usage)?;
         let options = PerceptionTrainOptions {
             architecture,
-            steps: args.steps,
-            batch: args.batch,
-            lr: args.lr,
-            seed: args.seed,
-            valid_every: args.valid_every,
-            checkpoint_every: args.checkpoint_every,
-            valid_pairs: args.valid_pairs,
-            pairs: args.pairs,
+            steps: args.steps.unwrap_or(5000),
+            batch: args.batch.unwrap_or(16),
+            lr: args.lr.unwrap_or(1e-3),
+            seed: args.seed.unwrap_or(0),
+            valid_every: args.valid_every.unwrap_or(250),
+            checkpoint_every: args.checkpoint_every.unwrap_or(250),
+            valid_pairs: args.valid_pairs.unwrap_or(64),
+            pairs: args.pairs.unwrap_or_default(),
             inv_std_warmup: args.inv_std_warmup.map(|(start, steps)| InvStdWarmup {
                 start,
                 from_step: 0,
@@ -274,12 +244,15 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
             revive_dead: args.revive_dead,
             appearance: args.appearance.unwrap_or(0.0),
         };
+        options
+            .validate()
+            .map_err(|e| crate::Error::usage(e.to_string()))?;
         let mut run = PerceptionRun::new(&args.out, options, &device)?;
         run.record
             .insert("command".into(), recorded_command().into());
         run.record
             .insert("data".into(), dataset.describe(args.frames_per_episode));
-        run
+        (run, args.frames_per_episode)
     };
     run.options.validate()?;
     let (train_entries, valid_entries) = dataset.split();
@@ -289,8 +262,8 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         train_entries.len(),
         valid_entries.len()
     );
-    let train = FrameBank::load(&train_entries, size, args.frames_per_episode)?;
-    let valid = FrameBank::load(&valid_entries, size, args.frames_per_episode)?;
+    let train = FrameBank::load(&train_entries, size, frames_per_episode)?;
+    let valid = FrameBank::load(&valid_entries, size, frames_per_episode)?;
     eprintln!(
         "{} training frames, {} validation frames",
         train.len(),
@@ -338,6 +311,104 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The run saved in `args.out` with its recorded options, changed where `args` may change
+/// them (and the change recorded), refused where they conflict; and the frames kept per
+/// episode it was trained with.
+fn resume(
+    args: &TrainPerceptionArgs,
+    device: &Device,
+) -> anyhow::Result<(PerceptionRun, Option<usize>)> {
+    let mut run = PerceptionRun::resume(&args.out, device)
+        .with_context(|| format!("cannot resume from {}", args.out.display()))?;
+    let o = run.options.clone();
+    let a = o.architecture;
+    agree("--batch", args.batch, o.batch)?;
+    agree("--seed", args.seed, o.seed)?;
+    agree("--keypoints", args.keypoints, a.num_keypoints)?;
+    agree("--nf", args.nf, a.nf)?;
+    agree("--inv-std", args.inv_std, a.inv_std)?;
+    agree("--image-size", args.image_size, a.image_size)?;
+    agree("--valid-every", args.valid_every, o.valid_every)?;
+    agree(
+        "--checkpoint-every",
+        args.checkpoint_every,
+        o.checkpoint_every,
+    )?;
+    agree("--valid-pairs", args.valid_pairs, o.valid_pairs)?;
+    agree("--pairs", args.pairs, o.pairs)?;
+    let recorded_frames = run
+        .record
+        .get("data")
+        .and_then(|d| d.get("frames_per_episode"))
+        .and_then(serde_json::Value::as_u64)
+        .map(|v| v as usize);
+    let frames_per_episode = agree_optional(
+        "--frames-per-episode",
+        args.frames_per_episode,
+        recorded_frames,
+    )?;
+    let mut changed = serde_json::Map::new();
+    if let Some(steps) = args.steps {
+        run.set_steps(steps)?;
+        changed.insert("steps".into(), serde_json::json!([o.steps, steps]));
+    }
+    if let Some(lr) = args.lr.filter(|lr| *lr != o.lr) {
+        run.set_lr(lr);
+        changed.insert("lr".into(), serde_json::json!([o.lr, lr]));
+    }
+    if let Some((start, steps)) = args.inv_std_warmup {
+        run.options.inv_std_warmup = Some(InvStdWarmup {
+            start,
+            from_step: run.adam.step,
+            steps,
+        });
+        changed.insert("inv_std_warmup".into(), serde_json::json!([start, steps]));
+    }
+    if let Some(w) = args.consistency.filter(|w| *w != o.consistency) {
+        run.options.consistency = w;
+        changed.insert("consistency".into(), serde_json::json!([o.consistency, w]));
+    }
+    if args.revive_dead && !o.revive_dead {
+        run.options.revive_dead = true;
+        changed.insert("revive_dead".into(), serde_json::json!([false, true]));
+    }
+    if let Some(w) = args.appearance.filter(|w| *w != o.appearance) {
+        run.options.appearance = w;
+        changed.insert("appearance".into(), serde_json::json!([o.appearance, w]));
+    }
+    run.options
+        .validate()
+        .map_err(|e| crate::Error::usage(e.to_string()))?;
+    if run.adam.step >= run.options.steps {
+        return Err(crate::Error::usage(format!(
+            "the run in {} is complete at step {} of {}: pass --steps with a larger total to continue it",
+            args.out.display(),
+            run.adam.step,
+            run.options.steps
+        ))
+        .into());
+    }
+    // Every command that shaped the weights stays on record, with what it changed.
+    let resumed = run
+        .record
+        .entry("resume_commands")
+        .or_insert_with(|| serde_json::json!([]));
+    if let Some(list) = resumed.as_array_mut() {
+        list.push(serde_json::json!({
+            "at_step": run.adam.step,
+            "command": recorded_command(),
+            "changed": changed,
+        }));
+    }
+    eprintln!(
+        "resuming {} at step {} of {}",
+        args.out.display(),
+        run.adam.step,
+        run.options.steps
+    );
+    Ok((run, frames_per_episode))
+}
+
 fn parse_inv_std_warmup(s: &str) -> Result<(f64, usize), String> {
     let (start, steps) = s
         .split_once(',')
@@ -350,8 +421,8 @@ fn parse_inv_std_warmup(s: &str) -> Result<(f64, usize), String> {
         .trim()
         .parse()
         .map_err(|_| format!("STEPS must be a whole number, got {steps:?}"))?;
-    if !(start.is_finite() && start > 0.0) {
-        return Err(format!("START must be positive, got {start}"));
+    if !(start.is_finite() && start > 0.0 && start <= 1000.0) {
+        return Err(format!("START must be in (0, 1000], got {start}"));
     }
     Ok((start, steps))
 }

@@ -34,8 +34,8 @@ pub struct Scatter {
     pub kind: RelationKind,
     /// `(true length in world units, inferred parameter)`.
     pub points: Vec<(f64, f64)>,
-    /// |Pearson correlation| of the points, as the eval reported it (NaN where it gave none).
-    pub abs_pearson: f64,
+    /// |Pearson correlation| of the points, as the eval reported it (None where it gave none).
+    pub abs_pearson: Option<f64>,
 }
 
 /// One rollout-error curve.
@@ -116,22 +116,16 @@ impl CurvesFigure {
             for kind in [RelationKind::Spring, RelationKind::Rod] {
                 let mut points = Vec::new();
                 for ep in episodes {
-                    let (Some(params), Some(truth)) = (
-                        ep.get("params").and_then(numbers),
-                        ep.get("true_params").and_then(Value::as_array),
-                    ) else {
-                        return Err(bad(
-                            "per-episode parameters are missing (written by vcdn eval since the figure command)",
-                        ));
-                    };
-                    let kinds = ep
-                        .get("truth")
-                        .and_then(Value::as_array)
-                        .ok_or_else(|| bad("per-episode 'truth' is missing"))?;
-                    for ((k, t), p) in kinds.iter().zip(truth).zip(&params) {
-                        let is_kind = k.as_str() == Some(kind.name());
-                        if let (true, Some(t)) = (is_kind, t.as_f64()) {
-                            points.push((t, *p));
+                    let pairs = ep.get("pairs").and_then(Value::as_array).ok_or_else(|| {
+                        bad("per-episode 'pairs' are missing (written by vcdn eval)")
+                    })?;
+                    for pair in pairs {
+                        let is_kind =
+                            pair.get("truth").and_then(Value::as_str) == Some(kind.name());
+                        let true_param = pair.get("true_param").and_then(Value::as_f64);
+                        let param = pair.get("param").and_then(Value::as_f64);
+                        if let (true, Some(t), Some(p)) = (is_kind, true_param, param) {
+                            points.push((t, p));
                         }
                     }
                 }
@@ -142,8 +136,7 @@ impl CurvesFigure {
                         cs.iter()
                             .find(|c| c.get("kind").and_then(Value::as_str) == Some(kind.name()))
                     })
-                    .and_then(|c| c.get("abs_pearson").and_then(Value::as_f64))
-                    .unwrap_or(f64::NAN);
+                    .and_then(|c| c.get("abs_pearson").and_then(Value::as_f64));
                 if !points.is_empty() {
                     fig.scatter.push(Scatter {
                         kind,
@@ -307,12 +300,10 @@ impl CurvesFigure {
                         .iter()
                         .map(|&(x, y)| Circle::new((x, y), r, color.mix(0.7).filled())),
                 )?
-                .label(format!(
-                    "{} (|r| = {:.2}, n = {})",
-                    c.kind,
-                    c.abs_pearson,
-                    c.points.len()
-                ))
+                .label(match c.abs_pearson {
+                    Some(r) => format!("{} (|r| = {r:.2}, n = {})", c.kind, c.points.len()),
+                    None => format!("{} (n = {})", c.kind, c.points.len()),
+                })
                 .legend(move |(x, y)| Circle::new((x + 8, y), r, color.filled()));
         }
         series_legend(&mut chart, s, SeriesLabelPosition::UpperLeft)
