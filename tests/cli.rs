@@ -168,15 +168,19 @@ fn bad_simulation_arguments_fail_with_one_line() {
     let dir = tempfile::tempdir().unwrap();
     let cases: &[(&[&str], &str)] = &[
         (&["--env", "pendulum"], "unknown environment 'pendulum'"),
-        (&["--balls", "0"], "at least 2 balls"),
-        (&["--balls", "1"], "at least 2 balls"),
-        (&["--frames", "0"], "at least 1 frame"),
-        (&["--episodes", "0"], "at least 1 episode"),
+        (
+            &["--balls", "0"],
+            "'0' for '--balls <BALLS>': 0 is not in 2..=20",
+        ),
+        (&["--balls", "1"], "1 is not in 2..=20"),
+        (&["--frames", "0"], "0 is not in 1..=100000"),
+        (&["--episodes", "0"], "0 is not in 1..=1000000"),
         (&["--relation-probs", "0.5,0.5,0.5"], "sum to 1"),
         (&["--relation-probs", "0.5,0.5"], "expected 3 numbers"),
         (&["--relation-probs", "a,b,c"], "not a comma-separated list"),
         (&["--rest-range", "50,10"], "rest length range"),
-        (&["--balls", "60"], "cannot place ball"),
+        (&["--balls", "60"], "60 is not in 2..=20"),
+        (&["--stiffness", "nan"], "not a finite number"),
     ];
     for (extra, needle) in cases {
         let mut args = vec!["simulate", "--out", "out"];

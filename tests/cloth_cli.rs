@@ -84,7 +84,7 @@ fn cloth_datasets_have_the_reference_layout_and_are_reproducible() {
             "simulate", "--env", "cloth", "--frames", "0", "--out", "bad",
         ],
     );
-    assert_clean_failure(&out, "at least 1 frame");
+    assert_clean_failure(&out, "0 is not in 1..=100000");
     assert!(!dir.join("bad").exists());
     let out = run_in(
         dir,

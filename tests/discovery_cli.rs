@@ -354,12 +354,11 @@ fn eval_measures_edges_parameters_rollouts_and_extrapolation() {
     assert_eq!(r["rollout_baseline"].as_array().unwrap().len(), 40);
     assert_eq!(r["rollout_episodes"], 2);
     // Per pair, the inferred parameter and the true one (the confounder scatter's data).
-    let ep = &r["per_episode"][0];
-    assert_eq!(ep["params"].as_array().unwrap().len(), 3);
-    let truth = ep["true_params"].as_array().unwrap();
-    assert_eq!(truth.len(), 3);
-    for (kind, param) in ep["truth"].as_array().unwrap().iter().zip(truth) {
-        let v = param.as_f64().unwrap();
+    let pairs = r["per_episode"][0]["pairs"].as_array().unwrap();
+    assert_eq!(pairs.len(), 3);
+    for pair in pairs {
+        assert!(pair["param"].as_f64().is_some(), "{pair}");
+        let (kind, v) = (&pair["truth"], pair["true_param"].as_f64().unwrap());
         assert!(
             if kind == "none" { v == 0.0 } else { v > 0.0 },
             "{kind} {v}"
@@ -372,7 +371,7 @@ fn eval_measures_edges_parameters_rollouts_and_extrapolation() {
     let x = &json["extrapolation"][0]["report"];
     assert_eq!(x["nodes"], 4);
     assert_eq!(x["keypoint_mse_mean"].as_f64().unwrap(), 0.0);
-    assert_eq!(x["per_episode"][0]["inferred"].as_array().unwrap().len(), 6);
+    assert_eq!(x["per_episode"][0]["pairs"].as_array().unwrap().len(), 6);
     // --record-as stores the headline numbers in the checkpoint.
     let m = &config(dir)["dynamics"]["metrics"]["tiny"];
     assert_eq!(m["episodes"], 2);

@@ -196,7 +196,7 @@ fn bad_edits_and_failed_commands_leave_one_line_and_no_recording() {
 }
 
 #[test]
-fn a_scripted_session_edits_rerolls_and_survives_bad_commands() {
+fn a_scripted_session_with_keep_going_edits_rerolls_and_survives_bad_commands() {
     let tmp = setup();
     let dir = tmp.path();
     std::fs::write(
@@ -206,8 +206,19 @@ fn a_scripted_session_edits_rerolls_and_survives_bad_commands() {
     .unwrap();
     let mut args = vec!["session"];
     args.extend_from_slice(&SIM);
-    args.extend_from_slice(&["5", "--script", "script.txt", "--save", "s.rrd"]);
-    let out = ok(&run_in(dir, &args));
+    args.extend_from_slice(&[
+        "5",
+        "--script",
+        "script.txt",
+        "--keep-going",
+        "--save",
+        "s.rrd",
+    ]);
+    let run = run_in(dir, &args);
+    // Three commands failed: the session went on (--keep-going) and says so in its exit code.
+    assert_eq!(run.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("3 commands of the script failed"));
+    let out = String::from_utf8_lossy(&run.stdout).into_owned();
     assert!(out.contains("error: unknown command 'bogus'"), "{out}");
     assert!(out.contains("out of range"), "{out}");
     assert!(out.contains("not a number"), "{out}");
@@ -376,8 +387,10 @@ fn every_command_sees_the_same_graph_of_the_same_frames() {
         .find(|p| p["episode"] == "0")
         .expect("episode 0 evaluated");
     for (p, pair) in i40["pairs"].as_array().unwrap().iter().enumerate() {
-        assert_eq!(pair["relation"], episode["inferred"][p], "pair {p}");
-        assert_eq!(pair["param"], episode["params"][p], "pair {p}");
+        let evaluated = &episode["pairs"][p];
+        assert_eq!((&pair["i"], &pair["j"]), (&evaluated["i"], &evaluated["j"]));
+        assert_eq!(pair["relation"], evaluated["inferred"], "pair {p}");
+        assert_eq!(pair["param"], evaluated["param"], "pair {p}");
         for (k, name) in names.iter().enumerate() {
             let from_infer = pair["probabilities"]
                 .as_array()
@@ -387,7 +400,7 @@ fn every_command_sees_the_same_graph_of_the_same_frames() {
                 .map(|q| q[1].clone());
             assert_eq!(
                 from_infer.as_ref(),
-                Some(&episode["probabilities"][p][k]),
+                Some(&evaluated["probabilities"][k]),
                 "pair {p}, {name}"
             );
         }

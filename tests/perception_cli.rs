@@ -539,5 +539,5 @@ fn identity_terms_train_and_are_kept_on_record() {
     assert!(!dir.path().join("odd/perception.safetensors").exists());
     args.truncate(args.len() - 2);
     args.push("--consistency=-1");
-    assert_clean_failure(&run_in(dir.path(), &args), "non-negative");
+    assert_clean_failure(&run_in(dir.path(), &args), "out of range");
 }
