@@ -68,6 +68,11 @@ use candle_core::{
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use std::mem::MaybeUninit;
+
+use crate::direct::{filled, tap_conv, tap_corr, Epilogue, Planes, Tap};
+use crate::simd::Isa;
+
 /// Number of output pixels per im2col tile (keeps `col` around L2-cache size).
 pub const TILE: usize = 256;
 
@@ -719,10 +724,15 @@ fn tiles(npix: usize, tile: usize) -> impl Iterator<Item = (usize, usize)> {
         .map(move |p0| (p0, tile.min(npix - p0)))
 }
 
-/// Forward convolution `y = conv(z, w) + bias`. At stride 1 with at least twice as many input
-/// as output channels, the GEMM + col2im formulation of the flipped convolution (see
-/// [`Geom::flipped`]) touches far fewer im2col rows (`Co·KH·KW` instead of `Cz·KH·KW`).
+/// Forward convolution `y = conv(z, w) + bias`: the direct engine where it applies (input
+/// sides divisible by the stride, a SIMD path on this CPU), otherwise im2col + GEMM. At
+/// stride 1 with at least twice as many input as output channels, the GEMM + col2im
+/// formulation of the flipped convolution (see [`Geom::flipped`]) touches far fewer im2col
+/// rows (`Co·KH·KW` instead of `Cz·KH·KW`).
 fn forward(g: &Geom, z: &[f32], w: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    if let Some(plan) = DirectPlan::new(g) {
+        return plan.forward(z, w, bias);
+    }
     match g.flipped() {
         Some(f) if g.cz >= 2 * g.co => {
             let wf = flip_weight(w, [g.co, g.cz, g.kh, g.kw]);
@@ -733,9 +743,13 @@ fn forward(g: &Geom, z: &[f32], w: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
 }
 
 /// Input gradient `dz` of the convolution `g` (= transposed convolution of `dy`) plus `bias`
-/// (`Cz` entries). At stride 1 with fewer than twice as many output as input channels, a
-/// forward convolution of `dy` with the flipped weight is cheaper than GEMM + col2im.
+/// (`Cz` entries): the direct engine where it applies, otherwise GEMM + col2im. At stride 1
+/// with fewer than twice as many output as input channels, a forward convolution of `dy` with
+/// the flipped weight is cheaper than GEMM + col2im.
 fn input_grad(g: &Geom, dy: &[f32], w: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    if let Some(plan) = DirectPlan::new(g) {
+        return plan.input_grad(dy, w, bias);
+    }
     match g.flipped() {
         Some(f) if g.co < 2 * g.cz => {
             let wf = flip_weight(w, [g.co, g.cz, g.kh, g.kw]);
@@ -745,15 +759,288 @@ fn input_grad(g: &Geom, dy: &[f32], w: &[f32], bias: Option<&[f32]>) -> Vec<f32>
     }
 }
 
-/// Weight gradient `[Co, Cz, KH, KW]` of the convolution `g`. At stride 1 with fewer output
-/// than input channels, im2col over `dy` (the flipped convolution) moves less memory.
+/// Weight gradient `[Co, Cz, KH, KW]` of the convolution `g`: the direct engine where it
+/// applies, otherwise im2col + GEMM. At stride 1 with fewer output than input channels,
+/// im2col over `dy` (the flipped convolution) moves less memory.
 fn weight_grad(g: &Geom, z: &[f32], dy: &[f32]) -> Vec<f32> {
+    if let Some(plan) = DirectPlan::new(g) {
+        return plan.weight_grad(z, dy);
+    }
     match g.flipped() {
         Some(f) if g.co < g.cz => {
             let dwf = conv_backward_weight(&f, dy, z, TILE);
             flip_weight(&dwf, [g.cz, g.co, g.kh, g.kw])
         }
         _ => conv_backward_weight(g, z, dy, TILE),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The direct engine's plans (see `direct` for the formulation)
+// ---------------------------------------------------------------------------------------------
+
+/// A convolution `g` as tap convolutions over the phase planes of its input (module
+/// `direct`): built when the input's sides are multiples of the stride and the CPU has a SIMD
+/// path.
+struct DirectPlan {
+    g: Geom,
+    isa: Isa,
+    /// Phase plane sides `(hz / s, wz / s)`.
+    ph: usize,
+    pw: usize,
+    /// The forward taps, one per `(c, i, j)` in the weight's natural order.
+    taps: Vec<Tap>,
+}
+
+impl DirectPlan {
+    /// The plan on the process's SIMD path ([`crate::simd::isa`]); `None` on CPUs without one,
+    /// where im2col + GEMM (whose `gemm` crate has its own dispatch) is faster than the scalar
+    /// direct loops.
+    fn new(g: &Geom) -> Option<Self> {
+        match crate::simd::isa() {
+            Isa::Scalar => None,
+            isa => Self::with_isa(g, isa),
+        }
+    }
+
+    /// The plan on a given path (which the CPU must support), or `None` where the input's sides
+    /// are not multiples of the stride.
+    fn with_isa(g: &Geom, isa: Isa) -> Option<Self> {
+        if g.hz % g.s != 0 || g.wz % g.s != 0 {
+            return None;
+        }
+        let (s, p) = (g.s as isize, g.p as isize);
+        let split = |k: usize| {
+            let d = k as isize - p;
+            (d.div_euclid(s), d.rem_euclid(s) as usize)
+        };
+        let mut taps = Vec::with_capacity(g.k());
+        for c in 0..g.cz {
+            for i in 0..g.kh {
+                let (qi, ri) = split(i);
+                for j in 0..g.kw {
+                    let (qj, rj) = split(j);
+                    taps.push(Tap {
+                        plane: (c * g.s + ri) * g.s + rj,
+                        dy: qi,
+                        dx: qj,
+                    });
+                }
+            }
+        }
+        Some(Self {
+            g: *g,
+            isa,
+            ph: g.hz / g.s,
+            pw: g.wz / g.s,
+            taps,
+        })
+    }
+
+    /// Few items: each item's work is spread over the threads instead of the items.
+    fn few_items(&self) -> bool {
+        self.g.b < rayon::current_num_threads()
+    }
+
+    /// One item of `z` as the phase planes the taps read (`z` itself at stride 1).
+    fn phases<'a>(&self, zb: &'a [f32]) -> std::borrow::Cow<'a, [f32]> {
+        let g = &self.g;
+        if g.s == 1 {
+            return std::borrow::Cow::Borrowed(zb);
+        }
+        let s = g.s;
+        let plane = self.ph * self.pw;
+        // Every element is written once (the phases partition the pixels).
+        let out = filled(zb.len(), |out| {
+            for c in 0..g.cz {
+                for a in 0..s {
+                    for b in 0..s {
+                        let dst = &mut out[((c * s + a) * s + b) * plane..][..plane];
+                        for u in 0..self.ph {
+                            let src = &zb[(c * g.hz + u * s + a) * g.wz..][..g.wz];
+                            let row = &mut dst[u * self.pw..][..self.pw];
+                            for v in 0..self.pw {
+                                row[v].write(src[v * s + b]);
+                            }
+                        }
+                    }
+                }
+            }
+        });
+        std::borrow::Cow::Owned(out)
+    }
+
+    fn forward(&self, z: &[f32], w: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+        let g = &self.g;
+        let few = self.few_items();
+        let item = |(yb, zb): (&mut [MaybeUninit<f32>], &[f32])| {
+            let planes = self.phases(zb);
+            let input = Planes {
+                data: &planes,
+                h: self.ph,
+                w: self.pw,
+            };
+            let ep = Epilogue { bias, leaky: None };
+            tap_conv(
+                self.isa,
+                input,
+                &self.taps,
+                w,
+                g.co,
+                (g.ho, g.wo),
+                ep,
+                yb,
+                few,
+            );
+        };
+        // tap_conv writes every output element (see `filled`).
+        filled(g.b * g.y_item(), |y| {
+            if few {
+                y.chunks_mut(g.y_item())
+                    .zip(z.chunks(g.z_item()))
+                    .for_each(item);
+            } else {
+                y.par_chunks_mut(g.y_item())
+                    .zip(z.par_chunks(g.z_item()))
+                    .for_each(item);
+            }
+        })
+    }
+
+    /// The output phases of the input gradient: for phase `(a, b)` of `dz`, the taps over the
+    /// planes of `dy` and their weights `[cz][taps]` (module doc of `direct`).
+    fn input_grad_phases(&self, w: &[f32]) -> Vec<(usize, usize, Vec<Tap>, Vec<f32>)> {
+        let g = &self.g;
+        let (s, p) = (g.s as isize, g.p as isize);
+        let mut out = Vec::with_capacity(g.s * g.s);
+        for a in 0..g.s {
+            for b in 0..g.s {
+                let mut taps = Vec::new();
+                let mut idx = Vec::new();
+                for o in 0..g.co {
+                    for i in 0..g.kh {
+                        let di = i as isize - p - a as isize;
+                        if di.rem_euclid(s) != 0 {
+                            continue;
+                        }
+                        for j in 0..g.kw {
+                            let dj = j as isize - p - b as isize;
+                            if dj.rem_euclid(s) != 0 {
+                                continue;
+                            }
+                            taps.push(Tap {
+                                plane: o,
+                                dy: -di.div_euclid(s),
+                                dx: -dj.div_euclid(s),
+                            });
+                            idx.push((o, i, j));
+                        }
+                    }
+                }
+                let mut wt = vec![0f32; g.cz * taps.len()];
+                for c in 0..g.cz {
+                    for (t, &(o, i, j)) in idx.iter().enumerate() {
+                        wt[c * taps.len() + t] = w[((o * g.cz + c) * g.kh + i) * g.kw + j];
+                    }
+                }
+                out.push((a, b, taps, wt));
+            }
+        }
+        out
+    }
+
+    fn input_grad(&self, dy: &[f32], w: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+        let g = &self.g;
+        let phases = self.input_grad_phases(w);
+        let few = self.few_items();
+        let plane = self.ph * self.pw;
+        let item = |(zb, dyb): (&mut [MaybeUninit<f32>], &[f32])| {
+            let input = Planes {
+                data: dyb,
+                h: g.ho,
+                w: g.wo,
+            };
+            let ep = Epilogue { bias, leaky: None };
+            if g.s == 1 {
+                let (_, _, taps, wt) = &phases[0];
+                tap_conv(self.isa, input, taps, wt, g.cz, (g.hz, g.wz), ep, zb, few);
+                return;
+            }
+            // The s² phases partition the pixels of `dz`: each is written exactly once.
+            let mut buf = Vec::with_capacity(g.cz * plane);
+            for (a, b, taps, wt) in &phases {
+                let phase = &mut buf.spare_capacity_mut()[..g.cz * plane];
+                tap_conv(
+                    self.isa,
+                    input,
+                    taps,
+                    wt,
+                    g.cz,
+                    (self.ph, self.pw),
+                    ep,
+                    phase,
+                    few,
+                );
+                // SAFETY: tap_conv wrote all `cz * plane` elements.
+                let phase: &[f32] =
+                    unsafe { std::slice::from_raw_parts(phase.as_ptr().cast(), phase.len()) };
+                for c in 0..g.cz {
+                    for u in 0..self.ph {
+                        let dst = &mut zb[(c * g.hz + u * g.s + a) * g.wz..][..g.wz];
+                        let src = &phase[c * plane + u * self.pw..][..self.pw];
+                        for (v, val) in src.iter().enumerate() {
+                            dst[v * g.s + b].write(*val);
+                        }
+                    }
+                }
+            }
+        };
+        filled(g.b * g.z_item(), |dz| {
+            if few {
+                dz.chunks_mut(g.z_item())
+                    .zip(dy.chunks(g.y_item()))
+                    .for_each(item);
+            } else {
+                dz.par_chunks_mut(g.z_item())
+                    .zip(dy.par_chunks(g.y_item()))
+                    .for_each(item);
+            }
+        })
+    }
+
+    fn weight_grad(&self, z: &[f32], dy: &[f32]) -> Vec<f32> {
+        let g = &self.g;
+        let wlen = g.co * g.k();
+        z.par_chunks(g.z_item())
+            .zip(dy.par_chunks(g.y_item()))
+            .fold(
+                || vec![0f32; wlen],
+                |mut acc, (zb, dyb)| {
+                    let planes = self.phases(zb);
+                    let input = Planes {
+                        data: &planes,
+                        h: self.ph,
+                        w: self.pw,
+                    };
+                    tap_corr(
+                        self.isa,
+                        input,
+                        &self.taps,
+                        dyb,
+                        g.co,
+                        (g.ho, g.wo),
+                        &mut acc,
+                    );
+                    acc
+                },
+            )
+            .reduce(
+                || vec![0f32; wlen],
+                |mut a, b| {
+                    a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                    a
+                },
+            )
     }
 }
 
@@ -1275,6 +1562,84 @@ mod tests {
             case(16, 3, 64, 7, 1, 3),
         ] {
             check(c);
+        }
+    }
+
+    /// Every SIMD path of the direct engine (AVX-512, AVX2, scalar, as far as this CPU runs
+    /// them) and the im2col + GEMM engine compute the same forward pass, input gradient and
+    /// weight gradient on every layer of the Transporter, at batch 1 (the threads split one
+    /// item) and batch 3.
+    #[test]
+    fn simd_paths_and_engines_agree_on_every_network_layer() {
+        let layers = [
+            (3, 16, 64, 7, 1, 3),
+            (16, 16, 64, 5, 1, 2),
+            (16, 32, 64, 4, 2, 1),
+            (32, 32, 32, 3, 1, 1),
+            (32, 64, 32, 4, 2, 1),
+            (64, 5, 16, 1, 1, 0),
+            (64, 32, 32, 3, 1, 1),
+            (32, 16, 64, 5, 1, 2),
+            (16, 3, 64, 7, 1, 3),
+            // The refiner's transposed convolutions, as the convolutions whose input
+            // gradients they are.
+            (64, 64, 32, 4, 2, 1),
+            (32, 32, 64, 4, 2, 1),
+        ];
+        let close = |a: &[f32], r: &[f32], what: &str| {
+            let scale = r.iter().fold(1f32, |m, v| m.max(v.abs()));
+            let worst = a
+                .iter()
+                .zip(r)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max);
+            assert!(
+                worst <= 2e-5 * scale,
+                "{what}: worst difference {worst} at scale {scale}"
+            );
+        };
+        for b in [1usize, 3] {
+            for (cz, co, side, k, s, p) in layers {
+                let g = Geom::conv(&[b, cz, side, side], &[co, cz, k, k], s, p).unwrap();
+                let z = Tensor::randn(0f32, 1., b * cz * side * side, &Device::Cpu)
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                let w = Tensor::randn(0f32, 0.2, co * cz * k * k, &Device::Cpu)
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                let dy = Tensor::randn(0f32, 1., b * g.y_item(), &Device::Cpu)
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                let bias: Vec<f32> = (0..co.max(cz)).map(|i| i as f32 * 0.1 - 0.3).collect();
+                let y_ref = conv_forward(&g, &z, &w, Some(&bias[..co]), TILE);
+                let dz_ref = conv_backward_input(&g, &dy, &w, Some(&bias[..cz]), TILE);
+                let dw_ref = conv_backward_weight(&g, &z, &dy, TILE);
+                for isa in [Isa::Avx512, Isa::Avx2, Isa::Scalar] {
+                    if !isa.supported() {
+                        continue;
+                    }
+                    let plan = DirectPlan::with_isa(&g, isa).unwrap();
+                    let what = format!("{isa:?} b {b} layer {cz}->{co} k{k} s{s} at {side}");
+                    close(
+                        &plan.forward(&z, &w, Some(&bias[..co])),
+                        &y_ref,
+                        &format!("{what} forward"),
+                    );
+                    close(
+                        &plan.input_grad(&dy, &w, Some(&bias[..cz])),
+                        &dz_ref,
+                        &format!("{what} input grad"),
+                    );
+                    close(
+                        &plan.weight_grad(&z, &dy),
+                        &dw_ref,
+                        &format!("{what} weight grad"),
+                    );
+                }
+            }
         }
     }
 

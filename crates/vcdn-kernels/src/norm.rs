@@ -63,6 +63,8 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
+use crate::simd::{isa, Isa};
+
 /// Independent partial sums per reduction (lets LLVM vectorise the f64 accumulation).
 const LANES: usize = 8;
 
@@ -356,7 +358,10 @@ impl CustomOp1 for ChannelStats {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let d = Dims::new(l.dims())?;
         let x = f32_data(s, l, "x")?;
-        Ok((CpuStorage::F64(channel_stats(&d, x)), Shape::from((2, d.c))))
+        Ok((
+            CpuStorage::F64(channel_stats(isa(), &d, x)),
+            Shape::from((2, d.c)),
+        ))
     }
 }
 
@@ -401,7 +406,7 @@ impl CustomOp3 for BnLeaky {
         let x = f32_data(s1, l1, "x")?;
         let gamma = channel_data(s2, l2, "gamma", d.c)?;
         let beta = channel_data(s3, l3, "beta", d.c)?;
-        let y = forward(&d, &self.affine(gamma, beta), x);
+        let y = forward(isa(), &d, &self.affine(gamma, beta), x);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -492,7 +497,7 @@ impl CustomOp2 for GradSums<'_> {
         }
         let x = f32_data(s1, l1, "x")?;
         let dy = f32_data(s2, l2, "dy")?;
-        let sums = grad_sums(&d, self.aff, x, dy);
+        let sums = grad_sums(isa(), &d, self.aff, x, dy);
         Ok((CpuStorage::F64(sums), Shape::from((2, d.c))))
     }
 }
@@ -526,7 +531,7 @@ impl CustomOp2 for InputGrad<'_> {
         }
         let x = f32_data(s1, l1, "x")?;
         let dy = f32_data(s2, l2, "dy")?;
-        let dx = input_grad(&d, self, x, dy);
+        let dx = input_grad(isa(), &d, self, x, dy);
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
 }
@@ -536,7 +541,7 @@ impl CustomOp2 for InputGrad<'_> {
 // ---------------------------------------------------------------------------------------------
 
 /// `[mean; C] ++ [biased var; C]` of `x`, accumulated in f64 around the channel's first value.
-fn channel_stats(d: &Dims, x: &[f32]) -> Vec<f64> {
+fn channel_stats(isa: Isa, d: &Dims, x: &[f32]) -> Vec<f64> {
     let n = d.n() as f64;
     let per_channel: Vec<(f64, f64)> = (0..d.c)
         .into_par_iter()
@@ -544,11 +549,7 @@ fn channel_stats(d: &Dims, x: &[f32]) -> Vec<f64> {
             let shift = x[c * d.hw];
             let mut acc = Sums2::new();
             for off in d.planes(c) {
-                let plane = &x[off..][..d.hw];
-                acc.add(plane, plane, move |v, _| {
-                    let t = v - shift;
-                    (t, t * t)
-                });
+                stats_plane(isa, &mut acc, &x[off..][..d.hw], shift);
             }
             let (s1, s2) = acc.total();
             let m = s1 / n;
@@ -560,7 +561,7 @@ fn channel_stats(d: &Dims, x: &[f32]) -> Vec<f64> {
 }
 
 /// `y = leaky((x - mean) · scale + shift)` (see [`Affine`] for `x - mean`).
-fn forward(d: &Dims, aff: &Affine, x: &[f32]) -> Vec<f32> {
+fn forward(isa: Isa, d: &Dims, aff: &Affine, x: &[f32]) -> Vec<f32> {
     let mut y = vec![0f32; x.len()];
     y.par_chunks_mut(d.hw)
         .zip(x.par_chunks(d.hw))
@@ -568,29 +569,71 @@ fn forward(d: &Dims, aff: &Affine, x: &[f32]) -> Vec<f32> {
         .for_each(|(i, (yp, xp))| {
             // Plain locals (not closure captures) so that LLVM keeps them in registers and
             // vectorises the loop.
-            let (m, ml, s, t) = aff.at(i % d.c);
-            let slope = aff.slope;
-            for (yv, &xv) in yp.iter_mut().zip(xp) {
-                *yv = leaky(((xv - m) - ml) * s + t, slope);
-            }
+            forward_plane(isa, yp, xp, aff.at(i % d.c), aff.slope);
         });
     y
 }
 
+crate::simd::multiversion! {
+    /// Adds a plane's `Σ (x - shift)` and `Σ (x - shift)²` to `acc`.
+    fn stats_plane(acc: &mut Sums2, plane: &[f32], shift: f32) {
+        acc.add(plane, plane, move |v, _| {
+            let t = v - shift;
+            (t, t * t)
+        });
+    }
+}
+
+crate::simd::multiversion! {
+    /// One plane of [`forward`].
+    fn forward_plane(yp: &mut [f32], xp: &[f32], channel: (f32, f32, f32, f32), slope: f32) {
+        // Plain locals (not captures) so that LLVM keeps them in registers and vectorises.
+        let (m, ml, s, t) = channel;
+        for (yv, &xv) in yp.iter_mut().zip(xp) {
+            *yv = leaky(((xv - m) - ml) * s + t, slope);
+        }
+    }
+}
+
+crate::simd::multiversion! {
+    /// Adds a plane's `Σ dp` and `Σ dp · (x - mean)` to `acc` (see [`grad_sums`]).
+    fn grad_sums_plane(acc: &mut Sums2, xp: &[f32], gp: &[f32], channel: (f32, f32, f32, f32), slope: f32) {
+        let (m, ml, s, t) = channel;
+        acc.add(xp, gp, move |xv, g| {
+            let xm = (xv - m) - ml;
+            let dp = leaky_grad(xm * s + t, g, slope);
+            (dp, dp * xm)
+        });
+    }
+}
+
+crate::simd::multiversion! {
+    /// One plane of [`input_grad`]: `dx = scale · dp + kx · (x - mean) + k0`.
+    fn input_grad_plane(dxp: &mut [f32], xp: &[f32], gp: &[f32], channel: (f32, f32, f32, f32), k: (f32, f32), slope: f32) {
+        let (m, ml, s, t) = channel;
+        let (k0, kx) = k;
+        for ((o, &xv), &g) in dxp.iter_mut().zip(xp).zip(gp) {
+            let xm = (xv - m) - ml;
+            *o = s * leaky_grad(xm * s + t, g, slope) + kx * xm + k0;
+        }
+    }
+}
+
 /// `[Σ dp; C] ++ [Σ dp · (x - mean); C]`.
-fn grad_sums(d: &Dims, aff: &Affine, x: &[f32], dy: &[f32]) -> Vec<f64> {
+fn grad_sums(isa: Isa, d: &Dims, aff: &Affine, x: &[f32], dy: &[f32]) -> Vec<f64> {
     let per_channel: Vec<(f64, f64)> = (0..d.c)
         .into_par_iter()
         .map(|c| {
-            let (m, ml, s, t) = aff.at(c);
-            let slope = aff.slope;
             let mut acc = Sums2::new();
             for off in d.planes(c) {
-                acc.add(&x[off..][..d.hw], &dy[off..][..d.hw], move |xv, g| {
-                    let xm = (xv - m) - ml;
-                    let dp = leaky_grad(xm * s + t, g, slope);
-                    (dp, dp * xm)
-                });
+                grad_sums_plane(
+                    isa,
+                    &mut acc,
+                    &x[off..][..d.hw],
+                    &dy[off..][..d.hw],
+                    aff.at(c),
+                    aff.slope,
+                );
             }
             acc.total()
         })
@@ -600,19 +643,22 @@ fn grad_sums(d: &Dims, aff: &Affine, x: &[f32], dy: &[f32]) -> Vec<f64> {
 }
 
 /// `dx = scale · dp + kx · (x - mean) + k0`.
-fn input_grad(d: &Dims, op: &InputGrad<'_>, x: &[f32], dy: &[f32]) -> Vec<f32> {
+fn input_grad(isa: Isa, d: &Dims, op: &InputGrad<'_>, x: &[f32], dy: &[f32]) -> Vec<f32> {
     let mut dx = vec![0f32; x.len()];
     dx.par_chunks_mut(d.hw)
         .zip(x.par_chunks(d.hw).zip(dy.par_chunks(d.hw)))
         .enumerate()
         .for_each(|(i, (dxp, (xp, gp)))| {
             let c = i % d.c;
-            let (m, ml, s, t) = op.aff.at(c);
-            let (k0, kx, slope) = (op.k0[c], op.kx[c], op.aff.slope);
-            for ((o, &xv), &g) in dxp.iter_mut().zip(xp).zip(gp) {
-                let xm = (xv - m) - ml;
-                *o = s * leaky_grad(xm * s + t, g, slope) + kx * xm + k0;
-            }
+            input_grad_plane(
+                isa,
+                dxp,
+                xp,
+                gp,
+                op.aff.at(c),
+                (op.k0[c], op.kx[c]),
+                op.aff.slope,
+            );
         });
     dx
 }
@@ -758,6 +804,91 @@ mod tests {
 
     const SHAPES: [(usize, usize, usize, usize); 4] =
         [(4, 16, 64, 64), (3, 64, 16, 16), (2, 3, 5, 7), (1, 2, 1, 3)];
+
+    /// The AVX-512, AVX2 and baseline builds of the four slice kernels (as far as this CPU
+    /// runs them) agree on the same inputs: plane sizes that are not multiples of any vector
+    /// width, a negative slope, a large mean.
+    #[test]
+    fn simd_paths_agree() {
+        let d = Dims {
+            b: 3,
+            c: 5,
+            hw: 37 * 11,
+        };
+        let x: Vec<f32> = Tensor::randn(0f32, 2., d.b * d.c * d.hw, &Device::Cpu)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .into_iter()
+            .map(|v| v + 300.0)
+            .collect();
+        let dy = Tensor::randn(0f32, 1., x.len(), &Device::Cpu)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let stats = channel_stats(Isa::Scalar, &d, &x);
+        let invstd: Vec<f64> = stats[d.c..]
+            .iter()
+            .map(|v| 1.0 / (v + EPS).sqrt())
+            .collect();
+        let gamma: Vec<f32> = (0..d.c).map(|c| 0.5 + c as f32 * 0.3).collect();
+        let beta: Vec<f32> = (0..d.c).map(|c| c as f32 * 0.2 - 0.4).collect();
+        let aff = Affine::new(&stats[..d.c], &invstd, &gamma, &beta, 0.2);
+        let k0: Vec<f32> = (0..d.c).map(|c| c as f32 * 0.01).collect();
+        let kx: Vec<f32> = (0..d.c).map(|c| -(c as f32) * 0.02).collect();
+        let op = InputGrad {
+            aff: &aff,
+            k0: &k0,
+            kx: &kx,
+        };
+        let reference = (
+            stats.clone(),
+            forward(Isa::Scalar, &d, &aff, &x),
+            grad_sums(Isa::Scalar, &d, &aff, &x, &dy),
+            input_grad(Isa::Scalar, &d, &op, &x, &dy),
+        );
+        let close32 = |a: &[f32], b: &[f32], what: &str| {
+            for (i, (u, v)) in a.iter().zip(b).enumerate() {
+                assert!(
+                    (u - v).abs() <= 1e-5 * (1.0 + v.abs()),
+                    "{what}[{i}]: {u} vs {v}"
+                );
+            }
+        };
+        let close64 = |a: &[f64], b: &[f64], what: &str| {
+            for (i, (u, v)) in a.iter().zip(b).enumerate() {
+                assert!(
+                    (u - v).abs() <= 1e-9 * (1.0 + v.abs()),
+                    "{what}[{i}]: {u} vs {v}"
+                );
+            }
+        };
+        for isa in [Isa::Avx512, Isa::Avx2] {
+            if !isa.supported() {
+                continue;
+            }
+            close64(
+                &channel_stats(isa, &d, &x),
+                &reference.0,
+                &format!("{isa:?} statistics"),
+            );
+            close32(
+                &forward(isa, &d, &aff, &x),
+                &reference.1,
+                &format!("{isa:?} forward"),
+            );
+            close64(
+                &grad_sums(isa, &d, &aff, &x, &dy),
+                &reference.2,
+                &format!("{isa:?} gradient sums"),
+            );
+            close32(
+                &input_grad(isa, &d, &op, &x, &dy),
+                &reference.3,
+                &format!("{isa:?} input gradient"),
+            );
+        }
+    }
 
     #[test]
     fn train_matches_candle_nn() {

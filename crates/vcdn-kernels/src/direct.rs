@@ -1,0 +1,851 @@
+//! Direct convolution over tap lists: the engine behind the convolutions, transposed
+//! convolutions and their gradients at stride 1 and, through phase planes, at larger strides.
+//!
+//! # The two operations
+//!
+//! Input is a stack of planes (`n` planes of `h x w`, row-major). A *tap* names one plane and
+//! an offset `(dy, dx)`; it reads `in_t[y, x] = plane[y + dy, x + dx]` (0 outside the plane).
+//! For an output of `n_out` planes of `oh x ow`:
+//!
+//! ```text
+//! tap_conv:  out[o, y, x] = bias[o] + Σ_t w[o, t] · in_t[y, x]        (then LeakyReLU, optional)
+//! tap_corr:  dw[o, t]    += Σ_{y,x} g[o, y, x] · in_t[y, x]
+//! ```
+//!
+//! # Convolutions as taps ([`ConvPlan`])
+//!
+//! A convolution `y[o, h, w] = Σ_{c,i,j} k[o,c,i,j] · z[c, s·h + i - p, s·w + j - p]` is a
+//! `tap_conv` over the *phase planes* of `z` (for stride `s`, `z_{a,b}[c, u, v] = z[c, s·u + a,
+//! s·v + b]`; at stride 1 the planes are `z` itself): writing `i - p = s·q + r` with
+//! `0 <= r < s`, tap `(c, i, j)` reads phase `(r_i, r_j)` of channel `c` at offset
+//! `(q_i, q_j)`, weighted by `k[o, c, i, j]` in its natural order. Its weight gradient is the
+//! `tap_corr` of the same taps with `g = dy`. Its input gradient (the transposed convolution)
+//! splits the *output* into phases instead: phase `(a, b)` of `dz` is a `tap_conv` over the
+//! planes of `dy` with the taps `(o, i, j)` for which `i - p - a` and `j - p - b` are multiples
+//! of `s`, at offset `-(i - p - a) / s`, weighted by `k[o, c, i, j]`.
+//!
+//! # Kernels
+//!
+//! The input is first copied into zero-padded planes, wide enough that every tap of every
+//! output chunk reads inside the buffer: a tap is then one fixed offset and every load is a
+//! plain unaligned load (no bounds checks or masks in the inner loops). The output is cut into
+//! *chunks* of one SIMD vector of consecutive pixels inside one row; a microkernel holds `MR`
+//! output channels by `V` chunks of accumulators in registers and streams over the taps: per
+//! tap, `V` loads, `MR` broadcasts of the weights and `MR·V` fused multiply-adds. AVX-512: 16
+//! lanes, `MR = 8`, `V = 3` (24 of the 32 registers); AVX2: 8 lanes, `MR = 4`, `V = 3` (12 of
+//! 16); layers with fewer outputs trade rows for chunks (`conv_blocking`). Only the last
+//! chunk of a row is stored under a mask. `tap_corr` holds `MR` outputs by `NT` taps of
+//! vector accumulators and streams over the chunks of a band of rows (AVX-512 4 x 5, AVX2
+//! 2 x 6), keeping the band's gradient rows in L1 while it walks the taps. A scalar path
+//! computes the same sums for other CPUs and for comparison. Outputs are written without a
+//! zero fill first (`filled`).
+
+use std::mem::MaybeUninit;
+
+use rayon::prelude::*;
+
+use crate::simd::Isa;
+
+/// A vector of `n` floats written by `fill` without a zero fill first (at these sizes the
+/// allocator serves memory that would otherwise be zeroed by `memset`, a measurable share of
+/// a training step). `fill` must write every one of the `n` elements.
+pub(crate) fn filled(n: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    fill(&mut v.spare_capacity_mut()[..n]);
+    // SAFETY: `fill` initialised all `n` elements (the callers' contract; each is a kernel
+    // whose blocks and chunks cover its whole output, see `tap_conv`).
+    unsafe { v.set_len(n) };
+    v
+}
+
+/// One tap: a plane of the input and the offset it is read at.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct Tap {
+    pub plane: usize,
+    pub dy: isize,
+    pub dx: isize,
+}
+
+/// `n` input planes of `h x w`, contiguous.
+#[derive(Clone, Copy)]
+pub(crate) struct Planes<'a> {
+    pub data: &'a [f32],
+    pub h: usize,
+    pub w: usize,
+}
+
+/// Vector width of an instruction set and the register blocking of `tap_corr` (`MR` outputs
+/// x `NT` taps: AVX-512 4 x 5 = 20 accumulators, 4 gradient vectors and one input vector in
+/// 32 registers, AVX2 2 x 6 = 12 + 2 + 1 in 16, without spills).
+fn shape(isa: Isa) -> (usize, usize, usize) {
+    match isa {
+        Isa::Avx512 => (16, 4, 5),
+        Isa::Avx2 | Isa::Scalar => (8, 2, 6),
+    }
+}
+
+/// The register blocking of `tap_conv`, `MR` outputs x `V` chunks: as many outputs per block
+/// as the layer has (up to 8 with AVX-512, 4 with AVX2), the chunks filling the remaining
+/// accumulator registers, so that a 3-channel output layer does not waste 5 of 8 rows.
+fn conv_blocking(isa: Isa, n_out: usize) -> (usize, usize) {
+    match (isa, n_out) {
+        (Isa::Avx512, 1..=2) => (2, 8),
+        (Isa::Avx512, 3) => (3, 6),
+        (Isa::Avx512, 4) => (4, 5),
+        (Isa::Avx512, _) => (8, 3),
+        (_, 1..=2) => (2, 5),
+        (_, 3) => (3, 4),
+        _ => (4, 3),
+    }
+}
+
+/// The most chunks a `tap_conv` tile holds.
+const VMAX: usize = 8;
+
+/// The input copied into zero-padded planes so that tap `t` of the chunk starting at output
+/// pixel `(y, x0)` reads the vector at `data[y * stride + x0 + offsets[t]..][..lanes]`.
+struct Padded {
+    data: Vec<f32>,
+    stride: usize,
+    offsets: Vec<usize>,
+}
+
+impl Padded {
+    fn new(input: Planes, taps: &[Tap], (oh, ow): (usize, usize), lanes: usize) -> Padded {
+        let n_planes = taps.iter().map(|t| t.plane + 1).max().unwrap_or(0);
+        let dy_min = taps.iter().map(|t| t.dy).min().unwrap_or(0);
+        let dy_max = taps.iter().map(|t| t.dy).max().unwrap_or(0);
+        let dx_min = taps.iter().map(|t| t.dx).min().unwrap_or(0);
+        let dx_max = taps.iter().map(|t| t.dx).max().unwrap_or(0);
+        let (h, w) = (input.h as isize, input.w as isize);
+        // Rows read: dy_min ..= oh - 1 + dy_max; columns: dx_min ..= chunks·lanes - 1 + dx_max.
+        let span = (ow.div_ceil(lanes) * lanes) as isize;
+        let top = (-dy_min).max(0);
+        let bottom = (oh as isize - 1 + dy_max - (h - 1)).max(0);
+        let left = (-dx_min).max(0);
+        let right = (span - 1 + dx_max - (w - 1)).max(0);
+        let stride = (left + w + right) as usize;
+        let rows = (top + h + bottom) as usize;
+        let plane = rows * stride;
+        // Written in order, each element once: zero rows above, then each row's left zeros,
+        // values and right zeros, then zero rows below.
+        let mut data = Vec::with_capacity(n_planes * plane);
+        let (top, left, right) = (top as usize, left as usize, right as usize);
+        for p in 0..n_planes {
+            data.resize(data.len() + top * stride, 0.0);
+            for y in 0..input.h {
+                data.resize(data.len() + left, 0.0);
+                data.extend_from_slice(&input.data[(p * input.h + y) * input.w..][..input.w]);
+                data.resize(data.len() + right, 0.0);
+            }
+            data.resize((p + 1) * plane, 0.0);
+        }
+        let (top, left) = (top as isize, left as isize);
+        let offsets = taps
+            .iter()
+            .map(|t| (t.plane * plane) as isize + (top + t.dy) * stride as isize + left + t.dx)
+            .map(|o| o as usize)
+            .collect();
+        Padded {
+            data,
+            stride,
+            offsets,
+        }
+    }
+}
+
+/// One chunk of an output plane: row `y`, columns `x0..x0 + len`.
+#[derive(Clone, Copy, Debug)]
+struct Chunk {
+    y: usize,
+    x0: usize,
+    len: usize,
+}
+
+/// The chunks of an `oh x ow` plane, `lanes` pixels each (shorter at row ends).
+fn chunks(oh: usize, ow: usize, lanes: usize) -> Vec<Chunk> {
+    let mut out = Vec::with_capacity(oh * ow.div_ceil(lanes));
+    for y in 0..oh {
+        for x0 in (0..ow).step_by(lanes) {
+            out.push(Chunk {
+                y,
+                x0,
+                len: lanes.min(ow - x0),
+            });
+        }
+    }
+    out
+}
+
+/// Weights `[n_out][n_taps]` regrouped per block of `mr` outputs as `[tap][mr]` (zero rows past
+/// `n_out`), so that a microkernel reads one tap's `mr` weights from consecutive floats.
+fn pack_weights(w: &[f32], n_out: usize, n_taps: usize, mr: usize) -> Vec<f32> {
+    let blocks = n_out.div_ceil(mr);
+    let mut out = vec![0f32; blocks * n_taps * mr];
+    for o in 0..n_out {
+        let (b, m) = (o / mr, o % mr);
+        for t in 0..n_taps {
+            out[(b * n_taps + t) * mr + m] = w[o * n_taps + t];
+        }
+    }
+    out
+}
+
+/// What a `tap_conv` does to each output after the sums.
+#[derive(Clone, Copy)]
+pub(crate) struct Epilogue<'a> {
+    pub bias: Option<&'a [f32]>,
+    /// LeakyReLU with this negative slope.
+    pub leaky: Option<f32>,
+}
+
+/// A tile of up to `VMAX` chunks as the microkernels take it: each chunk's base in the padded
+/// input and in an output plane, and its length (a short tile repeats its first chunk with
+/// length 0, so the kernels need no special case).
+#[derive(Clone, Copy)]
+struct Tile {
+    src: [usize; VMAX],
+    dst: [usize; VMAX],
+    len: [usize; VMAX],
+}
+
+/// `out[o, y, x] = bias[o] + Σ_t w[o, t] · in_t[y, x]` (module doc) for `n_out` planes of
+/// `oh x ow` into `out`, with `w: [n_out][taps.len()]`. Runs in parallel over blocks of
+/// outputs and tiles of chunks when `parallel`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn tap_conv(
+    isa: Isa,
+    input: Planes,
+    taps: &[Tap],
+    w: &[f32],
+    n_out: usize,
+    (oh, ow): (usize, usize),
+    epilogue: Epilogue,
+    out: &mut [MaybeUninit<f32>],
+    parallel: bool,
+) {
+    debug_assert_eq!(out.len(), n_out * oh * ow);
+    debug_assert_eq!(w.len(), n_out * taps.len());
+    let (lanes, _, _) = shape(isa);
+    let (mr, v) = conv_blocking(isa, n_out);
+    let padded = Padded::new(input, taps, (oh, ow), lanes);
+    let packed = pack_weights(w, n_out, taps.len(), mr);
+    let tiles: Vec<Tile> = chunks(oh, ow, lanes)
+        .chunks(v)
+        .map(|cs| Tile {
+            src: std::array::from_fn(|v| {
+                let c = cs.get(v).unwrap_or(&cs[0]);
+                c.y * padded.stride + c.x0
+            }),
+            dst: std::array::from_fn(|v| {
+                let c = cs.get(v).unwrap_or(&cs[0]);
+                c.y * ow + c.x0
+            }),
+            len: std::array::from_fn(|v| cs.get(v).map_or(0, |c| c.len)),
+        })
+        .collect();
+    let blocks = n_out.div_ceil(mr);
+    let plane = oh * ow;
+    let run = |b: usize, tile: &Tile, out: OutPtr| {
+        let wb = &packed[b * taps.len() * mr..][..taps.len() * mr];
+        let o0 = b * mr;
+        let valid = mr.min(n_out - o0);
+        let bias: [f32; 8] = std::array::from_fn(|m| {
+            if m < valid {
+                epilogue.bias.map_or(0.0, |bs| bs[o0 + m])
+            } else {
+                0.0
+            }
+        });
+        // SAFETY: each (block, tile) pair writes only its own outputs `o0..o0 + valid` at its
+        // own chunks, so concurrent pairs write disjoint elements of `out`, which outlives
+        // the calls; every read `src + offset + lane` lies inside the padded input (Padded).
+        unsafe {
+            let dst = out.0.add(o0 * plane);
+            let leaky = epilogue.leaky;
+            match (isa, mr) {
+                #[cfg(target_arch = "x86_64")]
+                (Isa::Avx512, 8) => {
+                    x86::conv_avx512::<8, 3>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                }
+                #[cfg(target_arch = "x86_64")]
+                (Isa::Avx512, 4) => {
+                    x86::conv_avx512::<4, 5>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                }
+                #[cfg(target_arch = "x86_64")]
+                (Isa::Avx512, 3) => {
+                    x86::conv_avx512::<3, 6>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                }
+                #[cfg(target_arch = "x86_64")]
+                (Isa::Avx512, _) => {
+                    x86::conv_avx512::<2, 8>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                }
+                #[cfg(target_arch = "x86_64")]
+                (Isa::Avx2, 4) => {
+                    x86::conv_avx2::<4, 3>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                }
+                #[cfg(target_arch = "x86_64")]
+                (Isa::Avx2, 3) => {
+                    x86::conv_avx2::<3, 4>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                }
+                #[cfg(target_arch = "x86_64")]
+                (Isa::Avx2, _) => {
+                    x86::conv_avx2::<2, 5>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                }
+                _ => conv_scalar(&padded, wb, mr, tile, valid, &bias, leaky, dst, plane),
+            }
+        }
+    };
+    let ptr = OutPtr(out.as_mut_ptr().cast::<f32>());
+    if parallel {
+        (0..blocks * tiles.len())
+            .into_par_iter()
+            .with_min_len(4)
+            .for_each(|k| run(k / tiles.len(), &tiles[k % tiles.len()], ptr));
+    } else {
+        for b in 0..blocks {
+            for tile in &tiles {
+                run(b, tile, ptr);
+            }
+        }
+    }
+}
+
+/// Rows of chunks per band of `tap_corr`: the band's gradient rows of `MR` outputs stay in L1
+/// while the kernel walks all taps over them.
+const BAND_ROWS: usize = 8;
+
+/// `dw[o, t] += Σ_{y,x} g[o, y, x] · in_t[y, x]` (module doc), `g: n_out planes of oh x ow`,
+/// `dw: [n_out][taps.len()]`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn tap_corr(
+    isa: Isa,
+    input: Planes,
+    taps: &[Tap],
+    g: &[f32],
+    n_out: usize,
+    (oh, ow): (usize, usize),
+    dw: &mut [f32],
+) {
+    debug_assert_eq!(g.len(), n_out * oh * ow);
+    debug_assert_eq!(dw.len(), n_out * taps.len());
+    let (lanes, mr, nt) = shape(isa);
+    let padded = Padded::new(input, taps, (oh, ow), lanes);
+    let all = chunks(oh, ow, lanes);
+    let per_row = ow.div_ceil(lanes);
+    let plane = oh * ow;
+    let n_taps = taps.len();
+    let tap_blocks = n_taps.div_ceil(nt);
+    // Whole blocks of taps: the missing ones read offset 0 (inside the buffer) and are dropped.
+    let mut offsets = padded.offsets.clone();
+    offsets.resize(tap_blocks * nt, 0);
+    // Rows of a missing output (past `n_out` in the last block) read zeros.
+    let zeros = vec![0f32; plane];
+    // Vector accumulators `[tap block][mr][nt][lanes]` of one block of outputs, summed over
+    // bands and reduced to `dw` at the end.
+    let mut acc = vec![0f32; tap_blocks * mr * nt * lanes];
+    for o0 in (0..n_out).step_by(mr) {
+        let mo = mr.min(n_out - o0);
+        let rows: [*const f32; 4] = std::array::from_fn(|m| {
+            if m < mo {
+                g[(o0 + m) * plane..].as_ptr()
+            } else {
+                zeros.as_ptr()
+            }
+        });
+        acc.iter_mut().for_each(|a| *a = 0.0);
+        for band in all.chunks(BAND_ROWS * per_row) {
+            for tb in 0..tap_blocks {
+                let offs = &offsets[tb * nt..][..nt];
+                let a = &mut acc[tb * mr * nt * lanes..][..mr * nt * lanes];
+                // SAFETY: `rows` point at `plane` floats each, which the chunks index; every
+                // read of the padded input lies inside it (Padded), the padding taps' too.
+                unsafe {
+                    match isa {
+                        #[cfg(target_arch = "x86_64")]
+                        Isa::Avx512 => x86::corr_avx512(
+                            &padded,
+                            offs.try_into().expect("5 taps"),
+                            &rows,
+                            band,
+                            ow,
+                            a,
+                        ),
+                        #[cfg(target_arch = "x86_64")]
+                        Isa::Avx2 => x86::corr_avx2(
+                            &padded,
+                            offs.try_into().expect("6 taps"),
+                            &rows,
+                            band,
+                            ow,
+                            a,
+                        ),
+                        _ => corr_scalar(&padded, offs, &rows[..mr], band, ow, a, lanes),
+                    }
+                }
+            }
+        }
+        for m in 0..mo {
+            for t in 0..n_taps {
+                let (tb, k) = (t / nt, t % nt);
+                let v = &acc[((tb * mr + m) * nt + k) * lanes..][..lanes];
+                dw[(o0 + m) * n_taps + t] += v.iter().sum::<f32>();
+            }
+        }
+    }
+}
+
+/// A raw output pointer that may cross threads: the callers guarantee disjoint writes.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: see `tap_conv`: every task writes a disjoint set of elements.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+#[inline(always)]
+fn leaky(v: f32, slope: Option<f32>) -> f32 {
+    match slope {
+        Some(s) if v < 0.0 => v * s,
+        _ => v,
+    }
+}
+
+/// The scalar microkernel: the same sums in plain Rust.
+///
+/// # Safety
+/// `dst` must point at `valid` output planes of `plane` floats.
+#[allow(clippy::too_many_arguments)]
+unsafe fn conv_scalar(
+    input: &Padded,
+    wb: &[f32],
+    mr: usize,
+    tile: &Tile,
+    valid: usize,
+    bias: &[f32; 8],
+    slope: Option<f32>,
+    dst: *mut f32,
+    plane: usize,
+) {
+    for v in 0..VMAX {
+        let len = tile.len[v];
+        let mut acc = vec![0f32; mr * len];
+        for (t, &off) in input.offsets.iter().enumerate() {
+            let x = &input.data[tile.src[v] + off..][..len];
+            for m in 0..valid {
+                let wv = wb[t * mr + m];
+                for (a, xv) in acc[m * len..][..len].iter_mut().zip(x) {
+                    *a += wv * xv;
+                }
+            }
+        }
+        for m in 0..valid {
+            let row = dst.add(m * plane + tile.dst[v]);
+            for l in 0..len {
+                *row.add(l) = leaky(acc[m * len + l] + bias[m], slope);
+            }
+        }
+    }
+}
+
+/// The scalar correlation kernel, with the vector kernels' accumulator layout.
+///
+/// # Safety
+/// `rows` point at output-gradient planes that the chunks index (rows of `ow`).
+unsafe fn corr_scalar(
+    input: &Padded,
+    offs: &[usize],
+    rows: &[*const f32],
+    band: &[Chunk],
+    ow: usize,
+    acc: &mut [f32],
+    lanes: usize,
+) {
+    for c in band {
+        let src = c.y * input.stride + c.x0;
+        for (m, row) in rows.iter().enumerate() {
+            let gr = std::slice::from_raw_parts(row.add(c.y * ow + c.x0), c.len);
+            for (t, &off) in offs.iter().enumerate() {
+                let x = &input.data[src + off..][..c.len];
+                let a = &mut acc[(m * offs.len() + t) * lanes..][..c.len];
+                for l in 0..c.len {
+                    a[l] += gr[l] * x[l];
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    //! The AVX-512 and AVX2 microkernels (see the module doc for their shapes).
+
+    use std::arch::x86_64::*;
+
+    use super::{Chunk, Padded, Tile};
+
+    /// # Safety
+    /// AVX-512F must be available; `dst` points at `valid <= 8` output planes of `plane`
+    /// floats; `wb` holds `offsets.len() * 8` weights; the tile's reads lie inside `input`.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn conv_avx512<const MR: usize, const V: usize>(
+        input: &Padded,
+        wb: &[f32],
+        tile: &Tile,
+        valid: usize,
+        bias: &[f32; 8],
+        slope: Option<f32>,
+        dst: *mut f32,
+        plane: usize,
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); V]; MR];
+        let base = input.data.as_ptr();
+        let src: [*const f32; V] = std::array::from_fn(|v| base.add(tile.src[v]));
+        let mut w = wb.as_ptr();
+        for &off in &input.offsets {
+            let xv: [__m512; V] = std::array::from_fn(|v| _mm512_loadu_ps(src[v].add(off)));
+            for (m, row) in acc.iter_mut().enumerate() {
+                let wm = _mm512_set1_ps(*w.add(m));
+                for v in 0..V {
+                    row[v] = _mm512_fmadd_ps(wm, xv[v], row[v]);
+                }
+            }
+            w = w.add(MR);
+        }
+        let zero = _mm512_setzero_ps();
+        let s = _mm512_set1_ps(slope.unwrap_or(1.0));
+        for (m, row) in acc.iter().enumerate().take(valid) {
+            let b = _mm512_set1_ps(bias[m]);
+            for v in 0..V {
+                let mut y = _mm512_add_ps(row[v], b);
+                if slope.is_some() {
+                    let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(y, zero);
+                    y = _mm512_mask_mul_ps(y, neg, y, s);
+                }
+                let mask: __mmask16 = ((1u32 << tile.len[v]) - 1) as u16;
+                if mask == 0 {
+                    continue;
+                }
+                _mm512_mask_storeu_ps(dst.add(m * plane + tile.dst[v]), mask, y);
+            }
+        }
+    }
+
+    /// The lanes `0..len` of an 8-lane AVX2 vector as a load/store mask.
+    #[target_feature(enable = "avx2")]
+    unsafe fn lanes256(len: usize) -> __m256i {
+        let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(len as i32), idx)
+    }
+
+    /// # Safety
+    /// AVX2 and FMA must be available; as [`conv_avx512`] with `valid <= 4` and
+    /// `offsets.len() * 4` weights.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn conv_avx2<const MR: usize, const V: usize>(
+        input: &Padded,
+        wb: &[f32],
+        tile: &Tile,
+        valid: usize,
+        bias: &[f32; 8],
+        slope: Option<f32>,
+        dst: *mut f32,
+        plane: usize,
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); V]; MR];
+        let base = input.data.as_ptr();
+        let src: [*const f32; V] = std::array::from_fn(|v| base.add(tile.src[v]));
+        let mut w = wb.as_ptr();
+        for &off in &input.offsets {
+            let xv: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(src[v].add(off)));
+            for (m, row) in acc.iter_mut().enumerate() {
+                let wm = _mm256_broadcast_ss(&*w.add(m));
+                for v in 0..V {
+                    row[v] = _mm256_fmadd_ps(wm, xv[v], row[v]);
+                }
+            }
+            w = w.add(MR);
+        }
+        let zero = _mm256_setzero_ps();
+        let s = _mm256_set1_ps(slope.unwrap_or(1.0));
+        for (m, row) in acc.iter().enumerate().take(valid) {
+            let b = _mm256_set1_ps(bias[m]);
+            for v in 0..V {
+                let mut y = _mm256_add_ps(row[v], b);
+                if slope.is_some() {
+                    let neg = _mm256_cmp_ps::<_CMP_LT_OQ>(y, zero);
+                    y = _mm256_blendv_ps(y, _mm256_mul_ps(y, s), neg);
+                }
+                let p = dst.add(m * plane + tile.dst[v]);
+                match tile.len[v] {
+                    8 => _mm256_storeu_ps(p, y),
+                    0 => {}
+                    n => _mm256_maskstore_ps(p, lanes256(n), y),
+                }
+            }
+        }
+    }
+
+    /// # Safety
+    /// AVX-512F must be available; `rows` point at 4 output-gradient planes that the chunks
+    /// index (rows of `ow`); `acc` holds `4 * 5 * 16` floats; the taps' reads lie inside
+    /// `input`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn corr_avx512(
+        input: &Padded,
+        offs: &[usize; 5],
+        rows: &[*const f32; 4],
+        band: &[Chunk],
+        ow: usize,
+        acc: &mut [f32],
+    ) {
+        const MR: usize = 4;
+        const NT: usize = 5;
+        const L: usize = 16;
+        let ap = acc.as_mut_ptr();
+        let mut a = [[_mm512_setzero_ps(); NT]; MR];
+        for m in 0..MR {
+            for t in 0..NT {
+                a[m][t] = _mm512_loadu_ps(ap.add((m * NT + t) * L));
+            }
+        }
+        let base = input.data.as_ptr();
+        for &c in band {
+            let mask: __mmask16 = ((1u32 << c.len) - 1) as u16;
+            let at = c.y * ow + c.x0;
+            let g0 = _mm512_maskz_loadu_ps(mask, rows[0].add(at));
+            let g1 = _mm512_maskz_loadu_ps(mask, rows[1].add(at));
+            let g2 = _mm512_maskz_loadu_ps(mask, rows[2].add(at));
+            let g3 = _mm512_maskz_loadu_ps(mask, rows[3].add(at));
+            let src = base.add(c.y * input.stride + c.x0);
+            for t in 0..NT {
+                let xv = _mm512_loadu_ps(src.add(offs[t]));
+                a[0][t] = _mm512_fmadd_ps(g0, xv, a[0][t]);
+                a[1][t] = _mm512_fmadd_ps(g1, xv, a[1][t]);
+                a[2][t] = _mm512_fmadd_ps(g2, xv, a[2][t]);
+                a[3][t] = _mm512_fmadd_ps(g3, xv, a[3][t]);
+            }
+        }
+        for m in 0..MR {
+            for t in 0..NT {
+                _mm512_storeu_ps(ap.add((m * NT + t) * L), a[m][t]);
+            }
+        }
+    }
+
+    /// # Safety
+    /// AVX2 and FMA must be available; as [`corr_avx512`] with the first 2 of `rows`, 6 taps
+    /// and `acc` of `2 * 6 * 8` floats.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn corr_avx2(
+        input: &Padded,
+        offs: &[usize; 6],
+        rows: &[*const f32; 4],
+        band: &[Chunk],
+        ow: usize,
+        acc: &mut [f32],
+    ) {
+        const MR: usize = 2;
+        const NT: usize = 6;
+        const L: usize = 8;
+        let ap = acc.as_mut_ptr();
+        let mut a = [[_mm256_setzero_ps(); NT]; MR];
+        for m in 0..MR {
+            for t in 0..NT {
+                a[m][t] = _mm256_loadu_ps(ap.add((m * NT + t) * L));
+            }
+        }
+        let base = input.data.as_ptr();
+        for &c in band {
+            let at = c.y * ow + c.x0;
+            let (g0, g1) = if c.len == L {
+                (
+                    _mm256_loadu_ps(rows[0].add(at)),
+                    _mm256_loadu_ps(rows[1].add(at)),
+                )
+            } else {
+                let mask = lanes256(c.len);
+                (
+                    _mm256_maskload_ps(rows[0].add(at), mask),
+                    _mm256_maskload_ps(rows[1].add(at), mask),
+                )
+            };
+            let src = base.add(c.y * input.stride + c.x0);
+            for t in 0..NT {
+                let xv = _mm256_loadu_ps(src.add(offs[t]));
+                a[0][t] = _mm256_fmadd_ps(g0, xv, a[0][t]);
+                a[1][t] = _mm256_fmadd_ps(g1, xv, a[1][t]);
+            }
+        }
+        for m in 0..MR {
+            for t in 0..NT {
+                _mm256_storeu_ps(ap.add((m * NT + t) * L), a[m][t]);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The plain definition, for comparison.
+    fn reference_conv(
+        input: Planes,
+        taps: &[Tap],
+        w: &[f32],
+        n_out: usize,
+        oh: usize,
+        ow: usize,
+        bias: &[f32],
+    ) -> Vec<f32> {
+        let mut out = vec![0f32; n_out * oh * ow];
+        for o in 0..n_out {
+            for y in 0..oh {
+                for x in 0..ow {
+                    let mut s = bias[o];
+                    for (t, tap) in taps.iter().enumerate() {
+                        let (yy, xx) = (y as isize + tap.dy, x as isize + tap.dx);
+                        if yy >= 0 && xx >= 0 && (yy as usize) < input.h && (xx as usize) < input.w
+                        {
+                            s += w[o * taps.len() + t]
+                                * input.data[tap.plane * input.h * input.w
+                                    + yy as usize * input.w
+                                    + xx as usize];
+                        }
+                    }
+                    out[(o * oh + y) * ow + x] = s;
+                }
+            }
+        }
+        out
+    }
+
+    fn as_uninit(v: &mut [f32]) -> &mut [MaybeUninit<f32>] {
+        // SAFETY: same layout; the kernels only write initialised values.
+        unsafe { &mut *(v as *mut [f32] as *mut [MaybeUninit<f32>]) }
+    }
+
+    fn data(n: usize, seed: u32) -> Vec<f32> {
+        (0..n)
+            .map(|i| (((i as u32).wrapping_mul(2654435761) ^ seed) % 1000) as f32 / 500.0 - 1.0)
+            .collect()
+    }
+
+    /// Every available path computes the definition, on planes of odd sizes, offsets beyond the
+    /// plane and output counts that leave partial blocks.
+    #[test]
+    fn every_path_computes_the_definition() {
+        let (h, w, planes) = (7, 21, 3);
+        let input_data = data(planes * h * w, 1);
+        let input = Planes {
+            data: &input_data,
+            h,
+            w,
+        };
+        let taps: Vec<Tap> = (0..planes)
+            .flat_map(|p| {
+                (-2..=2).flat_map(move |dy| (-3..=2).map(move |dx| Tap { plane: p, dy, dx }))
+            })
+            .collect();
+        for n_out in [1usize, 2, 3, 4, 5, 9, 16] {
+            let wts = data(n_out * taps.len(), 2);
+            let bias = data(n_out, 3);
+            let (oh, ow) = (h + 1, w - 2);
+            let expect = reference_conv(input, &taps, &wts, n_out, oh, ow, &bias);
+            for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
+                if !isa.supported() {
+                    continue;
+                }
+                for parallel in [false, true] {
+                    let mut out = vec![f32::NAN; n_out * oh * ow];
+                    let ep = Epilogue {
+                        bias: Some(&bias),
+                        leaky: None,
+                    };
+                    tap_conv(
+                        isa,
+                        input,
+                        &taps,
+                        &wts,
+                        n_out,
+                        (oh, ow),
+                        ep,
+                        as_uninit(&mut out),
+                        parallel,
+                    );
+                    let worst = out
+                        .iter()
+                        .zip(&expect)
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0f32, f32::max);
+                    assert!(worst < 1e-4, "{isa:?} n_out {n_out}: {worst}");
+                }
+                // tap_corr against the same definition: dw[o,t] = Σ g[o] · in_t.
+                let g = data(n_out * oh * ow, 4);
+                let mut dw = vec![0f32; n_out * taps.len()];
+                tap_corr(isa, input, &taps, &g, n_out, (oh, ow), &mut dw);
+                for o in 0..n_out {
+                    for (t, tap) in taps.iter().enumerate() {
+                        let mut unit = vec![0f32; taps.len()];
+                        unit[t] = 1.0;
+                        let one = reference_conv(input, &[*tap], &[1.0], 1, oh, ow, &[0.0]);
+                        let want: f32 = one
+                            .iter()
+                            .zip(&g[o * oh * ow..][..oh * ow])
+                            .map(|(a, b)| a * b)
+                            .sum();
+                        let got = dw[o * taps.len() + t];
+                        assert!(
+                            (got - want).abs() < 1e-3 * (1.0 + want.abs()),
+                            "{isa:?} dw[{o},{t}]: {got} vs {want}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_fused_leaky_relu_scales_negative_outputs() {
+        let input_data = vec![1.0f32; 16];
+        let input = Planes {
+            data: &input_data,
+            h: 4,
+            w: 4,
+        };
+        let taps = [Tap {
+            plane: 0,
+            dy: 0,
+            dx: 0,
+        }];
+        for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
+            if !isa.supported() {
+                continue;
+            }
+            let mut out = vec![0f32; 32];
+            let ep = Epilogue {
+                bias: None,
+                leaky: Some(0.2),
+            };
+            tap_conv(
+                isa,
+                input,
+                &taps,
+                &[2.0, -3.0],
+                2,
+                (4, 4),
+                ep,
+                as_uninit(&mut out),
+                false,
+            );
+            assert!(out[..16].iter().all(|&v| v == 2.0), "{isa:?}");
+            assert!(
+                out[16..].iter().all(|&v| (v + 0.6).abs() < 1e-6),
+                "{isa:?} {:?}",
+                &out[16..]
+            );
+        }
+    }
+}
