@@ -1,6 +1,11 @@
 //! `cargo bench --bench discovery`: graph inference from 100 frames and rollout speed.
 
 fn main() -> anyhow::Result<()> {
+    let m = vcdn::bench::machine();
+    println!(
+        "CPU: {}, SIMD path: {}, {} threads",
+        m.cpu, m.simd, m.threads
+    );
     for r in vcdn::bench::discovery_bench(5)? {
         println!(
             "{} at batch {}: {:.2} ms ({:.1}/s)",

@@ -137,6 +137,42 @@ pub fn print_cloth(results: &[ClothBench]) {
     }
 }
 
+/// The machine a measurement ran on: what every figure must be quoted with.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Machine {
+    /// The CPU's model name (`/proc/cpuinfo`), or the architecture where that is unknown.
+    pub cpu: String,
+    /// The SIMD path the kernels run on (`avx512`, `avx2` or `scalar`; see `VCDN_SIMD`).
+    pub simd: &'static str,
+    /// Worker threads.
+    pub threads: usize,
+}
+
+/// The CPU, SIMD path and thread count of this process.
+pub fn machine() -> Machine {
+    // Virtual machines often report a generic model name ("Intel(R) Xeon(R) Processor"):
+    // family and model numbers tell the generations apart.
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |key: &str| {
+        info.lines()
+            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == key))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    let cpu = match (field("model name"), field("cpu family"), field("model")) {
+        (Some(name), Some(family), Some(model)) => {
+            format!("{name} (family {family}, model {model})")
+        }
+        (Some(name), _, _) => name,
+        _ => std::env::consts::ARCH.to_string(),
+    };
+    Machine {
+        cpu,
+        simd: vcdn_kernels::isa().name(),
+        threads: rayon::current_num_threads(),
+    }
+}
+
 /// One perception or discovery measurement.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct PerceptionBench {
@@ -148,6 +184,9 @@ pub struct PerceptionBench {
     pub ms: f64,
     /// Frames per second (detection) or steps per second (training).
     pub per_sec: f64,
+    /// Convolution operations per call, in GFLOP, where counted
+    /// ([`PerceptionConfig::conv_flops`](crate::model::perception::PerceptionConfig::conv_flops)).
+    pub gflop: Option<f64>,
 }
 
 /// Peak resident memory of this process so far, in MiB (Linux; `None` elsewhere).
@@ -195,6 +234,7 @@ pub fn perception_bench(repeats: usize) -> Result<Vec<PerceptionBench>> {
     let mut run = PerceptionRun::new(dir.path(), options, &device)?;
     let mut out = Vec::new();
     // Detection runs the inference path of a loaded checkpoint: BatchNorm folded once.
+    let (detect_flops, train_flops) = PerceptionConfig::ball().conv_flops();
     let mut inference = run.model.clone();
     inference.freeze()?;
     for batch in [1usize, 64] {
@@ -205,6 +245,7 @@ pub fn perception_bench(repeats: usize) -> Result<Vec<PerceptionBench>> {
             batch,
             ms,
             per_sec: batch as f64 * 1e3 / ms,
+            gflop: Some(batch as f64 * detect_flops / 1e9),
         });
     }
     for batch in [16usize, 32] {
@@ -221,6 +262,7 @@ pub fn perception_bench(repeats: usize) -> Result<Vec<PerceptionBench>> {
             batch,
             ms,
             per_sec: 1e3 / ms,
+            gflop: Some(batch as f64 * train_flops / 1e9),
         });
     }
     Ok(out)
@@ -270,14 +312,17 @@ pub fn discovery_bench(repeats: usize) -> Result<Vec<PerceptionBench>> {
         batch: 1,
         ms,
         per_sec: 1e3 / ms,
+        gflop: None,
     });
-    let kp = Tensor::randn(0f32, 0.3, (1, 100, n, 2), &device)?;
+    // Seeded keypoints, so that refinement makes the same number of passes in every run.
+    let kp = seeded_keypoints(1, 100, n, 0, &device)?;
     let ms = median_ms(repeats, || graph_of(&kp))?;
     out.push(PerceptionBench {
         what: "graph from 100 frames of keypoints".into(),
         batch: 1,
         ms,
         per_sec: 1e3 / ms,
+        gflop: None,
     });
     // Refinement scores candidate graphs by rollouts over the observed frames, from the
     // inference module's proposal until no pair changes (at least one sweep, at most the
@@ -293,25 +338,37 @@ pub fn discovery_bench(repeats: usize) -> Result<Vec<PerceptionBench>> {
     let refine = model.config.refine.unwrap_or_default();
     let mut proposer = model.clone();
     proposer.config.refine = None;
-    let mut refiner = model.clone();
-    refiner.config.refine = Some(refine);
     let proposal = crate::model::discovery::infer_graphs(&proposer, &[&track], 0, 100, &device)?;
+    let mut passes = 0;
     let ms = median_ms(repeats, || {
-        refiner.refine(&track, 0..100, proposal[0].clone(), &device)?;
+        let refined = crate::model::refine::refine_types(
+            &model.dynamics,
+            &model.config.prior,
+            &refine,
+            &track,
+            0..100,
+            crate::model::refine::Proposal {
+                types: &proposal[0].types,
+                params: &proposal[0].params,
+            },
+            &device,
+        )?;
+        passes = refined.map_or(0, |r| r.passes);
         Ok(())
     })?;
     out.push(PerceptionBench {
         what: format!(
-            "refinement of a graph from 100 frames ({}-step rollouts, stride {}, up to {} sweeps)",
-            refine.rollout, refine.stride, refine.sweeps
+            "refinement of a graph from 100 frames ({}-step rollouts, stride {}, {passes} passes over the pairs)",
+            refine.rollout, refine.stride
         ),
         batch: 1,
         ms,
         per_sec: 1e3 / ms,
+        gflop: None,
     });
     let h = model.dynamics.config.history;
     for batch in [1usize, 64] {
-        let kp = Tensor::randn(0f32, 0.3, (batch, 100, n, 2), &device)?;
+        let kp = seeded_keypoints(batch, 100, n, batch as u64, &device)?;
         let act = kp.zeros_like()?;
         let post = model.posterior(&topology, &kp, &act)?;
         let graph = model.hard_graph(&post, &mut rand::rng())?;
@@ -330,9 +387,35 @@ pub fn discovery_bench(repeats: usize) -> Result<Vec<PerceptionBench>> {
             batch,
             ms: ms / steps as f64,
             per_sec: (batch * steps) as f64 * 1e3 / ms,
+            gflop: None,
         });
     }
     Ok(out)
+}
+
+/// Keypoints `[batch, frames, n, 2]` drawn from N(0, 0.3^2) with a seeded generator.
+fn seeded_keypoints(
+    batch: usize,
+    frames: usize,
+    n: usize,
+    seed: u64,
+    device: &candle_core::Device,
+) -> Result<candle_core::Tensor> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    // Box-Muller: two uniforms in (0, 1] give one standard normal.
+    let values: Vec<f32> = (0..batch * frames * n * 2)
+        .map(|_| {
+            let u: f64 = 1.0 - rng.random::<f64>();
+            let v: f64 = rng.random();
+            (0.3 * (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+        })
+        .collect();
+    Ok(candle_core::Tensor::from_vec(
+        values,
+        (batch, frames, n, 2),
+        device,
+    )?)
 }
 
 /// Prints measurements as a markdown table.

@@ -4,8 +4,8 @@
 use clap::{Args, Subcommand};
 
 use crate::bench::{
-    cloth_bench, discovery_bench, peak_memory_mib, perception_bench, print_cloth, print_simulate,
-    simulate_bench,
+    cloth_bench, discovery_bench, machine, peak_memory_mib, perception_bench, print_cloth,
+    print_simulate, simulate_bench, PerceptionBench,
 };
 /// Arguments of `vcdn bench`.
 #[derive(Debug, Args)]
@@ -34,8 +34,11 @@ pub enum BenchWhat {
     /// training-step time at batch 16 and 32, and peak memory.
     Perception {
         /// Timed repetitions of each measurement (after one warm-up).
-        #[arg(long, default_value_t = 5)]
-        repeats: usize,
+        #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..=1000))]
+        repeats: u64,
+        /// Print one JSON object (machine and measurements) instead of the table.
+        #[arg(long)]
+        json: bool,
     },
     /// The Fabric world: physics frames/s (particles and constraints counted) and rendering
     /// frames/s at 64 and 400 pixels, one core.
@@ -51,8 +54,11 @@ pub enum BenchWhat {
     /// (perception included) and rollout steps per second, at batch 1 and batched.
     Discovery {
         /// Timed repetitions of each measurement (after one warm-up).
-        #[arg(long, default_value_t = 5)]
-        repeats: usize,
+        #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..=1000))]
+        repeats: u64,
+        /// Print one JSON object (machine and measurements) instead of the table.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -80,41 +86,67 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             );
             print_cloth(&cloth_bench(episodes, frames)?);
         }
-        BenchWhat::Discovery { repeats } => {
-            let results = discovery_bench(repeats)?;
-            println!("| measurement | batch | ms per call | per second |");
-            println!("|---|---|---|---|");
-            for r in &results {
-                let unit = if r.what.starts_with("rollout") {
+        BenchWhat::Discovery { repeats, json } => {
+            report(&discovery_bench(repeats as usize)?, json, |what| {
+                if what.starts_with("rollout") {
                     "keypoint-graph steps/s"
                 } else {
                     "graphs/s"
-                };
-                println!(
-                    "| {} | {} | {:.2} | {:.1} {unit} |",
-                    r.what, r.batch, r.ms, r.per_sec
-                );
-            }
+                }
+            })?;
         }
-        BenchWhat::Perception { repeats } => {
-            let results = perception_bench(repeats)?;
-            println!("| measurement | batch | ms per call | per second |");
-            println!("|---|---|---|---|");
-            for r in &results {
-                let unit = if r.what.starts_with("training") {
+        BenchWhat::Perception { repeats, json } => {
+            report(&perception_bench(repeats as usize)?, json, |what| {
+                if what.starts_with("training") {
                     "steps/s"
                 } else {
                     "frames/s"
-                };
-                println!(
-                    "| {} | {} | {:.2} | {:.1} {unit} |",
-                    r.what, r.batch, r.ms, r.per_sec
-                );
-            }
-            if let Some(mib) = peak_memory_mib() {
-                println!("\npeak resident memory: {mib:.0} MiB");
-            }
+                }
+            })?;
         }
+    }
+    Ok(())
+}
+
+/// Prints perception or discovery measurements with the machine they ran on: a markdown table
+/// (with the convolutions' GFLOP/s where counted) and the peak memory, or one JSON object.
+fn report(
+    results: &[PerceptionBench],
+    json: bool,
+    unit: fn(&str) -> &'static str,
+) -> anyhow::Result<()> {
+    let machine = machine();
+    let peak = peak_memory_mib();
+    if json {
+        let out = serde_json::json!({
+            "machine": machine,
+            "results": results,
+            "peak_memory_mib": peak,
+        });
+        println!("{}", serde_json::to_string(&out)?);
+        return Ok(());
+    }
+    println!(
+        "CPU: {}, SIMD path: {} (VCDN_SIMD caps it), {} threads\n",
+        machine.cpu, machine.simd, machine.threads
+    );
+    println!("| measurement | batch | ms per call | per second | conv GFLOP/s |");
+    println!("|---|---|---|---|---|");
+    for r in results {
+        let rate = r
+            .gflop
+            .map_or("-".to_string(), |g| format!("{:.0}", g * 1e3 / r.ms));
+        println!(
+            "| {} | {} | {:.2} | {:.1} {} | {rate} |",
+            r.what,
+            r.batch,
+            r.ms,
+            r.per_sec,
+            unit(&r.what)
+        );
+    }
+    if let Some(mib) = peak {
+        println!("\npeak resident memory: {mib:.0} MiB");
     }
     Ok(())
 }

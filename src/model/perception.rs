@@ -66,6 +66,36 @@ impl PerceptionConfig {
         self.image_size / 4
     }
 
+    /// Floating-point operations of the convolutions (2 per multiply-add; BatchNorm,
+    /// activations and the spatial softmax are not counted): `(detection of one frame, one
+    /// training pair)`. A training pair runs both CNNs on the source and the target and the
+    /// refiner once; its backward pass costs a weight gradient and an input gradient per
+    /// convolution (each as many operations as the forward), except the input gradients of
+    /// the first layers, which nothing needs.
+    pub fn conv_flops(&self) -> (f64, f64) {
+        let (nf, k, s) = (self.nf, self.num_keypoints, self.image_size);
+        // (cin, cout, kernel side, pixels the kernel is applied at: output pixels of a
+        // convolution, input pixels of a transposed one)
+        let conv = |cin: usize, cout: usize, ks: usize, pixels: usize| {
+            2.0 * (cin * cout * ks * ks * pixels) as f64
+        };
+        let (p1, p2, p4) = (s * s, (s / 2) * (s / 2), (s / 4) * (s / 4));
+        let first = conv(3, nf, 7, p1);
+        let encoder = first
+            + conv(nf, nf, 5, p1)
+            + conv(nf, 2 * nf, 4, p2)
+            + conv(2 * nf, 2 * nf, 3, p2)
+            + conv(2 * nf, 4 * nf, 4, p4);
+        let detector = encoder + conv(4 * nf, k, 1, p4);
+        let refiner = conv(4 * nf, 4 * nf, 4, p4)
+            + conv(4 * nf, 2 * nf, 3, p2)
+            + conv(2 * nf, 2 * nf, 4, p2)
+            + conv(2 * nf, nf, 5, p1)
+            + conv(nf, 3, 7, p1);
+        let forward = 2.0 * (encoder + detector) + refiner;
+        (detector, 3.0 * forward - 4.0 * first)
+    }
+
     /// Checks the configuration.
     pub fn validate(&self) -> std::result::Result<(), String> {
         if !(1..=MAX_KEYPOINTS).contains(&self.num_keypoints) || !(1..=MAX_NF).contains(&self.nf) {

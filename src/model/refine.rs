@@ -130,6 +130,8 @@ pub struct RefinedTypes {
     pub types: Vec<usize>,
     /// `probs[p][k]`: the conditional posterior of type `k` for pair `p`, `softmax(-score)`.
     pub probs: Vec<Vec<f32>>,
+    /// Sweeps over the pairs that were made (the last moved no pair, or the limit was hit).
+    pub passes: usize,
 }
 
 /// What the inference module proposed for each unordered pair: its most likely edge type and
@@ -207,7 +209,9 @@ pub fn refine_types(
     let mut conditional = vec![vec![0f64; k]; pairs];
     // Up to `sweeps` sweeps that may move pairs, and one more when the last of them moved
     // some pair, so that every pair is scored against the graph of the others as it ends.
+    let mut passes = 0;
     for _ in 0..=config.sweeps {
+        passes += 1;
         let mut changed = false;
         for p in 0..pairs {
             crate::interrupt::check()?;
@@ -239,7 +243,11 @@ pub fn refine_types(
             e.iter().map(|v| (v / z) as f32).collect()
         })
         .collect();
-    Ok(Some(RefinedTypes { types, probs }))
+    Ok(Some(RefinedTypes {
+        types,
+        probs,
+        passes,
+    }))
 }
 
 fn argmin(v: &[f64]) -> usize {
