@@ -213,8 +213,10 @@ impl InferenceModule {
             .reshape((b * e, tf, h))?;
         for layer in &self.temporal {
             let len = x.dim(1)? + 1 - self.config.kernel;
+            // Each window copied out first: candle concatenates contiguous tensors along the
+            // last dimension with row copies, but strided ones element by element.
             let windows: Vec<Tensor> = (0..self.config.kernel)
-                .map(|i| x.narrow(1, i, len))
+                .map(|i| x.narrow(1, i, len)?.contiguous())
                 .collect::<Result<_>>()?;
             x = layer.forward(&Tensor::cat(&windows, D::Minus1)?)?.relu()?;
         }
