@@ -44,13 +44,9 @@ fn main() -> candle_core::Result<()> {
     println!("| layer | fwd ms | fwd GF/s | wgrad ms | dgrad ms |");
     let (mut tf, mut tw, mut td) = (0.0, 0.0, 0.0);
     for (name, cin, cout, k, s, side, transposed) in layers {
-        let p = if transposed {
-            1
-        } else if s == 2 {
-            1
-        } else {
-            (k - 1) / 2
-        };
+        // The Transporter's k4 stride-2 layers (and their transposes) pad 1; the others keep
+        // the size.
+        let p = if transposed || s == 2 { 1 } else { (k - 1) / 2 };
         let x = Tensor::randn(0f32, 1.0, (batch, cin, side, side), &dev)?;
         let wshape = if transposed {
             (cin, cout, k, k)

@@ -806,7 +806,7 @@ impl DirectPlan {
     /// The plan on a given path (which the CPU must support), or `None` where the input's sides
     /// are not multiples of the stride.
     fn with_isa(g: &Geom, isa: Isa) -> Option<Self> {
-        if g.hz % g.s != 0 || g.wz % g.s != 0 {
+        if !g.hz.is_multiple_of(g.s) || !g.wz.is_multiple_of(g.s) {
             return None;
         }
         let (s, p) = (g.s as isize, g.p as isize);

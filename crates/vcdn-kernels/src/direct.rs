@@ -40,6 +40,10 @@
 //! computes the same sums for other CPUs and for comparison. Outputs are written without a
 //! zero fill first (`filled`).
 
+// The microkernels index several register arrays (accumulators, loaded vectors, weights) by
+// the same block indices, so their loops are written over the indices, as in the math.
+#![allow(clippy::needless_range_loop)]
+
 use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
