@@ -61,8 +61,8 @@ fn rollout_records_graphs_trajectories_errors_and_phases() {
         "/world/rollout/factual/uncertainty",
         "/world/rollout/factual/truth",
         "/world/rollout/baseline/predicted",
-        "/plots/error/factual/mean",
-        "/plots/error/factual/kp_0",
+        "/plots/error/factual",
+        "/plots/keypoint_error/factual/kp_0",
         "/plots/edge_probability/1-0/spring",
         "/info/phase",
     ] {
@@ -112,7 +112,7 @@ fn counterfactuals_reroll_from_the_same_history_and_resimulate_the_truth() {
         "/world/rollout/factual/predicted",
         "/world/rollout/counterfactual/predicted",
         "/world/rollout/counterfactual/truth",
-        "/plots/error/counterfactual/mean",
+        "/plots/error/counterfactual",
     ] {
         assert!(rrd.entity_paths.contains(path), "{path} missing");
     }

@@ -253,25 +253,45 @@ pub const EDIT_HELP: &str = "Edits: I-J=RELATION[:KEY=VALUE]
              keypoints' current distance
 Examples: --edit 1-3=spring:rest=60 --edit 0-2=none";
 
-/// Prints the per-step errors of branches (every 10 steps).
-pub fn print_errors(branches: &[&Branch]) {
-    if branches.iter().all(|b| b.errors.is_empty()) {
+/// Prints the branches' errors against the truth per step (every 10th step) and, given the
+/// `factual` branch, how far each other branch's prediction moved from it (mean distance
+/// over keypoints, normalised units).
+pub fn print_errors(branches: &[&Branch], factual: Option<&Branch>) {
+    let moved: Vec<(&str, Vec<f64>)> = match factual {
+        Some(f) => branches
+            .iter()
+            .filter(|b| b.name != f.name)
+            .map(|b| (b.name.as_str(), b.mean_divergence(f)))
+            .collect(),
+        None => Vec::new(),
+    };
+    if branches.iter().all(|b| b.errors.is_empty()) && moved.is_empty() {
         return;
     }
     let mut header = String::from("| step |");
     for b in branches {
         header.push_str(&format!(" {} |", b.name));
     }
-    println!("\n{header}\n|{}", "---|".repeat(branches.len() + 1));
-    let steps = branches.iter().map(|b| b.errors.len()).max().unwrap_or(0);
+    for (name, _) in &moved {
+        header.push_str(&format!(" {name} moved |"));
+    }
+    println!(
+        "\n{header}\n|{}",
+        "---|".repeat(branches.len() + moved.len() + 1)
+    );
+    let steps = branches
+        .iter()
+        .map(|b| b.errors.len().max(b.rollout.means.len()))
+        .max()
+        .unwrap_or(0);
+    let cell = |v: Option<&f64>| v.map_or(" - |".into(), |e| format!(" {e:.5} |"));
     for s in (0..steps).filter(|s| *s == 0 || (s + 1) % 10 == 0 || s + 1 == steps) {
         let mut row = format!("| {} |", s + 1);
         for b in branches {
-            row.push_str(
-                &b.errors
-                    .get(s)
-                    .map_or(" - |".into(), |e| format!(" {e:.5} |")),
-            );
+            row.push_str(&cell(b.errors.get(s)));
+        }
+        for (_, d) in &moved {
+            row.push_str(&cell(d.get(s)));
         }
         println!("{row}");
     }

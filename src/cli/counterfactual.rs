@@ -44,10 +44,14 @@ pub fn run(args: CounterfactualArgs) -> anyhow::Result<()> {
     let counterfactual = ins.counterfactual("counterfactual", &edits)?;
     let sink = args.recording.sink(None);
     if let Some(sink) = &sink {
-        let rec = Recording::open(sink, "counterfactual", viz::blueprint::rollout())?;
+        let branches = [&factual, &counterfactual];
+        let rec = Recording::open(
+            sink,
+            "counterfactual",
+            viz::inspection::layout(&ins, &branches),
+        )?;
         viz::inspection::log_observation(&rec.rec, &ins)?;
-        viz::inspection::log_branch(&rec.rec, &ins, &factual)?;
-        viz::inspection::log_branch(&rec.rec, &ins, &counterfactual)?;
+        viz::inspection::log_branches(&rec.rec, &ins, &branches, Some(&factual), 0)?;
         rec.finish()?;
         report_saved(sink);
     }
@@ -55,7 +59,7 @@ pub fn run(args: CounterfactualArgs) -> anyhow::Result<()> {
     print_graph(&factual.graph);
     println!("\nedited graph ({}):\n", args.edits.join(", "));
     print_graph(&counterfactual.graph);
-    print_errors(&[&factual, &counterfactual]);
+    print_errors(&[&factual, &counterfactual], Some(&factual));
     if let Some(path) = &args.json {
         write_json(
             path,

@@ -47,14 +47,14 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     }
     let factual = ins.branch("factual", &ins.inferred_graph(), None)?;
     let counterfactual = ins.counterfactual("counterfactual", &[edit])?;
+    let branches = [&factual, &counterfactual];
     let rec = Recording::open(
         &Sink::Save(args.out.clone()),
         "demo",
-        viz::blueprint::rollout(),
+        viz::inspection::layout(&ins, &branches),
     )?;
     viz::inspection::log_observation(&rec.rec, &ins)?;
-    viz::inspection::log_branch(&rec.rec, &ins, &factual)?;
-    viz::inspection::log_branch(&rec.rec, &ins, &counterfactual)?;
+    viz::inspection::log_branches(&rec.rec, &ins, &branches, Some(&factual), 0)?;
     rec.finish()?;
     println!(
         "simulated a 5-ball episode (seed {seed}); graph inferred from frames {}..{}, {} frames predicted\n",
@@ -74,7 +74,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     println!(
         "\ncounterfactual: {edit} (truth re-simulated by rapier from the same state and forces)"
     );
-    print_errors(&[&factual, &counterfactual]);
+    print_errors(&branches, Some(&factual));
     println!(
         "\nwrote {} in {:.1} s. Open it with the Rerun viewer: `pip install rerun-sdk==0.36.3`, then `rerun {}`",
         args.out.display(),

@@ -82,7 +82,7 @@ pub fn run(args: KeypointsArgs) -> anyhow::Result<()> {
     let reconstructed = reconstructions(model, &video.frames[0], &video.frames, &device)?;
     viz::perception::log_keypoint_video(
         &recording.rec,
-        &video.frames,
+        &video,
         &detections,
         &reconstructed,
         map,

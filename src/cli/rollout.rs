@@ -36,21 +36,21 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         require_baseline(&models)?;
     }
     let ins = args.inspect.inspect(models, true)?;
-    let sink = args.recording.sink(None);
-    let rec = match &sink {
-        Some(sink) => Some(Recording::open(sink, "rollout", viz::blueprint::rollout())?),
-        None => None,
-    };
     let mut branches = vec![ins.branch("factual", &ins.inferred_graph(), None)?];
     if args.baseline {
         branches.push(ins.baseline_branch()?);
     }
-    if let Some(r) = &rec {
-        viz::inspection::log_observation(&r.rec, &ins)?;
-        for b in &branches {
-            viz::inspection::log_branch(&r.rec, &ins, b)?;
+    let sink = args.recording.sink(None);
+    let rec = match &sink {
+        Some(sink) => {
+            let all: Vec<&_> = branches.iter().collect();
+            let r = Recording::open(sink, "rollout", viz::inspection::layout(&ins, &all))?;
+            viz::inspection::log_observation(&r.rec, &ins)?;
+            viz::inspection::log_branches(&r.rec, &ins, &all, Some(&branches[0]), 0)?;
+            Some(r)
         }
-    }
+        None => None,
+    };
     println!(
         "{}: graph from frames {}..{}, history {}..{}, {} predicted frames\n",
         ins.source.name,
@@ -61,7 +61,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         ins.steps
     );
     print_graph(&branches[0].graph);
-    print_errors(&branches.iter().collect::<Vec<_>>());
+    print_errors(&branches.iter().collect::<Vec<_>>(), None);
     if let Some(path) = &args.json {
         let mut json = serde_json::json!({
             "source": ins.source.name,

@@ -42,6 +42,7 @@ pub const HELP: &str = "Session commands:
   set I-J RELATION [KEY=VALUE]   edit a pair: RELATION none|spring|rod, KEY rest (spring) or length (rod)
   remove I-J                     disconnect a pair (set I-J none)
   reroll [STEPS]                 roll out under the current graph as a new branch
+  branches                       list the branches: edits, error against the truth, how far each moved
   undo                           take back the last edit
   reset                          back to the inferred graph
   save PATH                      write the session (graphs, edits, branches) as JSON
@@ -81,6 +82,9 @@ impl Repl {
             ("set", [pair, relation, kv]) => self.edit(&format!("{pair}={relation}:{kv}"))?,
             ("remove", [pair]) => self.edit(&format!("{pair}=none"))?,
             ("reroll", []) => self.reroll(None)?,
+            ("branches", []) => {
+                println!("{}", self.branches_table());
+            }
             ("reroll", [steps]) => {
                 let n: usize = steps.parse().ok().filter(|n| *n > 0).with_context(|| {
                     format!("reroll: '{steps}' is not a positive number of steps")
@@ -115,8 +119,8 @@ impl Repl {
             ("help", []) => println!("{HELP}"),
             ("quit" | "exit", []) => return Ok(Flow::Quit),
             (
-                "graph" | "set" | "remove" | "reroll" | "undo" | "reset" | "save" | "figure"
-                | "help" | "quit" | "exit",
+                "graph" | "set" | "remove" | "reroll" | "branches" | "undo" | "reset" | "save"
+                | "figure" | "help" | "quit" | "exit",
                 _,
             ) => {
                 bail!("wrong arguments for '{cmd}' (type help)")
@@ -134,17 +138,29 @@ impl Repl {
     }
 
     fn reroll(&mut self, steps: Option<usize>) -> anyhow::Result<()> {
+        let factual_steps = self.session.factual.rollout.means.len();
         self.session.reroll(steps)?;
-        let branch = self
-            .session
-            .branches
-            .last()
-            .expect("a re-roll adds a branch");
+        let s = &self.session;
+        let all = s.all_branches();
         if let Some(r) = &self.rec {
-            viz::inspection::log_branch(&r.rec, &self.session.ins, branch)?;
+            // The new branch is logged, and the factual one again if the re-roll lengthened
+            // it; the table and the layout (one view more) are re-sent.
+            let new_from = if s.factual.rollout.means.len() != factual_steps {
+                0
+            } else {
+                all.len() - 1
+            };
+            viz::inspection::log_branches(&r.rec, &s.ins, &all, Some(&s.factual), new_from)?;
         }
-        print_errors(&[branch]);
+        let branch = s.branches.last().expect("a re-roll adds a branch");
+        print_errors(&[branch], Some(&s.factual));
         Ok(())
+    }
+
+    /// The branches so far (the factual one first) as a table.
+    fn branches_table(&self) -> String {
+        let s = &self.session;
+        viz::inspection::branches_markdown(&s.all_branches(), Some(&s.factual))
     }
 
     fn figure(&self, path: &Path) -> anyhow::Result<()> {
@@ -188,19 +204,18 @@ pub fn run(args: SessionArgs) -> anyhow::Result<()> {
         ),
         None => None,
     };
-    let ins = args.inspect.prepare()?;
+    let session = Session::new(args.inspect.prepare()?)?;
     let rec = match args.recording.sink(None) {
         Some(sink) => {
-            let r = Recording::open(&sink, "session", viz::blueprint::rollout())?;
-            viz::inspection::log_observation(&r.rec, &ins)?;
+            let (ins, all) = (&session.ins, session.all_branches());
+            let r = Recording::open(&sink, "session", viz::inspection::layout(ins, &all))?;
+            viz::inspection::log_observation(&r.rec, ins)?;
+            viz::inspection::log_branches(&r.rec, ins, &all, Some(&session.factual), 0)?;
             Some(r)
         }
         None => None,
     };
-    let mut repl = Repl {
-        session: Session::new(ins),
-        rec,
-    };
+    let mut repl = Repl { session, rec };
     let s = &repl.session;
     println!(
         "{}: graph inferred from frames {}..{}; type help for the commands\n",

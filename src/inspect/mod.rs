@@ -155,6 +155,36 @@ pub struct Branch {
     /// Whether the truth is a re-simulation of the edited world (a counterfactual of a
     /// simulated source).
     pub resimulated: bool,
+    /// The edits of the inferred graph it was rolled out under, as the edit grammar writes
+    /// them (empty for the factual branch and the baseline).
+    pub edits: Vec<String>,
+}
+
+impl Branch {
+    /// `[step][keypoint]` distance (normalised units) between this branch's predicted
+    /// keypoints and `reference`'s at the same step: how far an edit moved each keypoint.
+    /// As many steps as both branches predict.
+    pub fn divergence(&self, reference: &Branch) -> Vec<Vec<f64>> {
+        self.rollout
+            .means
+            .iter()
+            .zip(&reference.rollout.means)
+            .map(|(a, b)| {
+                a.iter()
+                    .zip(b)
+                    .map(|(p, q)| ((p[0] - q[0]) as f64).hypot((p[1] - q[1]) as f64))
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// Mean over keypoints of [`Branch::divergence`], per step.
+    pub fn mean_divergence(&self, reference: &Branch) -> Vec<f64> {
+        self.divergence(reference)
+            .iter()
+            .map(|row| row.iter().sum::<f64>() / row.len().max(1) as f64)
+            .collect()
+    }
 }
 
 /// Everything known about one episode after inference: the models, the source, the keypoint
@@ -515,6 +545,7 @@ impl Inspection {
             rollout,
             truth,
             resimulated: positions.is_some(),
+            edits: Vec::new(),
         })
     }
 
@@ -523,7 +554,9 @@ impl Inspection {
     pub fn counterfactual(&self, name: &str, edits: &[Edit]) -> Result<Branch> {
         let graph = self.edited(&self.inferred_graph(), edits)?;
         let positions = self.resimulate(edits)?;
-        self.branch(name, &graph, positions.as_deref())
+        let mut branch = self.branch(name, &graph, positions.as_deref())?;
+        branch.edits = edits.iter().map(Edit::to_string).collect();
+        Ok(branch)
     }
 
     /// The no-inference baseline rolled out from the history window under a graph drawn
@@ -567,6 +600,7 @@ impl Inspection {
             rollout,
             truth,
             resimulated: false,
+            edits: Vec::new(),
         })
     }
 

@@ -19,22 +19,27 @@ pub struct Session {
     /// The edits so far, one per pair (a later edit of a pair replaces the earlier one).
     pub edits: Vec<Edit>,
     undo: Vec<(PairGraph, Vec<Edit>)>,
+    /// The rollout under the inferred graph (`factual`): what each branch's divergence is
+    /// measured against; rolled out again when a re-roll asks for more steps.
+    pub factual: Branch,
     /// Every re-roll, in order: `branch_1`, `branch_2`, ...
     pub branches: Vec<Branch>,
 }
 
 impl Session {
-    /// A session that starts from the inferred graph of `ins`.
-    pub fn new(ins: Inspection) -> Self {
+    /// A session that starts from the inferred graph of `ins`, with its factual rollout.
+    pub fn new(ins: Inspection) -> Result<Self> {
         let base = ins.inferred_graph();
-        Session {
+        let factual = ins.branch("factual", &base, None)?;
+        Ok(Session {
             current: base.clone(),
             base,
             ins,
             edits: Vec::new(),
             undo: Vec::new(),
+            factual,
             branches: Vec::new(),
-        }
+        })
     }
 
     /// Applies `edit` to the current graph.
@@ -78,6 +83,9 @@ impl Session {
                 return Err(Error::invalid("a re-roll needs at least 1 step"));
             }
             self.ins.steps = s;
+            if s > self.factual.rollout.means.len() {
+                self.factual = self.ins.branch("factual", &self.base, None)?;
+            }
         }
         let truth = if self.edits.is_empty() {
             None
@@ -85,9 +93,17 @@ impl Session {
             self.ins.resimulate(&self.edits)?
         };
         let name = format!("branch_{}", self.branches.len() + 1);
-        let branch = self.ins.branch(&name, &self.current, truth.as_deref())?;
+        let mut branch = self.ins.branch(&name, &self.current, truth.as_deref())?;
+        branch.edits = self.edit_strings();
         self.branches.push(branch);
         Ok(())
+    }
+
+    /// The factual branch and every re-roll, in order.
+    pub fn all_branches(&self) -> Vec<&Branch> {
+        std::iter::once(&self.factual)
+            .chain(&self.branches)
+            .collect()
     }
 
     /// The edits as the grammar writes them.

@@ -3,6 +3,7 @@
 
 use rerun::RecordingStream;
 
+use super::graph::DrawnPair;
 use super::paths;
 use super::style;
 use crate::data::episode::Episode;
@@ -32,7 +33,7 @@ pub fn log_episode(
     frames: &[Vec<u8>],
     view: View,
 ) -> Result<()> {
-    log_static(rec, episode, view)?;
+    log_static(rec, episode)?;
     let n = episode.num_balls();
     let radius_px = (episode.radius * view.scale()) as f32;
     for t in 0..episode.num_frames() {
@@ -53,7 +54,7 @@ pub fn log_episode(
             &rerun::Points2D::new(pts.clone())
                 .with_colors((0..n).map(style::ball_rgba))
                 .with_radii(vec![radius_px * 0.35; n])
-                .with_labels((0..n).map(|b| format!("ball {b}"))),
+                .with_labels((0..n).map(|b| b.to_string())),
         )
         .map_err(rr)?;
         for (kind, path) in [
@@ -80,7 +81,9 @@ pub fn log_episode(
                     .with_labels(
                         rels.iter()
                             .map(|r| format!("{} {}-{} L={:.1}", kind, r.i, r.j, r.param)),
-                    ),
+                    )
+                    // The parameters are in the relation table; drawn, they cover the balls.
+                    .with_show_labels(false),
             )
             .map_err(rr)?;
         }
@@ -109,7 +112,7 @@ pub fn log_episode(
 }
 
 /// Everything that does not change over time.
-fn log_static(rec: &RecordingStream, episode: &Episode, view: View) -> Result<()> {
+fn log_static(rec: &RecordingStream, episode: &Episode) -> Result<()> {
     let n = episode.num_balls();
     for b in 0..n {
         rec.log_static(
@@ -120,7 +123,7 @@ fn log_static(rec: &RecordingStream, episode: &Episode, view: View) -> Result<()
         )
         .map_err(rr)?;
     }
-    log_graph(rec, paths::GRAPH_TRUE, episode, view)?;
+    log_graph(rec, paths::GRAPH_TRUE, episode)?;
     let mut table = String::from("| pair | relation | parameter |\n|---|---|---|\n");
     for r in &episode.relations {
         let param = match r.kind {
@@ -150,44 +153,21 @@ fn log_static(rec: &RecordingStream, episode: &Episode, view: View) -> Result<()
     Ok(())
 }
 
-/// Logs a relation graph as a factor graph: one node per ball (at its frame-0 position) and
-/// one small node per relation, coloured and labelled by kind and parameter, joined to its
-/// two balls. Rerun's graph edges carry no colour or label, so the relation nodes do.
-pub fn log_graph(rec: &RecordingStream, path: &str, episode: &Episode, view: View) -> Result<()> {
-    let n = episode.num_balls();
-    let mut ids: Vec<String> = (0..n).map(|b| format!("ball {b}")).collect();
-    let mut positions: Vec<[f32; 2]> = (0..n)
-        .map(|b| image_point(view, episode.position(0, b)))
-        .collect();
-    let mut colors: Vec<[u8; 4]> = (0..n).map(style::ball_rgba).collect();
-    let mut labels = ids.clone();
-    let mut radii: Vec<f32> = vec![6.0; n];
-    let mut edges: Vec<(String, String)> = Vec::new();
-    for r in episode
+/// Logs a relation graph as a graph view: one node per ball (in its colour) on the shared
+/// circle layout, one small node per relation coloured by kind (see
+/// [`super::graph::log_graph_view`]).
+pub fn log_graph(rec: &RecordingStream, path: &str, episode: &Episode) -> Result<()> {
+    let pairs: Vec<DrawnPair> = episode
         .relations
         .iter()
-        .filter(|r| r.kind != RelationKind::None)
-    {
-        let id = format!("{} {}-{}", r.kind, r.i, r.j);
-        let (a, b) = (positions[r.i], positions[r.j]);
-        positions.push([(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0]);
-        colors.push(style::relation_rgba(r.kind));
-        labels.push(format!("{} {:.1}", r.kind, r.param));
-        radii.push(3.0);
-        edges.push((ids[r.i].clone(), id.clone()));
-        edges.push((id.clone(), ids[r.j].clone()));
-        ids.push(id);
-    }
-    rec.log_static(
-        path,
-        &rerun::GraphNodes::new(ids)
-            .with_positions(positions)
-            .with_colors(colors)
-            .with_labels(labels)
-            .with_radii(radii),
-    )
-    .map_err(rr)?;
-    rec.log_static(path, &rerun::GraphEdges::new(edges).with_undirected_edges())
-        .map_err(rr)?;
-    Ok(())
+        .map(|r| DrawnPair {
+            i: r.i.max(r.j),
+            j: r.i.min(r.j),
+            kind: r.kind,
+            confidence: 1.0,
+            param_world: Some(r.param),
+        })
+        .collect();
+    let colors: Vec<[u8; 4]> = (0..episode.num_balls()).map(style::ball_rgba).collect();
+    super::graph::log_graph_view(rec, path, &pairs, &colors, false)
 }

@@ -6,6 +6,7 @@
 pub mod blueprint;
 pub mod episode;
 pub mod figure;
+pub mod graph;
 pub mod inspection;
 pub mod paths;
 pub mod perception;

@@ -18,16 +18,25 @@
 //! /reconstruction                the Transporter's reconstruction of the frame from frame 0 (Image)
 //!
 //! /world/frame/inferred/{spring,rod}   the inferred graph over the keypoints (LineStrips2D;
-//!                                      opacity and width = confidence, label = parameter)
-//! /graph/inferred                the inferred graph (GraphNodes + GraphEdges)
+//!                                      opacity and width = confidence; details in labels
+//!                                      that are hidden in views, shown on selection)
+//!                                      (keypoints and the inferred graph end where the
+//!                                      prediction starts: from there each view shows its branch)
+//! /graph/inferred, /graph/true   both graphs over keypoint ids, on the same circle layout
 //! /world/rollout/BRANCH/predicted      predicted keypoint trajectories (LineStrips2D) and
 //!                                      `/now` the current prediction (Points2D)
 //! /world/rollout/BRANCH/uncertainty    1-sigma ellipses of the predicted Gaussians
-//! /world/rollout/BRANCH/truth          the true future trajectories
+//! /world/rollout/BRANCH/truth          the true future trajectories (and `/now`)
 //! /world/rollout/BRANCH/graph/{spring,rod}  the graph that drives the branch, over its predictions
-//! /plots/error/BRANCH/kp_K, /mean      per-keypoint squared error of the rollout (Scalars)
+//! /plots/error/BRANCH            mean squared error of the rollout against the truth (Scalars)
+//! /plots/keypoint_error/BRANCH/kp_K    the same per keypoint
+//! /plots/divergence/BRANCH       mean distance of the branch's prediction from the factual one
+//! /plots/keypoint_divergence/BRANCH/kp_K  the same per keypoint
 //! /plots/edge_probability/I-J/NAME     posterior of each relation as the observation grows
 //! /info/phase                    observed window / history / rollout (TextDocument)
+//! /info/legend                   what each colour and line style means (TextDocument, static)
+//! /info/graph                    the inferred graph as a table: kind, parameter, confidence
+//! /info/branches                 the branches: edits, errors, divergence (re-sent per branch)
 //!                                (BRANCH: `factual`, `counterfactual`, `baseline`, `branch_N`)
 //!
 //! /train/loss                    training loss per step (Scalars; timeline `step`)
@@ -100,17 +109,45 @@ pub const ROLLOUT: &str = "world/rollout";
 /// Which phase of the timeline a frame belongs to.
 pub const INFO_PHASE: &str = "info/phase";
 
+/// Root of rollout branch `branch`.
+pub fn rollout_branch(branch: &str) -> String {
+    format!("{ROLLOUT}/{branch}")
+}
+
+/// Root of the branches' mean errors against the truth.
+pub const ERROR: &str = "plots/error";
+/// Root of the branches' mean divergence from the factual prediction.
+pub const DIVERGENCE: &str = "plots/divergence";
+/// Root of the edge probabilities.
+pub const EDGE_PROBABILITY: &str = "plots/edge_probability";
+/// The legend of colours and line styles.
+pub const INFO_LEGEND: &str = "info/legend";
+/// The inferred graph as a table.
+pub const INFO_GRAPH: &str = "info/graph";
+/// The branches as a table.
+pub const INFO_BRANCHES: &str = "info/branches";
+
 /// Squared error of keypoint `k` in rollout branch `branch`.
 pub fn rollout_error(branch: &str, k: usize) -> String {
-    format!("{PLOTS}/error/{branch}/kp_{k}")
+    format!("{PLOTS}/keypoint_error/{branch}/kp_{k}")
 }
 
 /// Mean squared error over keypoints in rollout branch `branch`.
 pub fn rollout_error_mean(branch: &str) -> String {
-    format!("{PLOTS}/error/{branch}/mean")
+    format!("{ERROR}/{branch}")
+}
+
+/// Distance of keypoint `k`'s prediction in branch `branch` from the factual prediction.
+pub fn keypoint_divergence(branch: &str, k: usize) -> String {
+    format!("{PLOTS}/keypoint_divergence/{branch}/kp_{k}")
+}
+
+/// Mean over keypoints of [`keypoint_divergence`].
+pub fn divergence(branch: &str) -> String {
+    format!("{DIVERGENCE}/{branch}")
 }
 
 /// Posterior probability of relation `kind` for the pair `i-j`.
 pub fn edge_probability(i: usize, j: usize, kind: crate::data::relation::RelationKind) -> String {
-    format!("{PLOTS}/edge_probability/{i}-{j}/{kind}")
+    format!("{EDGE_PROBABILITY}/{i}-{j}/{kind}")
 }

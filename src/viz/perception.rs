@@ -6,7 +6,9 @@ use image::{Rgb, RgbImage, Rgba, RgbaImage};
 use rerun::RecordingStream;
 
 use super::{paths, style};
+use crate::data::video::{Video, VideoKind};
 use crate::error::{Error, Result};
+use crate::io::encode_png;
 use crate::model::perception::{Detections, PixelMap};
 
 fn tensor_err(e: candle_core::Error) -> Error {
@@ -83,7 +85,7 @@ pub fn log_keypoints(rec: &RecordingStream, history: &[Vec<[f32; 2]>], radius: f
         &rerun::Points2D::new(now.clone())
             .with_colors((0..k).map(style::keypoint_rgba))
             .with_radii(vec![radius; k])
-            .with_labels((0..k).map(|j| format!("kp {j}"))),
+            .with_labels((0..k).map(|j| j.to_string())),
     )
     .map_err(rr)?;
     let trails: Vec<Vec<[f32; 2]>> = (0..k)
@@ -117,24 +119,113 @@ pub fn log_rgba(rec: &RecordingStream, path: &str, img: &RgbaImage) -> Result<()
     .map_err(rr)
 }
 
+/// How the frames of a video go into a recording: as the video file itself (a Rerun video
+/// asset that the viewer decodes, with one frame reference per frame), as the frame files'
+/// own bytes, or PNG-encoded where neither applies (a GIF's frames).
+enum FrameLog {
+    Asset(Vec<i64>),
+    Files,
+    Encoded,
+}
+
+impl FrameLog {
+    /// The leanest way to log `video`'s frames. A video file is logged as an asset only if
+    /// Rerun's demuxer reads it and finds as many frames as ffmpeg decoded (otherwise frame
+    /// references would point at other frames than the keypoints were detected on).
+    fn choose(rec: &RecordingStream, video: &Video) -> Result<Self> {
+        Ok(match video.kind {
+            VideoKind::FrameFolder => FrameLog::Files,
+            VideoKind::Gif => FrameLog::Encoded,
+            VideoKind::Ffmpeg => {
+                let asset = rerun::AssetVideo::from_file_path(&video.path)
+                    .map_err(|e| Error::io(&video.path, e))?;
+                match asset.read_frame_timestamps_nanos() {
+                    Ok(ts) if ts.len() == video.len() => {
+                        rec.log_static(paths::FRAME, &asset).map_err(rr)?;
+                        FrameLog::Asset(ts)
+                    }
+                    _ => FrameLog::Encoded,
+                }
+            }
+        })
+    }
+
+    /// Logs frame `t` at the current time.
+    fn log(&self, rec: &RecordingStream, video: &Video, t: usize) -> Result<()> {
+        let image = match self {
+            FrameLog::Asset(ts) => {
+                return rec
+                    .log(
+                        paths::FRAME,
+                        &rerun::VideoFrameReference::new(
+                            rerun::components::VideoTimestamp::from_nanos(ts[t]),
+                        ),
+                    )
+                    .map_err(rr);
+            }
+            FrameLog::Files => {
+                let file = std::path::Path::new(&video.frame_names[t]);
+                let bytes = std::fs::read(file).map_err(|e| Error::io(file, e))?;
+                rerun::EncodedImage::from_file_contents(bytes)
+            }
+            FrameLog::Encoded => {
+                rerun::EncodedImage::from_file_contents(encode_png(&video.frames[t]))
+            }
+        };
+        rec.log(paths::FRAME, &image).map_err(rr)
+    }
+}
+
+/// PNG bytes of an RGBA image.
+fn encode_png_rgba(img: &RgbaImage) -> Vec<u8> {
+    use image::ImageEncoder;
+    let mut bytes = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut bytes)
+        .write_image(
+            img.as_raw(),
+            img.width(),
+            img.height(),
+            image::ExtendedColorType::Rgba8,
+        )
+        .expect("PNG encoding of a non-empty RGBA image into memory cannot fail");
+    bytes
+}
+
 /// Logs a video's keypoint detection frame by frame (the `vcdn keypoints` recording): the
 /// frame, keypoints with their trails, the heatmaps over the frame (when `detections` holds
 /// them) and the reconstruction of each frame (`reconstructions[t]`, model scale); `on_frame`
 /// is called after each frame.
+///
+/// Kept lean: frames go in as the video file or the frame files themselves ([`FrameLog`]),
+/// heatmaps at half the frame's resolution and reconstructions at the model's, as PNG.
 pub fn log_keypoint_video(
     rec: &RecordingStream,
-    frames: &[RgbImage],
+    video: &Video,
     detections: &Detections,
     reconstructions: &[Tensor],
     map: PixelMap,
     on_frame: &mut dyn FnMut(),
 ) -> Result<()> {
     let radius = (map.width.max(map.height) as f32 / 64.0).max(1.0);
+    let frames = FrameLog::choose(rec, video)?;
+    // Heatmaps go in as PNG at half the frame's resolution (at least the model's map size),
+    // stretched over the frame by a transform: the viewer magnifies encoded images by nearest
+    // neighbour, so they are smoothed here to a size where its blocks are not seen.
+    let heat_side = (map.width.max(map.height) / 2).max(map.map_size as u32);
+    rec.log_static(
+        paths::HEATMAPS,
+        &rerun::Transform3D::from_scale([
+            map.width as f32 / heat_side as f32,
+            map.height as f32 / heat_side as f32,
+            1.0,
+        ]),
+    )
+    .map_err(rr)?;
     let mut history: Vec<Vec<[f32; 2]>> = Vec::new();
-    for (t, frame) in frames.iter().enumerate() {
+    for t in 0..video.len() {
         crate::interrupt::check()?;
         rec.set_time_sequence(paths::TIMELINE_FRAME, t as i64);
-        log_rgb(rec, paths::FRAME, frame)?;
+        frames.log(rec, video, t)?;
         history.push(
             detections.keypoints[t]
                 .iter()
@@ -149,14 +240,23 @@ pub fn log_keypoint_video(
             let heat = peak_normalised(&maps[t], map.map_size)?;
             let layer = image::imageops::resize(
                 &heatmap_image(&heat, map.map_size as u32)?,
-                map.width,
-                map.height,
+                heat_side,
+                heat_side,
                 image::imageops::FilterType::Triangle,
             );
-            log_rgba(rec, paths::HEATMAPS, &layer)?;
+            rec.log(
+                paths::HEATMAPS,
+                &rerun::EncodedImage::from_file_contents(encode_png_rgba(&layer))
+                    .with_draw_order(5.0),
+            )
+            .map_err(rr)?;
         }
         if let Some(r) = reconstructions.get(t) {
-            log_rgb(rec, paths::RECONSTRUCTION, &model_image_to_rgb(r)?)?;
+            rec.log(
+                paths::RECONSTRUCTION,
+                &rerun::EncodedImage::from_file_contents(encode_png(&model_image_to_rgb(r)?)),
+            )
+            .map_err(rr)?;
         }
         on_frame();
     }

@@ -6,6 +6,7 @@
 use rerun::RecordingStream;
 
 use super::episode::image_point;
+use super::graph::DrawnPair;
 use super::paths;
 use super::style;
 use crate::data::relation::{self, RelationKind};
@@ -16,21 +17,6 @@ use crate::sim::render::View;
 
 fn rr(e: rerun::RecordingStreamError) -> Error {
     Error::invalid(format!("cannot log to the recording: {e}"))
-}
-
-/// One pair of an inferred (or edited) graph, ready to draw.
-#[derive(Debug, Clone)]
-pub struct DrawnPair {
-    /// The pair's larger keypoint index.
-    pub i: usize,
-    /// The pair's smaller keypoint index.
-    pub j: usize,
-    /// The relation drawn.
-    pub kind: RelationKind,
-    /// Probability of `kind` (1 for an edit).
-    pub confidence: f32,
-    /// Parameter in world units, when known.
-    pub param_world: Option<f64>,
 }
 
 /// One predicted future (factual or counterfactual) with its truth.
@@ -49,7 +35,9 @@ pub struct Branch<'a> {
     pub truth: Option<&'a [Vec<[f32; 2]>]>,
 }
 
-/// Logs the frames (encoded PNGs) with keypoints and the inferred graph over them.
+/// Logs the frames (encoded PNGs) with keypoints and the inferred graph over them. The
+/// keypoints and the graph are drawn until frame `until` (the first predicted frame) and
+/// cleared there, so that from then on each branch's view shows its own prediction alone.
 pub fn log_observation(
     rec: &RecordingStream,
     frames_png: &[Vec<u8>],
@@ -57,6 +45,7 @@ pub fn log_observation(
     graph: &[DrawnPair],
     map: PixelMap,
     dt_secs: f64,
+    until: usize,
 ) -> Result<()> {
     let trail = super::episode::TRAIL_FRAMES;
     for (t, png) in frames_png.iter().enumerate() {
@@ -68,6 +57,18 @@ pub fn log_observation(
             &rerun::EncodedImage::from_file_contents(png.clone()),
         )
         .map_err(rr)?;
+        if t == until {
+            for path in [
+                paths::KEYPOINTS,
+                paths::KEYPOINT_TRAILS,
+                paths::INFERRED_OVERLAY,
+            ] {
+                rec.log(path, &rerun::Clear::recursive()).map_err(rr)?;
+            }
+        }
+        if t >= until {
+            continue;
+        }
         let Some(kp) = keypoints.get(t) else { continue };
         let history: Vec<Vec<[f32; 2]>> = keypoints[t.saturating_sub(trail)..=t]
             .iter()
@@ -75,126 +76,53 @@ pub fn log_observation(
             .collect();
         super::perception::log_keypoints(rec, &history, 1.5)?;
         let px: Vec<[f32; 2]> = kp.iter().map(|p| map.keypoint(*p)).collect();
-        log_graph_overlay(rec, paths::INFERRED_OVERLAY, graph, &px)?;
+        super::graph::log_graph_overlay(rec, paths::INFERRED_OVERLAY, graph, &px)?;
     }
     Ok(())
-}
-
-/// Draws `graph` between the points `px`: one strip set per kind, coils for springs, width
-/// and opacity by confidence, labels with the parameter.
-pub fn log_graph_overlay(
-    rec: &RecordingStream,
-    root: &str,
-    graph: &[DrawnPair],
-    px: &[[f32; 2]],
-) -> Result<()> {
-    for kind in [RelationKind::Spring, RelationKind::Rod] {
-        let pairs: Vec<&DrawnPair> = graph.iter().filter(|p| p.kind == kind).collect();
-        let strips: Vec<Vec<[f32; 2]>> = pairs
-            .iter()
-            .map(|p| style::relation_polyline(kind, px[p.i], px[p.j], 1.2))
-            .collect();
-        let colors: Vec<[u8; 4]> = pairs
-            .iter()
-            .map(|p| {
-                let mut c = style::relation_rgba(kind);
-                c[3] = (60.0 + 195.0 * p.confidence.clamp(0.0, 1.0)) as u8;
-                c
-            })
-            .collect();
-        let radii: Vec<f32> = pairs
-            .iter()
-            .map(|p| style::relation_width(kind) * (0.3 + 0.4 * p.confidence))
-            .collect();
-        let labels: Vec<String> = pairs.iter().map(|p| pair_label(p)).collect();
-        rec.log(
-            format!("{root}/{kind}"),
-            &rerun::LineStrips2D::new(strips)
-                .with_colors(colors)
-                .with_radii(radii)
-                .with_labels(labels),
-        )
-        .map_err(rr)?;
-    }
-    Ok(())
-}
-
-fn pair_label(p: &DrawnPair) -> String {
-    let param = match (p.kind, p.param_world) {
-        (RelationKind::Spring, Some(v)) => format!(" rest {v:.0}"),
-        (RelationKind::Rod, Some(v)) => format!(" length {v:.0}"),
-        _ => String::new(),
-    };
-    format!(
-        "{}-{} {}{param} ({:.0}%)",
-        p.i,
-        p.j,
-        p.kind,
-        100.0 * p.confidence
-    )
-}
-
-/// Logs a graph view of `graph` at `path`: one node per keypoint at `positions` (pixels),
-/// one small node per relation joined to its two keypoints (Rerun's graph edges carry no
-/// colour or label, so the relation nodes do).
-pub fn log_graph_view(
-    rec: &RecordingStream,
-    path: &str,
-    graph: &[DrawnPair],
-    positions: &[[f32; 2]],
-) -> Result<()> {
-    let n = positions.len();
-    let mut ids: Vec<String> = (0..n).map(|k| format!("kp {k}")).collect();
-    let mut pos = positions.to_vec();
-    let mut colors: Vec<[u8; 4]> = (0..n).map(style::keypoint_rgba).collect();
-    let mut labels = ids.clone();
-    let mut radii = vec![6.0f32; n];
-    let mut edges = Vec::new();
-    for p in graph.iter().filter(|p| p.kind != RelationKind::None) {
-        let id = format!("{} {}-{}", p.kind, p.i, p.j);
-        let (a, b) = (positions[p.i], positions[p.j]);
-        pos.push([(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0]);
-        let mut c = style::relation_rgba(p.kind);
-        c[3] = (60.0 + 195.0 * p.confidence.clamp(0.0, 1.0)) as u8;
-        colors.push(c);
-        labels.push(pair_label(p));
-        radii.push(3.0);
-        edges.push((ids[p.i].clone(), id.clone()));
-        edges.push((id.clone(), ids[p.j].clone()));
-        ids.push(id);
-    }
-    rec.log_static(
-        path,
-        &rerun::GraphNodes::new(ids)
-            .with_positions(pos)
-            .with_colors(colors)
-            .with_labels(labels)
-            .with_radii(radii),
-    )
-    .map_err(rr)?;
-    rec.log_static(path, &rerun::GraphEdges::new(edges).with_undirected_edges())
-        .map_err(rr)
 }
 
 /// Logs one branch: predicted and true trajectories over the frames, the 1-sigma ellipse of
-/// each prediction, and per-keypoint errors (MSE in normalised units) as time series.
+/// each prediction, the per-keypoint errors (MSE in normalised units) and, given the factual
+/// branch's predicted means `factual`, the divergence from it, as time series in the branch's
+/// colour `color`.
 pub fn log_branch(
     rec: &RecordingStream,
     branch: &Branch,
+    factual: Option<&[Vec<[f32; 2]>]>,
+    color: [u8; 4],
     map: PixelMap,
     dt_secs: f64,
 ) -> Result<()> {
-    let root = format!("{}/{}", paths::ROLLOUT, branch.name);
+    let root = paths::rollout_branch(branch.name);
     let n = branch.means.first().map_or(0, Vec::len);
     for k in 0..n {
-        rec.log_static(
+        for path in [
             paths::rollout_error(branch.name, k),
+            paths::keypoint_divergence(branch.name, k),
+        ] {
+            rec.log_static(
+                path,
+                &rerun::SeriesLines::new()
+                    .with_colors([style::keypoint_rgba(k)])
+                    .with_names([format!("{} kp {k}", branch.name)]),
+            )
+            .map_err(rr)?;
+        }
+    }
+    for path in [
+        paths::rollout_error_mean(branch.name),
+        paths::divergence(branch.name),
+    ] {
+        rec.log_static(
+            path,
             &rerun::SeriesLines::new()
-                .with_colors([style::keypoint_rgba(k)])
-                .with_names([format!("{} kp {k}", branch.name)]),
+                .with_colors([color])
+                .with_names([branch.name])
+                .with_widths([2.0f32]),
         )
         .map_err(rr)?;
     }
+    let ids: Vec<String> = (0..n).map(|k| k.to_string()).collect();
     for (s, means) in branch.means.iter().enumerate() {
         let t = branch.first_frame + s;
         rec.set_time_sequence(paths::TIMELINE_FRAME, t as i64);
@@ -211,7 +139,7 @@ pub fn log_branch(
             format!("{root}/predicted"),
             &rerun::LineStrips2D::new(paths_px)
                 .with_colors((0..n).map(style::keypoint_rgba))
-                .with_radii(vec![0.5f32; n]),
+                .with_radii(vec![0.6f32; n]),
         )
         .map_err(rr)?;
         let now: Vec<[f32; 2]> = means.iter().map(|p| map.keypoint(*p)).collect();
@@ -220,10 +148,10 @@ pub fn log_branch(
             &rerun::Points2D::new(now.clone())
                 .with_colors((0..n).map(style::keypoint_rgba))
                 .with_radii(vec![1.8f32; n])
-                .with_labels((0..n).map(|k| format!("{} kp {k}", branch.name))),
+                .with_labels(ids.clone()),
         )
         .map_err(rr)?;
-        log_graph_overlay(rec, &format!("{root}/graph"), branch.graph, &now)?;
+        super::graph::log_graph_overlay(rec, &format!("{root}/graph"), branch.graph, &now)?;
         let ellipses: Vec<Vec<[f32; 2]>> = (0..n)
             .map(|k| ellipse(means[k], branch.cholesky[s][k], map))
             .collect();
@@ -232,12 +160,30 @@ pub fn log_branch(
             &rerun::LineStrips2D::new(ellipses)
                 .with_colors((0..n).map(|k| {
                     let mut c = style::keypoint_rgba(k);
-                    c[3] = 140;
+                    c[3] = 170;
                     c
                 }))
-                .with_radii(vec![0.25f32; n]),
+                .with_radii(vec![0.3f32; n]),
         )
         .map_err(rr)?;
+        if let Some(reference) = factual.and_then(|f| f.get(s)) {
+            let mut total = 0.0;
+            for k in 0..n {
+                let d = ((means[k][0] - reference[k][0]) as f64)
+                    .hypot((means[k][1] - reference[k][1]) as f64);
+                total += d;
+                rec.log(
+                    paths::keypoint_divergence(branch.name, k),
+                    &rerun::Scalars::single(d),
+                )
+                .map_err(rr)?;
+            }
+            rec.log(
+                paths::divergence(branch.name),
+                &rerun::Scalars::single(total / n.max(1) as f64),
+            )
+            .map_err(rr)?;
+        }
         if let Some(truth) = branch.truth {
             if let Some(row) = truth.get(s) {
                 let true_px: Vec<Vec<[f32; 2]>> = (0..n)
@@ -246,8 +192,15 @@ pub fn log_branch(
                 rec.log(
                     format!("{root}/truth"),
                     &rerun::LineStrips2D::new(true_px)
-                        .with_colors(vec![[255u8, 255, 255, 200]; n])
-                        .with_radii(vec![0.35f32; n]),
+                        .with_colors(vec![style::TRUTH_RGBA; n])
+                        .with_radii(vec![0.3f32; n]),
+                )
+                .map_err(rr)?;
+                rec.log(
+                    format!("{root}/truth/now"),
+                    &rerun::Points2D::new(row.iter().map(|p| map.keypoint(*p)))
+                        .with_colors(vec![style::TRUTH_RGBA; n])
+                        .with_radii(vec![0.9f32; n]),
                 )
                 .map_err(rr)?;
                 let mut total = 0.0;

@@ -6,7 +6,7 @@
 use image::{Rgb, RgbImage};
 use imageproc::drawing::{draw_filled_circle_mut, draw_line_segment_mut};
 
-use super::rollout::DrawnPair;
+use super::graph::DrawnPair;
 use super::style;
 use crate::data::relation::RelationKind;
 use crate::model::perception::PixelMap;

@@ -17,7 +17,7 @@ pub fn relation_rgba(kind: RelationKind) -> [u8; 4] {
     match kind {
         RelationKind::None => [160, 160, 160, 255],
         RelationKind::Spring => [0, 150, 136, 255],
-        RelationKind::Rod => [60, 60, 60, 255],
+        RelationKind::Rod => [100, 100, 115, 255],
     }
 }
 
@@ -81,4 +81,55 @@ pub const KEYPOINT_PALETTE: [[u8; 3]; 10] = [
 pub fn keypoint_rgba(k: usize) -> [u8; 4] {
     let [r, g, b] = KEYPOINT_PALETTE[k % KEYPOINT_PALETTE.len()];
     [r, g, b, 255]
+}
+
+/// Colours of branches in plots and view titles, in order (`factual` first): Okabe and Ito's
+/// palette for colour-blind readers, chosen apart from the keypoints' tab10 where possible.
+pub const BRANCH_PALETTE: [[u8; 3]; 6] = [
+    [240, 240, 240],
+    [230, 159, 0],
+    [86, 180, 233],
+    [204, 121, 167],
+    [0, 158, 115],
+    [240, 228, 66],
+];
+
+/// RGBA colour of the `index`-th branch of a recording.
+pub fn branch_rgba(index: usize) -> [u8; 4] {
+    let [r, g, b] = BRANCH_PALETTE[index % BRANCH_PALETTE.len()];
+    [r, g, b, 255]
+}
+
+/// The true trajectories: white and faint, thinner than the predictions.
+pub const TRUTH_RGBA: [u8; 4] = [255, 255, 255, 150];
+
+/// `c` with the opacity of a relation believed with probability `confidence`: faint below
+/// one half, opaque when sure.
+pub fn with_confidence(mut c: [u8; 4], confidence: f32) -> [u8; 4] {
+    c[3] = (40.0 + 215.0 * confidence.clamp(0.0, 1.0)) as u8;
+    c
+}
+
+/// What every colour and line style of an inspection recording means (markdown).
+pub fn legend_markdown() -> String {
+    let hex = |c: [u8; 4]| format!("#{:02x}{:02x}{:02x}", c[0], c[1], c[2]);
+    format!(
+        "**Keypoints** are numbered 0, 1, ... and keep one colour everywhere \
+         (matplotlib's tab10: 0 blue, 1 orange, 2 green, 3 red, 4 purple, ...).\n\n\
+         **Relations** are drawn, not written: a **spring** is a thin coil ({spring}), a \
+         **rod** a thick bar ({rod}); the more sure the model is, the more opaque and wider \
+         the line. Kind, parameter and confidence of each pair: the *Graph* table, or click \
+         a relation (selection panel).\n\n\
+         **Predicted** futures: a solid line in the keypoint's colour ending in its current \
+         dot, with the **1-sigma ellipse** of the predicted Gaussian around it.\n\n\
+         **True** futures: a thin faint white line (re-simulated for an edited graph).\n\n\
+         **Branches**: one view each, side by side over the same frames: `factual` under the \
+         inferred graph, the others under an edited graph (their frame is dimmed, since the \
+         video shows what really happened). Before the prediction starts every view shows \
+         the observation: detected keypoints and the inferred graph.\n\n\
+         **Graph views**: keypoints on a circle in the same places in both views, a small \
+         node per relation coloured by kind, sized and labelled by confidence.",
+        spring = hex(relation_rgba(RelationKind::Spring)),
+        rod = hex(relation_rgba(RelationKind::Rod)),
+    )
 }

@@ -120,6 +120,176 @@ pub fn read_rrd(path: &Path) -> RrdContents {
     out
 }
 
+/// One view of a recording's blueprint: its entity in the blueprint store, name, origin and
+/// content queries (`+ /world/frame/**`, ...).
+#[derive(Debug, Default, Clone)]
+pub struct ViewInfo {
+    pub name: String,
+    pub class: String,
+    pub origin: String,
+    pub queries: Vec<String>,
+}
+
+/// The blueprints of a recording, in the order they were sent, each with its views.
+#[derive(Debug, Default)]
+pub struct Layouts {
+    pub blueprints: Vec<Vec<ViewInfo>>,
+    /// Per data entity: the most text labels one of its rows carries that views draw
+    /// (labels whose entity's `show_labels` is false are not counted).
+    pub drawn_labels: std::collections::BTreeMap<String, usize>,
+    /// Per data entity: the node positions of graph views (`GraphNodes`).
+    pub graph_positions: std::collections::BTreeMap<String, Vec<[f32; 2]>>,
+    /// Per data entity: the components logged to it (`EncodedImage:blob`, ...).
+    pub components: std::collections::BTreeMap<String, std::collections::BTreeSet<String>>,
+}
+
+fn utf8_values(col: &re_chunk::external::arrow::array::ListArray) -> Vec<Vec<String>> {
+    use re_chunk::external::arrow::array::{Array, AsArray};
+    (0..col.len())
+        .map(|r| {
+            if col.is_null(r) {
+                return Vec::new();
+            }
+            let v = col.value(r);
+            match v.as_string_opt::<i32>() {
+                Some(a) => (0..a.len()).map(|i| a.value(i).to_string()).collect(),
+                None => Vec::new(),
+            }
+        })
+        .collect()
+}
+
+/// Reads the blueprints and the drawn text labels of an `.rrd` file.
+pub fn read_layouts(path: &Path) -> Layouts {
+    use re_chunk::external::arrow::array::{Array, AsArray};
+    let file = std::fs::File::open(path).expect("recording exists");
+    let decoder = re_log_encoding::Decoder::<re_log_types::LogMsg>::decode_eager(
+        std::io::BufReader::new(file),
+    )
+    .expect("valid rrd header");
+    // Views by blueprint store, then by view entity.
+    let mut stores: Vec<(String, std::collections::BTreeMap<String, ViewInfo>)> = Vec::new();
+    let mut labels: std::collections::BTreeMap<String, (usize, bool)> = Default::default();
+    let mut out = Layouts::default();
+    for msg in decoder {
+        let msg = msg.expect("decodable message");
+        let re_log_types::LogMsg::ArrowMsg(store, arrow) = &msg else {
+            continue;
+        };
+        let chunk = re_chunk::Chunk::from_arrow_msg(arrow).expect("decodable chunk");
+        let entity = chunk.entity_path().to_string();
+        if !store.is_recording() {
+            let id = format!("{store:?}");
+            if stores.last().is_none_or(|(s, _)| *s != id) {
+                stores.push((id, Default::default()));
+            }
+            let views = &mut stores.last_mut().unwrap().1;
+            for col in chunk.components().values() {
+                let name = col.descriptor.component.to_string();
+                let values: Vec<String> = utf8_values(&col.list_array).concat();
+                // View contents live in a child entity of the view.
+                let view_entity = entity
+                    .strip_suffix("/ViewContents")
+                    .unwrap_or(&entity)
+                    .to_string();
+                if !view_entity.starts_with("/view/") {
+                    continue;
+                }
+                let v = views.entry(view_entity).or_default();
+                match name.as_str() {
+                    "ViewBlueprint:space_origin" => v.origin = values.concat(),
+                    "ViewBlueprint:class_identifier" => v.class = values.concat(),
+                    "ViewBlueprint:display_name" => v.name = values.concat(),
+                    "ViewContents:query" => v.queries = values,
+                    _ => {}
+                }
+            }
+            continue;
+        }
+        for col in chunk.components().values() {
+            let name = col.descriptor.component.to_string();
+            out.components
+                .entry(entity.clone())
+                .or_default()
+                .insert(name.clone());
+            if name.ends_with(":labels") {
+                let most = utf8_values(&col.list_array)
+                    .iter()
+                    .map(Vec::len)
+                    .max()
+                    .unwrap_or(0);
+                let e = labels.entry(entity.clone()).or_insert((0, true));
+                e.0 = e.0.max(most);
+            } else if name.ends_with(":show_labels") {
+                let arr = &col.list_array;
+                for r in 0..arr.len() {
+                    if let Some(b) = arr.value(r).as_boolean_opt() {
+                        if !b.is_empty() && !b.value(0) {
+                            labels.entry(entity.clone()).or_insert((0, true)).1 = false;
+                        }
+                    }
+                }
+            } else if name == "GraphNodes:positions" {
+                let arr = &col.list_array;
+                let mut pts = Vec::new();
+                for r in 0..arr.len() {
+                    let v = arr.value(r);
+                    let Some(fixed) = v.as_fixed_size_list_opt() else {
+                        continue;
+                    };
+                    let flat = fixed.values();
+                    let f = flat
+                        .as_primitive_opt::<re_chunk::external::arrow::datatypes::Float32Type>()
+                        .expect("f32 positions");
+                    pts = (0..fixed.len())
+                        .map(|i| [f.value(2 * i), f.value(2 * i + 1)])
+                        .collect();
+                }
+                out.graph_positions.insert(entity.clone(), pts);
+            }
+        }
+    }
+    out.blueprints = stores
+        .into_iter()
+        .map(|(_, views)| {
+            views
+                .into_values()
+                .filter(|v| !v.class.is_empty())
+                .collect()
+        })
+        .collect();
+    out.drawn_labels = labels
+        .into_iter()
+        .filter(|(_, (_, shown))| *shown)
+        .map(|(e, (n, _))| (e, n))
+        .collect();
+    out
+}
+
+/// Whether a view's content queries include `entity` (Rerun's `+ PATH`, `+ PATH/**` and
+/// `- ...` rules; the last matching rule wins, as in the viewer).
+pub fn view_includes(view: &ViewInfo, entity: &str) -> bool {
+    let mut included = false;
+    for q in &view.queries {
+        for rule in q.lines().map(str::trim).filter(|l| !l.is_empty()) {
+            let (plus, pattern) = match rule.split_once(' ') {
+                Some(("+", p)) => (true, p.trim()),
+                Some(("-", p)) => (false, p.trim()),
+                _ => (true, rule),
+            };
+            let pattern = pattern.replace("$origin", &view.origin);
+            let hit = match pattern.strip_suffix("/**") {
+                Some(prefix) => entity == prefix || entity.starts_with(&format!("{prefix}/")),
+                None => entity == pattern,
+            };
+            if hit {
+                included = plus;
+            }
+        }
+    }
+    included
+}
+
 /// Asserts a run succeeded and returns its stdout.
 pub fn ok(out: &std::process::Output) -> String {
     assert!(

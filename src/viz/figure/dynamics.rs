@@ -12,7 +12,7 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use super::panel::{self, ImagePanel, Rect, Swatch};
 use super::{DrawResult, Figure, Scale};
-use crate::viz::rollout::DrawnPair;
+use crate::viz::graph::DrawnPair;
 use crate::viz::style;
 
 /// One branch of the figure.

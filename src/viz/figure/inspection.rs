@@ -10,7 +10,6 @@ use image::RgbImage;
 use super::dynamics::{FigureBranch, RolloutFigure};
 use super::keypoints::{heatmaps_over, KeypointColumn, KeypointFigure};
 use crate::data::edit::Edit;
-use crate::data::relation;
 use crate::error::{Error, Result};
 use crate::inspect::keypoints::reconstructions;
 use crate::inspect::Inspection;
@@ -18,7 +17,6 @@ use crate::model::perception::{PixelMap, Transporter};
 use crate::sim::render::render_frame;
 use crate::viz::inspection::drawn;
 use crate::viz::perception::{heatmap_image, model_image_to_rgb, peak_normalised};
-use crate::viz::rollout::DrawnPair;
 
 /// What a keypoint panel shows.
 pub struct KeypointPanel<'a> {
@@ -120,28 +118,6 @@ fn start(ins: &Inspection) -> (usize, Vec<[f32; 2]>, RgbImage) {
     (t, kp, ins.source.frames[t].clone())
 }
 
-/// The true graph over the keypoints, where the source has one.
-fn true_graph(ins: &Inspection) -> Option<Vec<DrawnPair>> {
-    let truth = ins.track.truth.as_ref()?;
-    // Cloth tracks carry no true graph (only their own future).
-    if truth.pairs.iter().all(Option::is_none) {
-        return None;
-    }
-    Some(
-        relation::pairs(ins.nodes())
-            .filter_map(|(i, j)| {
-                truth.pairs[relation::pair_index(i, j)].map(|(kind, param)| DrawnPair {
-                    i,
-                    j,
-                    kind,
-                    confidence: 1.0,
-                    param_world: Some(param),
-                })
-            })
-            .collect(),
-    )
-}
-
 /// The discovery-and-prediction panel: the true graph (where known), the inferred graph and
 /// optionally the baseline, at the rollout `steps` (1-based).
 pub fn dynamics_figure(
@@ -155,7 +131,7 @@ pub fn dynamics_figure(
     let frames = future_frames(ins, factual.first_frame, factual.rollout.means.len());
     let truth_px = factual.truth.as_deref().map(|t| to_pixels(ins, t));
     let mut branches = Vec::new();
-    if let Some(g) = true_graph(ins) {
+    if let Some(g) = crate::viz::graph::true_pairs(ins) {
         branches.push(FigureBranch {
             label: "truth".into(),
             graph: g,

@@ -11,7 +11,7 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use super::{DrawResult, Scale};
 use crate::data::relation::RelationKind;
-use crate::viz::rollout::DrawnPair;
+use crate::viz::graph::DrawnPair;
 use crate::viz::style;
 
 /// A rectangle in logical pixels.
