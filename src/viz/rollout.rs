@@ -123,6 +123,7 @@ pub fn log_branch(
         .map_err(rr)?;
     }
     let ids: Vec<String> = (0..n).map(|k| k.to_string()).collect();
+    let spread = accumulated_covariances(branch.cholesky);
     for (s, means) in branch.means.iter().enumerate() {
         let t = branch.first_frame + s;
         rec.set_time_sequence(paths::TIMELINE_FRAME, t as i64);
@@ -153,7 +154,7 @@ pub fn log_branch(
         .map_err(rr)?;
         super::graph::log_graph_overlay(rec, &format!("{root}/graph"), branch.graph, &now)?;
         let ellipses: Vec<Vec<[f32; 2]>> = (0..n)
-            .map(|k| ellipse(means[k], branch.cholesky[s][k], map))
+            .map(|k| ellipse(means[k], spread[s][k], map))
             .collect();
         rec.log(
             format!("{root}/uncertainty"),
@@ -163,7 +164,7 @@ pub fn log_branch(
                     c[3] = 170;
                     c
                 }))
-                .with_radii(vec![0.3f32; n]),
+                .with_radii(vec![0.35f32; n]),
         )
         .map_err(rr)?;
         if let Some(reference) = factual.and_then(|f| f.get(s)) {
@@ -226,15 +227,58 @@ pub fn log_branch(
     Ok(())
 }
 
-/// The 1-sigma ellipse of a prediction in pixels (32 points, closed).
-fn ellipse(mean: [f32; 2], chol: [f32; 3], map: PixelMap) -> Vec<[f32; 2]> {
-    let s = ACCELERATION_SCALE as f32;
-    let (l11, l22, l21) = (chol[0].exp() / s, chol[1].exp() / s, chol[2] / s);
+/// Covariance `[c11, c12, c22]` (normalised units squared) of each step's predicted position
+/// with the uncertainty of the steps before carried forward, `[step][node]`. A prediction
+/// is `x' = x + v + a` with `v` the last step's motion, so an error `e` in step `k`'s position
+/// shifts step `s`'s by `(s - k + 1) e`; summing every step's predicted covariance so (the
+/// interactions' response to the errors ignored) gives the spread a person expects around a
+/// long rollout. A step's own covariance alone is a fraction of a pixel.
+pub fn accumulated_covariances(cholesky: &[Vec<[f32; 3]>]) -> Vec<Vec<[f64; 3]>> {
+    let scale = ACCELERATION_SCALE;
+    let step_cov: Vec<Vec<[f64; 3]>> = cholesky
+        .iter()
+        .map(|row| {
+            row.iter()
+                .map(|c| {
+                    let (l11, l22, l21) = (
+                        (c[0] as f64).exp() / scale,
+                        (c[1] as f64).exp() / scale,
+                        c[2] as f64 / scale,
+                    );
+                    [l11 * l11, l11 * l21, l21 * l21 + l22 * l22]
+                })
+                .collect()
+        })
+        .collect();
+    (0..step_cov.len())
+        .map(|s| {
+            let n = step_cov[s].len();
+            (0..n)
+                .map(|node| {
+                    let mut acc = [0.0f64; 3];
+                    for (k, row) in step_cov[..=s].iter().enumerate() {
+                        let w = ((s - k + 1) as f64).powi(2);
+                        for (a, c) in acc.iter_mut().zip(row[node]) {
+                            *a += w * c;
+                        }
+                    }
+                    acc
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// The 1-sigma ellipse of covariance `cov` around `mean`, in pixels (32 points, closed).
+fn ellipse(mean: [f32; 2], cov: [f64; 3], map: PixelMap) -> Vec<[f32; 2]> {
+    let a = cov[0].max(0.0).sqrt();
+    let b = if a > 0.0 { cov[1] / a } else { 0.0 };
+    let d = (cov[2] - b * b).max(0.0).sqrt();
     (0..=32)
         .map(|i| {
-            let a = i as f32 / 32.0 * std::f32::consts::TAU;
-            let (c, sn) = (a.cos(), a.sin());
-            map.keypoint([mean[0] + l11 * c, mean[1] + l21 * c + l22 * sn])
+            let t = i as f64 / 32.0 * std::f64::consts::TAU;
+            let (c, sn) = (t.cos(), t.sin());
+            map.keypoint([mean[0] + (a * c) as f32, mean[1] + (b * c + d * sn) as f32])
         })
         .collect()
 }
@@ -316,4 +360,36 @@ pub fn log_phases(
 /// Pixel positions of world points (simulated truth).
 pub fn world_pixels(view: View, pts: &[[f64; 2]]) -> Vec<[f32; 2]> {
     pts.iter().map(|p| image_point(view, *p)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_spread_carries_each_steps_noise_forward_with_the_motion() {
+        // The same isotropic step noise (std 0.01) at every step.
+        let sigma = 0.01f64;
+        let c = (sigma * ACCELERATION_SCALE).ln() as f32;
+        let chol = vec![vec![[c, c, 0.0f32]]; 4];
+        let acc = accumulated_covariances(&chol);
+        // Step 0 is its own noise; step s sums (s - k + 1)^2 times the noise over k <= s.
+        for (s, row) in acc.iter().enumerate() {
+            let w: f64 = (1..=s + 1).map(|j| (j * j) as f64).sum();
+            let want = w * sigma * sigma;
+            assert!((row[0][0] - want).abs() < 1e-6 * want, "{s}: {row:?}");
+            assert!((row[0][2] - want).abs() < 1e-6 * want, "{s}: {row:?}");
+            assert!(row[0][1].abs() < 1e-12);
+        }
+        // The ellipse of a diagonal covariance reaches one standard deviation along x.
+        let map = PixelMap {
+            width: 100,
+            height: 100,
+            map_size: 16,
+        };
+        let e = ellipse([0.0, 0.0], [0.04, 0.0, 0.01], map);
+        let centre = map.keypoint([0.0, 0.0]);
+        let right = map.keypoint([0.2, 0.0]);
+        assert!((e[0][0] - right[0]).abs() < 1e-3 && (e[0][1] - centre[1]).abs() < 1e-3);
+    }
 }
