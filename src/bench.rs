@@ -403,13 +403,8 @@ fn seeded_keypoints(
 ) -> Result<candle_core::Tensor> {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    // Box-Muller: two uniforms in (0, 1] give one standard normal.
     let values: Vec<f32> = (0..batch * frames * n * 2)
-        .map(|_| {
-            let u: f64 = 1.0 - rng.random::<f64>();
-            let v: f64 = rng.random();
-            (0.3 * (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
-        })
+        .map(|_| 0.3 * rng.sample::<f32, _>(rand_distr::StandardNormal))
         .collect();
     Ok(candle_core::Tensor::from_vec(
         values,

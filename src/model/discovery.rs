@@ -506,7 +506,15 @@ pub struct Rollout {
     /// `cholesky[step][keypoint]`: the Cholesky factor `(log l11, log l22, l21)` of the position's
     /// covariance, in units of `1 / ACCELERATION_SCALE`.
     pub cholesky: Vec<Vec<[f32; 3]>>,
+    /// `spread[step][keypoint]`: the covariance `[c11, c12, c22]` (normalised units squared)
+    /// of [`SPREAD_SAMPLES`] futures drawn from the model: the uncertainty of the whole
+    /// rollout up to that step, where `cholesky` is one step's given the steps before.
+    #[serde(skip)]
+    pub spread: Vec<Vec<[f32; 3]>>,
 }
+
+/// Futures drawn to measure a rollout's spread.
+pub const SPREAD_SAMPLES: usize = 64;
 
 /// Rolls `model`'s dynamics out for `steps` frames after the history
 /// `history_start..history_start + H` of `track`, under `graph`. Actions come from the track
@@ -559,10 +567,20 @@ pub fn rollout_track(
         means.push(m.into_iter().map(|v| [v[0], v[1]]).collect());
         cholesky.push(c.into_iter().map(|v| [v[0], v[1], v[2]]).collect());
     }
+    let spread = model.dynamics.sampled_spread(
+        &topology,
+        &hist,
+        &actions,
+        &edge_graph,
+        steps,
+        SPREAD_SAMPLES,
+        0,
+    )?;
     Ok(Rollout {
         first_frame: history_start + h,
         means,
         cholesky,
+        spread,
     })
 }
 
@@ -624,6 +642,59 @@ mod tests {
         let kp = Tensor::zeros((1, need - 1, 3, 2), DType::F32, &dev).unwrap();
         let err = model.posterior(&topo, &kp, &kp).unwrap_err().to_string();
         assert!(err.contains(&format!("at least {need}")), "{err}");
+    }
+
+    #[test]
+    fn the_sampled_spread_starts_at_one_steps_noise_and_grows() {
+        let dev = Device::Cpu;
+        let model = seeded_model(tiny(), 3);
+        let n = 3;
+        let topo = Topology::new(n, &dev).unwrap();
+        let hist = Tensor::randn(0f32, 0.3, (1, 3, n, 2), &dev).unwrap();
+        let acts = Tensor::zeros((1, 3 + 9, n, 2), DType::F32, &dev).unwrap();
+        let graph = PairGraph {
+            types: vec![1, 0, 2],
+            params: vec![0.0; 3],
+        }
+        .to_edge_graph(3, &dev)
+        .unwrap();
+        let first = model
+            .dynamics
+            .step(&topo, &hist, &acts.narrow(1, 0, 3).unwrap(), &graph);
+        let chol: Vec<Vec<f32>> = first
+            .unwrap()
+            .cholesky
+            .squeeze(0)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        let spread = |seed| {
+            model
+                .dynamics
+                .sampled_spread(&topo, &hist, &acts, &graph, 10, 2000, seed)
+                .unwrap()
+        };
+        let s = spread(0);
+        assert_eq!(s.len(), 10);
+        // Step 1: the predicted Gaussian itself (2000 draws: within 10% of its variance).
+        for (k, c) in chol.iter().enumerate() {
+            let var_x = (c[0].exp() / crate::model::features::ACCELERATION_SCALE as f32).powi(2);
+            assert!(
+                (s[0][k][0] / var_x - 1.0).abs() < 0.1,
+                "{k}: {} vs {var_x}",
+                s[0][k][0]
+            );
+        }
+        // Fed back through the dynamics, the uncertainty grows.
+        for k in 0..n {
+            assert!(
+                s[9][k][0] > 4.0 * s[0][k][0],
+                "{k}: {:?}",
+                s.iter().map(|r| r[k][0]).collect::<Vec<_>>()
+            );
+        }
+        // Seeded: the same draws give the same spread.
+        assert_eq!(s, spread(0));
     }
 
     #[test]

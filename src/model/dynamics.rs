@@ -295,6 +295,85 @@ impl DynamicsModule {
     }
 }
 
+impl DynamicsModule {
+    /// The spread of `samples` futures drawn from the model: each step's positions drawn from
+    /// its predicted Gaussians and fed back as the next step's history, so that each draw
+    /// carries the model's own uncertainty through its dynamics (momentum, damping and
+    /// interactions). Inputs as [`DynamicsModule::rollout`] with a batch of 1; per step and
+    /// keypoint the sample covariance `[c11, c12, c22]` of the drawn positions (normalised
+    /// units squared). Seeded, so the same inputs give the same spread.
+    #[allow(clippy::too_many_arguments)]
+    pub fn sampled_spread(
+        &self,
+        topology: &Topology,
+        history: &Tensor,
+        actions: &Tensor,
+        graph: &EdgeGraph,
+        steps: usize,
+        samples: usize,
+        seed: u64,
+    ) -> Result<Vec<Vec<[f32; 3]>>> {
+        use rand::{Rng, SeedableRng};
+        let batch = |t: &Tensor| -> Result<Tensor> {
+            let mut dims = t.dims().to_vec();
+            dims[0] = samples;
+            t.broadcast_as(dims)?.contiguous()
+        };
+        let hlen = self.config.history;
+        let (_, _, n, _) = history.dims4()?;
+        let mut window = batch(history)?;
+        let actions = batch(actions)?;
+        let graph = EdgeGraph {
+            weights: batch(&graph.weights)?,
+            param: batch(&graph.param)?,
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut out = Vec::with_capacity(steps);
+        for s in 0..steps {
+            let p = self.step(topology, &window, &actions.narrow(1, s, hlen)?, &graph)?;
+            let mean: Vec<f32> = p.mean.flatten_all()?.to_vec1()?;
+            let chol: Vec<f32> = p.cholesky.flatten_all()?.to_vec1()?;
+            let scale = ACCELERATION_SCALE as f32;
+            let mut drawn = vec![0f32; samples * n * 2];
+            for i in 0..samples * n {
+                let (z1, z2): (f32, f32) = (
+                    rng.sample(rand_distr::StandardNormal),
+                    rng.sample(rand_distr::StandardNormal),
+                );
+                let c = &chol[3 * i..3 * i + 3];
+                drawn[2 * i] = mean[2 * i] + c[0].exp() * z1 / scale;
+                drawn[2 * i + 1] = mean[2 * i + 1] + (c[2] * z1 + c[1].exp() * z2) / scale;
+            }
+            out.push(
+                (0..n)
+                    .map(|k| {
+                        let xy = |j: usize, d: usize| drawn[2 * (j * n + k) + d] as f64;
+                        let m = samples as f64;
+                        let (mx, my) = (
+                            (0..samples).map(|j| xy(j, 0)).sum::<f64>() / m,
+                            (0..samples).map(|j| xy(j, 1)).sum::<f64>() / m,
+                        );
+                        let cov = |a: usize, b: usize, ma: f64, mb: f64| {
+                            (0..samples)
+                                .map(|j| (xy(j, a) - ma) * (xy(j, b) - mb))
+                                .sum::<f64>()
+                                / (m - 1.0).max(1.0)
+                        };
+                        [
+                            cov(0, 0, mx, mx) as f32,
+                            cov(0, 1, mx, my) as f32,
+                            cov(1, 1, my, my) as f32,
+                        ]
+                    })
+                    .collect(),
+            );
+            let next = Tensor::from_vec(drawn, (samples, 1, n, 2), history.device())?;
+            window = Tensor::cat(&[&window.narrow(1, 1, hlen - 1)?, &next], 1)?;
+        }
+        Ok(out)
+    }
+}
+
 /// Edge features of the central form from positions and per-frame velocities `[B, N, 2]` and
 /// the per-edge parameter `[B, E, 1]`: the scaled stretch `[B, E, 1]`, the force laws' input
 /// `[B, E, 3]` (the stretch's size, the radial relative velocity, the centripetal term) and

@@ -201,6 +201,7 @@ pub fn log_branch(
             first_frame: branch.first_frame,
             means: &branch.rollout.means,
             cholesky: &branch.rollout.cholesky,
+            spread: &branch.rollout.spread,
             truth: branch.truth.as_deref(),
         },
         factual

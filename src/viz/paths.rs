@@ -25,8 +25,8 @@
 //! /graph/inferred, /graph/true   both graphs over keypoint ids, on the same circle layout
 //! /world/rollout/BRANCH/predicted      predicted keypoint trajectories (LineStrips2D) and
 //!                                      `/now` the current prediction (Points2D)
-//! /world/rollout/BRANCH/uncertainty    1-sigma ellipses of the predictions, each step's noise
-//!                                      carried forward by the motion
+//! /world/rollout/BRANCH/uncertainty    1-sigma ellipses of 64 futures drawn from the model
+//!                                      (each step's noise fed back through the dynamics)
 //! /world/rollout/BRANCH/truth          the true future trajectories (and `/now`)
 //! /world/rollout/BRANCH/graph/{spring,rod}  the graph that drives the branch, over its predictions
 //! /plots/error/BRANCH            mean squared error of the rollout against the truth (Scalars)

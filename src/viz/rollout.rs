@@ -11,7 +11,6 @@ use super::paths;
 use super::style;
 use crate::data::relation::{self, RelationKind};
 use crate::error::{Error, Result};
-use crate::model::features::ACCELERATION_SCALE;
 use crate::model::perception::PixelMap;
 use crate::sim::render::View;
 
@@ -31,6 +30,9 @@ pub struct Branch<'a> {
     pub means: &'a [Vec<[f32; 2]>],
     /// `[step][node]` Cholesky factors (log l11, log l22, l21).
     pub cholesky: &'a [Vec<[f32; 3]>],
+    /// `[step][node]` covariance of the futures drawn from the model up to that step
+    /// (normalised units squared): the 1-sigma ellipses.
+    pub spread: &'a [Vec<[f32; 3]>],
     /// `[step][node]` true positions of the nodes (normalised), where known.
     pub truth: Option<&'a [Vec<[f32; 2]>]>,
 }
@@ -123,7 +125,6 @@ pub fn log_branch(
         .map_err(rr)?;
     }
     let ids: Vec<String> = (0..n).map(|k| k.to_string()).collect();
-    let spread = accumulated_covariances(branch.cholesky);
     for (s, means) in branch.means.iter().enumerate() {
         let t = branch.first_frame + s;
         rec.set_time_sequence(paths::TIMELINE_FRAME, t as i64);
@@ -154,7 +155,7 @@ pub fn log_branch(
         .map_err(rr)?;
         super::graph::log_graph_overlay(rec, &format!("{root}/graph"), branch.graph, &now)?;
         let ellipses: Vec<Vec<[f32; 2]>> = (0..n)
-            .map(|k| ellipse(means[k], spread[s][k], map))
+            .map(|k| ellipse(means[k], branch.spread[s][k], map))
             .collect();
         rec.log(
             format!("{root}/uncertainty"),
@@ -227,50 +228,9 @@ pub fn log_branch(
     Ok(())
 }
 
-/// Covariance `[c11, c12, c22]` (normalised units squared) of each step's predicted position
-/// with the uncertainty of the steps before carried forward, `[step][node]`. A prediction
-/// is `x' = x + v + a` with `v` the last step's motion, so an error `e` in step `k`'s position
-/// shifts step `s`'s by `(s - k + 1) e`; summing every step's predicted covariance so (the
-/// interactions' response to the errors ignored) gives the spread a person expects around a
-/// long rollout. A step's own covariance alone is a fraction of a pixel.
-pub fn accumulated_covariances(cholesky: &[Vec<[f32; 3]>]) -> Vec<Vec<[f64; 3]>> {
-    let scale = ACCELERATION_SCALE;
-    let step_cov: Vec<Vec<[f64; 3]>> = cholesky
-        .iter()
-        .map(|row| {
-            row.iter()
-                .map(|c| {
-                    let (l11, l22, l21) = (
-                        (c[0] as f64).exp() / scale,
-                        (c[1] as f64).exp() / scale,
-                        c[2] as f64 / scale,
-                    );
-                    [l11 * l11, l11 * l21, l21 * l21 + l22 * l22]
-                })
-                .collect()
-        })
-        .collect();
-    (0..step_cov.len())
-        .map(|s| {
-            let n = step_cov[s].len();
-            (0..n)
-                .map(|node| {
-                    let mut acc = [0.0f64; 3];
-                    for (k, row) in step_cov[..=s].iter().enumerate() {
-                        let w = ((s - k + 1) as f64).powi(2);
-                        for (a, c) in acc.iter_mut().zip(row[node]) {
-                            *a += w * c;
-                        }
-                    }
-                    acc
-                })
-                .collect()
-        })
-        .collect()
-}
-
 /// The 1-sigma ellipse of covariance `cov` around `mean`, in pixels (32 points, closed).
-fn ellipse(mean: [f32; 2], cov: [f64; 3], map: PixelMap) -> Vec<[f32; 2]> {
+fn ellipse(mean: [f32; 2], cov: [f32; 3], map: PixelMap) -> Vec<[f32; 2]> {
+    let cov = cov.map(f64::from);
     let a = cov[0].max(0.0).sqrt();
     let b = if a > 0.0 { cov[1] / a } else { 0.0 };
     let d = (cov[2] - b * b).max(0.0).sqrt();
@@ -367,21 +327,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_spread_carries_each_steps_noise_forward_with_the_motion() {
-        // The same isotropic step noise (std 0.01) at every step.
-        let sigma = 0.01f64;
-        let c = (sigma * ACCELERATION_SCALE).ln() as f32;
-        let chol = vec![vec![[c, c, 0.0f32]]; 4];
-        let acc = accumulated_covariances(&chol);
-        // Step 0 is its own noise; step s sums (s - k + 1)^2 times the noise over k <= s.
-        for (s, row) in acc.iter().enumerate() {
-            let w: f64 = (1..=s + 1).map(|j| (j * j) as f64).sum();
-            let want = w * sigma * sigma;
-            assert!((row[0][0] - want).abs() < 1e-6 * want, "{s}: {row:?}");
-            assert!((row[0][2] - want).abs() < 1e-6 * want, "{s}: {row:?}");
-            assert!(row[0][1].abs() < 1e-12);
-        }
-        // The ellipse of a diagonal covariance reaches one standard deviation along x.
+    fn an_ellipse_reaches_one_standard_deviation() {
         let map = PixelMap {
             width: 100,
             height: 100,
@@ -391,5 +337,7 @@ mod tests {
         let centre = map.keypoint([0.0, 0.0]);
         let right = map.keypoint([0.2, 0.0]);
         assert!((e[0][0] - right[0]).abs() < 1e-3 && (e[0][1] - centre[1]).abs() < 1e-3);
+        let top = map.keypoint([0.0, 0.1]);
+        assert!((e[8][1] - top[1]).abs() < 1e-3, "{:?} vs {top:?}", e[8]);
     }
 }

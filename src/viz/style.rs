@@ -121,8 +121,9 @@ pub fn legend_markdown() -> String {
          the line. Kind, parameter and confidence of each pair: the *Graph* table, or click \
          a relation (selection panel).\n\n\
          **Predicted** futures: a solid line in the keypoint's colour ending in its current \
-         dot, inside the **1-sigma ellipse** of the prediction (each step's predicted \
-         Gaussian carried forward by the motion, so it widens as the rollout goes on).\n\n\
+         dot, inside the **1-sigma ellipse** of the prediction: the spread of 64 futures \
+         drawn from the model, each step's noise fed back through its dynamics, so it \
+         widens as the rollout goes on.\n\n\
          **True** futures: a thin faint white line (re-simulated for an edited graph).\n\n\
          **Branches**: one view each, side by side over the same frames: `factual` under the \
          inferred graph, the others under an edited graph (their frame is dimmed, since the \
