@@ -196,7 +196,7 @@ fn encode_png_rgba(img: &RgbaImage) -> Vec<u8> {
 /// them) and the reconstruction of each frame (`reconstructions[t]`, model scale); `on_frame`
 /// is called after each frame.
 ///
-/// Kept lean: frames go in as the video file or the frame files themselves ([`FrameLog`]),
+/// Kept lean: frames go in as the video file or the frame files themselves,
 /// heatmaps at half the frame's resolution and reconstructions at the model's, as PNG.
 pub fn log_keypoint_video(
     rec: &RecordingStream,
