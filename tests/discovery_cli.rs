@@ -376,6 +376,10 @@ fn eval_measures_edges_parameters_rollouts_and_extrapolation() {
     let m = &config(dir)["dynamics"]["metrics"]["tiny"];
     assert_eq!(m["episodes"], 2);
     assert!(m["rollout_error_step_40_baseline"].as_f64().is_some());
+    assert!(
+        m["calibration"]["pairs"].as_u64().is_some_and(|p| p <= 6),
+        "{m}"
+    );
 
     // Ground-truth keypoints: zero keypoint error.
     let out = ok(&run_in(
@@ -407,4 +411,105 @@ fn eval_measures_edges_parameters_rollouts_and_extrapolation() {
         ],
     );
     assert_clean_failure(&out, "detects 4 keypoints");
+}
+
+#[test]
+fn calibrate_fits_the_posterior_temperature_and_eval_reports_calibration() {
+    let tmp = setup();
+    let dir = tmp.path();
+    simulate(dir, "valid", "4", "60", "3");
+    let out = ok(&run_in(
+        dir,
+        &[
+            "calibrate",
+            "--checkpoint",
+            "ckpt",
+            "--data",
+            "valid",
+            "--keypoints",
+            "ground-truth",
+            "--observed",
+            "20,40",
+        ],
+    ));
+    assert!(out.contains("fitted on 24 pairs of 4 episodes"), "{out}");
+    assert!(
+        out.contains("| 20 | 12 |") && out.contains("| 40 | 12 |"),
+        "{out}"
+    );
+    let c = config(dir);
+    let refine = &c["dynamics"]["architecture"]["refine"];
+    let t = refine["temperature"].as_f64().unwrap();
+    let x = refine["temperature_exponent"].as_f64().unwrap();
+    assert!(
+        t > 0.0 && t.is_finite() && (0.0..=1.0).contains(&x),
+        "{refine}"
+    );
+    let record = &c["dynamics"]["calibration"];
+    assert_eq!(record["episodes"], 4);
+    assert!(record["command"].as_str().unwrap().contains("calibrate"));
+    // The fit is no worse than the temperature it started from, on the data it was fitted on.
+    assert!(
+        record["after"]["nll"].as_f64().unwrap()
+            <= record["before"]["nll"].as_f64().unwrap() + 1e-9,
+        "{record}"
+    );
+    // The checkpoint still loads and infers with it; eval reports the calibration.
+    let out = ok(&run_in(
+        dir,
+        &[
+            "eval",
+            "--checkpoint",
+            "ckpt",
+            "--data",
+            "valid",
+            "--keypoints",
+            "ground-truth",
+            "--json",
+            "e.json",
+        ],
+    ));
+    assert!(out.contains("expected calibration error"), "{out}");
+    assert!(out.contains("| mean confidence | ECE |"), "{out}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("e.json")).unwrap()).unwrap();
+    let cal = &json["report"]["calibration"];
+    assert_eq!(cal["pairs"], 12);
+    let binned: u64 = cal["bins"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| b["count"].as_u64().unwrap())
+        .sum();
+    assert_eq!(binned, 12);
+    let ece = cal["ece"].as_f64().unwrap();
+    let brier = cal["brier"].as_f64().unwrap();
+    assert!(
+        (0.0..=1.0).contains(&ece) && (0.0..=2.0).contains(&brier),
+        "{cal}"
+    );
+    // Bad input: a folder without episodes, a dry run leaves the config alone.
+    std::fs::create_dir(dir.join("empty")).unwrap();
+    let out = run_in(
+        dir,
+        &["calibrate", "--checkpoint", "ckpt", "--data", "empty"],
+    );
+    assert!(!out.status.success());
+    let before = std::fs::read(dir.join("ckpt/config.json")).unwrap();
+    ok(&run_in(
+        dir,
+        &[
+            "calibrate",
+            "--checkpoint",
+            "ckpt",
+            "--data",
+            "valid",
+            "--keypoints",
+            "ground-truth",
+            "--observed",
+            "20",
+            "--dry-run",
+        ],
+    ));
+    assert_eq!(before, std::fs::read(dir.join("ckpt/config.json")).unwrap());
 }

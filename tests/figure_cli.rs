@@ -267,12 +267,19 @@ fn every_figure_renders_as_png_svg_and_gif() {
             "eval.json",
         ],
     ));
-    all_formats(
+    let (w, _) = all_formats(
         dir,
         &["figure", "curves", "--from", "eval.json", "--title", "tiny"],
         "curves",
         None,
     );
+    // Four panels side by side: accuracy, confounder, reliability, rollout error.
+    let text = std::fs::read_to_string(dir.join("curves.svg")).unwrap();
+    assert!(
+        text.contains("reliability of the edge probabilities (ECE"),
+        "no reliability panel"
+    );
+    assert_eq!(w, 4 * 380, "four panels");
     let mut rollout = vec!["rollout"];
     rollout.extend(SIM);
     rollout.extend(["6", "--baseline", "--json", "rollout.json"]);

@@ -7,7 +7,7 @@ use candle_core::Device;
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::data::dataset::EpisodeEntry;
+use crate::data::dataset::{list_episodes, Dataset, EpisodeEntry};
 use crate::inspect::graph::NamedPair;
 use crate::inspect::source::{SimulationSpec, Source, SourceSpec, World};
 use crate::inspect::{Branch, InspectOptions, Inspection, Models};
@@ -460,4 +460,14 @@ pub mod ranges {
             }
         }
     }
+}
+
+/// The episodes of a dataset folder to evaluate on: `valid/` of a split one, else all.
+pub fn eval_entries(data: &Path) -> anyhow::Result<Vec<EpisodeEntry>> {
+    let dataset = Dataset::open(data)?;
+    Ok(if dataset.valid.is_empty() {
+        dataset.train
+    } else {
+        list_episodes(&data.join("valid"))?
+    })
 }

@@ -9,9 +9,9 @@ use candle_core::Device;
 use clap::Args;
 
 use super::common::{
-    checkpoint_or_shipped, perception_source, progress, ranges, tracks_with_progress, KeypointsFrom,
+    checkpoint_or_shipped, eval_entries, perception_source, progress, ranges, tracks_with_progress,
+    KeypointsFrom,
 };
-use crate::data::dataset::{list_episodes, Dataset, EpisodeEntry};
 use crate::eval::discovery::{evaluate, markdown, DiscoveryReport, Protocol};
 use crate::eval::keypoints::evaluate_keypoints;
 use crate::io::write_json;
@@ -78,16 +78,6 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     } else {
         perception(&args, &checkpoint)
     }
-}
-
-/// The episodes of a dataset folder to evaluate on: `valid/` of a split one, else all.
-fn eval_entries(data: &Path) -> anyhow::Result<Vec<EpisodeEntry>> {
-    let dataset = Dataset::open(data)?;
-    Ok(if dataset.valid.is_empty() {
-        dataset.train
-    } else {
-        list_episodes(&data.join("valid"))?
-    })
 }
 
 fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
@@ -196,6 +186,7 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
             "edge_accuracy_median_100_frames": at(100),
             "edge_accuracy": main.edge_accuracy,
             "correlation": main.correlation,
+            "calibration": main.calibration,
             "rollout_error_step_40_model": main.rollout_model.last(),
             "rollout_error_step_40_baseline": main.rollout_baseline.as_ref().and_then(|b| b.last()),
             "rollout_episodes": main.rollout_episodes,

@@ -5,6 +5,7 @@
 use clap::{Parser, Subcommand};
 
 pub mod bench;
+pub mod calibrate;
 pub mod common;
 pub mod counterfactual;
 pub mod demo;
@@ -58,6 +59,9 @@ pub enum Command {
     Session(session::SessionArgs),
     /// Measure a checkpoint against ground truth on a dataset folder, from pixels.
     Eval(eval::EvalArgs),
+    /// Fit the temperature of a checkpoint's graph posterior on validation episodes, so that
+    /// its edge probabilities are calibrated.
+    Calibrate(calibrate::CalibrateArgs),
     /// Paper-style figures (PNG, SVG, GIF): keypoint panels, discovery-and-prediction
     /// panels, counterfactual panels, evaluation curves.
     Figure(figure::FigureArgs),
@@ -83,6 +87,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Counterfactual(args) => counterfactual::run(args),
         Command::Session(args) => session::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Calibrate(args) => calibrate::run(args),
         Command::Figure(args) => figure::run(args),
         Command::Train(args) => train::run(args),
         Command::Bench(args) => bench::run(args),

@@ -14,6 +14,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use super::calibration::{reliability, Judged, Reliability};
 use crate::data::relation::{self, RelationKind};
 use crate::error::{Error, Result};
 use crate::model::discovery::{infer_graphs, CausalModel, InferredGraph};
@@ -62,6 +63,10 @@ pub struct AccuracyPoint {
     pub q3: f64,
     /// Mean per-episode edge accuracy.
     pub mean: f64,
+    /// Mean probability of the chosen relation over the scored pairs.
+    pub mean_confidence: f64,
+    /// Expected calibration error over the scored pairs (see [`super::calibration`]).
+    pub ece: f64,
 }
 
 /// |Pearson correlation| of one relation kind.
@@ -141,6 +146,9 @@ pub struct DiscoveryReport {
     pub edge_accuracy: Vec<AccuracyPoint>,
     /// Parameter correlation for springs, then rods.
     pub correlation: Vec<Correlation>,
+    /// Calibration of the chosen relations' probabilities at `graph_frames`, over every pair
+    /// on two balls.
+    pub calibration: Reliability,
     /// Mean over episodes of the per-step error, model.
     pub rollout_model: Vec<f64>,
     /// Same for the baseline, when one is given.
@@ -179,6 +187,17 @@ pub fn evaluate(
         ));
     }
     let min = model.min_observed_frames();
+    // Every pair on two balls, with its belief and its truth.
+    let judged = |g: &InferredGraph, t: &Track| -> Vec<Judged> {
+        let truth = &t.truth.as_ref().expect("checked").pairs;
+        truth
+            .iter()
+            .enumerate()
+            .filter_map(|(p, x)| {
+                x.map(|(k, _)| Judged::new(&g.probs[p], names, names[g.types[p]], k))
+            })
+            .collect()
+    };
     let accuracy = |g: &crate::model::discovery::InferredGraph, t: &Track| {
         let truth = &t.truth.as_ref().expect("checked").pairs;
         let scored: Vec<bool> = truth
@@ -207,6 +226,10 @@ pub fn evaluate(
         let group: Vec<&Track> = idx.iter().map(|&i| &tracks[i]).collect();
         let graphs = infer_graphs(model, &group, 0, obs, device)?;
         let mut accs = Vec::new();
+        let mut beliefs = Vec::new();
+        for (k, &i) in idx.iter().enumerate() {
+            beliefs.extend(judged(&graphs[k], &tracks[i]));
+        }
         for (i, ep) in per_episode.iter_mut().enumerate() {
             let a = idx
                 .iter()
@@ -222,6 +245,7 @@ pub fn evaluate(
         }
         if !accs.is_empty() {
             let [q1, median, q3] = quartiles(&accs);
+            let r = reliability(&beliefs);
             curve.push(AccuracyPoint {
                 observed_frames: obs,
                 episodes: accs.len(),
@@ -229,6 +253,8 @@ pub fn evaluate(
                 median,
                 q3,
                 mean: accs.iter().sum::<f64>() / accs.len() as f64,
+                mean_confidence: r.mean_confidence,
+                ece: r.ece,
             });
         }
     }
@@ -261,6 +287,13 @@ pub fn evaluate(
             })
             .collect();
     }
+    let calibration = reliability(
+        &graphs
+            .iter()
+            .zip(tracks)
+            .flat_map(|(g, t)| judged(g, t))
+            .collect::<Vec<_>>(),
+    );
     for kind in [RelationKind::Spring, RelationKind::Rod] {
         let (mut x, mut y) = (Vec::new(), Vec::new());
         for (t, g) in tracks.iter().zip(&graphs) {
@@ -396,6 +429,7 @@ pub fn evaluate(
             / per_episode.len() as f64,
         edge_accuracy: curve,
         correlation,
+        calibration,
         rollout_model,
         rollout_baseline,
         rollout_episodes: long.len(),
@@ -420,18 +454,25 @@ pub fn markdown(report: &DiscoveryReport) -> String {
             "{} episodes, {} keypoints, keypoint MSE {:.5}\n\n",
             report.episodes, report.nodes, report.keypoint_mse_mean
         ));
-        s.push_str("| observed frames | episodes | edge accuracy median | q1 | q3 | mean |\n|---|---|---|---|---|---|\n");
+        s.push_str("| observed frames | episodes | edge accuracy median | q1 | q3 | mean | mean confidence | ECE |\n|---|---|---|---|---|---|---|---|\n");
         for p in &report.edge_accuracy {
             s.push_str(&format!(
-                "| {} | {} | {:.1}% | {:.1}% | {:.1}% | {:.1}% |\n",
+                "| {} | {} | {:.1}% | {:.1}% | {:.1}% | {:.1}% | {:.1}% | {:.3} |\n",
                 p.observed_frames,
                 p.episodes,
                 100.0 * p.median,
                 100.0 * p.q1,
                 100.0 * p.q3,
-                100.0 * p.mean
+                100.0 * p.mean,
+                100.0 * p.mean_confidence,
+                p.ece
             ));
         }
+        s.push_str(&format!(
+            "\ncalibration of the chosen relations at {} observed frames: ",
+            report.protocol.graph_frames
+        ));
+        s.push_str(&super::calibration::markdown(&report.calibration));
         s.push_str("\n| relation | pairs | abs Pearson(parameter, truth) |\n|---|---|---|\n");
         for c in &report.correlation {
             s.push_str(&format!(

@@ -266,6 +266,7 @@ impl CausalModel {
                 probs: r.probs,
                 types: r.types,
                 params: graph.params,
+                evidence: Some(r.evidence),
             },
             None => graph,
         })
@@ -413,6 +414,9 @@ pub struct InferredGraph {
     pub types: Vec<usize>,
     /// The continuous edge parameter.
     pub params: Vec<f32>,
+    /// What a refined graph's probabilities come from (none for the inference module's own).
+    #[serde(skip)]
+    pub evidence: Option<super::refine::Evidence>,
 }
 
 /// Infers the graphs of `tracks` (all with the same number of keypoints) from frames
@@ -458,6 +462,7 @@ pub fn infer_graphs(
                 probs: p,
                 types,
                 params: q.into_iter().map(|v| v[0]).collect(),
+                evidence: None,
             };
             out.push(model.refine(track, start..start + len, proposal, device)?);
         }
@@ -861,6 +866,7 @@ mod tests {
             sweeps: 10,
             stride: 2,
             smoothing: 0,
+            ..RefineConfig::default()
         });
         let refining = seeded_model(refining_config, 3);
         // Same seed, same weights: the refining model proposes the same graph.

@@ -28,7 +28,7 @@ use super::tracks::{frames_tensor, Track};
 use crate::error::Result;
 
 /// How graphs are refined.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct RefineConfig {
     /// Rollout steps of each scored window (fewer when the observed frames are short).
     pub rollout: usize,
@@ -43,6 +43,25 @@ pub struct RefineConfig {
     /// pixels.
     #[serde(default)]
     pub smoothing: usize,
+    /// The posterior's temperature: a pair's probabilities are `softmax(-score / t)` with
+    /// `t = temperature * windows^temperature_exponent` over its candidates' scores (summed
+    /// negative log-likelihoods of `windows` overlapping windows). The scores count every
+    /// frame in several windows and trust a model that is not the world, so at `t = 1` every
+    /// choice looks certain; `vcdn calibrate` fits both numbers on validation episodes.
+    #[serde(default = "unit_temperature")]
+    pub temperature: f64,
+    /// See `temperature`: how the temperature grows with the evidence (0: not at all).
+    #[serde(default)]
+    pub temperature_exponent: f64,
+    /// The share of probability spread evenly over the types after the tempered softmax:
+    /// some pairs are wrong however clear their scores look (a detector's steady offset
+    /// reads as a force), and no temperature alone says so.
+    #[serde(default)]
+    pub floor: f64,
+}
+
+fn unit_temperature() -> f64 {
+    1.0
 }
 
 impl Default for RefineConfig {
@@ -52,20 +71,29 @@ impl Default for RefineConfig {
             sweeps: 3,
             stride: 2,
             smoothing: 2,
+            temperature: 1.0,
+            temperature_exponent: 0.0,
+            floor: 0.0,
         }
     }
 }
 
 impl RefineConfig {
-    /// Checks that the rollout, the sweep count and the stride are positive.
+    /// Checks that the rollout, the sweep count and the stride are positive and the
+    /// posterior's temperature, exponent and floor are in range.
     pub fn validate(&self) -> std::result::Result<(), String> {
-        if !(1..=100).contains(&self.rollout)
-            || !(1..=100).contains(&self.sweeps)
-            || !(1..=100).contains(&self.stride)
-            || self.smoothing > 50
-        {
+        let fits = (1..=100).contains(&self.rollout)
+            && (1..=100).contains(&self.sweeps)
+            && (1..=100).contains(&self.stride)
+            && self.smoothing <= 50
+            && self.temperature.is_finite()
+            && self.temperature > 0.0
+            && self.temperature <= 1e6
+            && (0.0..=2.0).contains(&self.temperature_exponent)
+            && (0.0..0.5).contains(&self.floor);
+        if !fits {
             return Err(format!(
-                "graph refinement needs a rollout, sweep count and stride of 1 to 100 and a smoothing of at most 50 frames, got {self:?}"
+                "graph refinement needs a rollout, sweep count and stride of 1 to 100, a smoothing of at most 50 frames, a temperature above 0 (at most 1e6), a temperature exponent of 0 to 2 and a floor in [0, 0.5), got {self:?}"
             ));
         }
         Ok(())
@@ -128,10 +156,43 @@ impl Windows {
 pub struct RefinedTypes {
     /// `types[p]`: the edge type kept for pair `p` (reference pair order).
     pub types: Vec<usize>,
-    /// `probs[p][k]`: the conditional posterior of type `k` for pair `p`, `softmax(-score)`.
+    /// `probs[p][k]`: the conditional posterior of type `k` for pair `p` (see
+    /// [`RefineConfig::temperature`]).
     pub probs: Vec<Vec<f32>>,
+    /// `scores[p][k]`: the score of type `k` for pair `p` given the other pairs' final types
+    /// (nats, lower is better), and the number of windows they sum over.
+    pub evidence: Evidence,
     /// Sweeps over the pairs that were made (the last moved no pair, or the limit was hit).
     pub passes: usize,
+}
+
+/// What a refined graph's probabilities come from: per pair, the score of each type given the
+/// other pairs (summed negative log-likelihood, nats), over `windows` scored windows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evidence {
+    /// `scores[p][k]`.
+    pub scores: Vec<Vec<f64>>,
+    /// Windows each score sums over.
+    pub windows: usize,
+}
+
+impl Evidence {
+    /// The conditional posterior of every pair at the temperature and floor of `config`.
+    pub fn probabilities(&self, config: &RefineConfig) -> Vec<Vec<f32>> {
+        let t = config.temperature * (self.windows as f64).powf(config.temperature_exponent);
+        self.scores
+            .iter()
+            .map(|scores| {
+                let best = scores.iter().copied().fold(f64::INFINITY, f64::min);
+                let e: Vec<f64> = scores.iter().map(|s| ((best - s) / t).exp()).collect();
+                let z: f64 = e.iter().sum();
+                let even = config.floor / scores.len().max(1) as f64;
+                e.iter()
+                    .map(|v| ((1.0 - config.floor) * v / z + even) as f32)
+                    .collect()
+            })
+            .collect()
+    }
 }
 
 /// What the inference module proposed for each unordered pair: its most likely edge type and
@@ -234,18 +295,14 @@ pub fn refine_types(
             break;
         }
     }
-    let probs = conditional
-        .iter()
-        .map(|scores| {
-            let best = scores.iter().copied().fold(f64::INFINITY, f64::min);
-            let e: Vec<f64> = scores.iter().map(|s| (best - s).exp()).collect();
-            let z: f64 = e.iter().sum();
-            e.iter().map(|v| (v / z) as f32).collect()
-        })
-        .collect();
+    let evidence = Evidence {
+        scores: conditional,
+        windows: w,
+    };
     Ok(Some(RefinedTypes {
         types,
-        probs,
+        probs: evidence.probabilities(config),
+        evidence,
         passes,
     }))
 }
@@ -268,10 +325,59 @@ mod tests {
                 rollout: bad.0,
                 sweeps: bad.1,
                 stride: bad.2,
-                smoothing: 0,
+                ..RefineConfig::default()
             };
             assert!(c.validate().is_err());
         }
         assert!(RefineConfig::default().validate().is_ok());
+        for (t, x, f) in [
+            (0.0, 0.0, 0.0),
+            (f64::NAN, 0.0, 0.0),
+            (-1.0, 0.0, 0.0),
+            (1.0, 3.0, 0.0),
+            (1.0, -0.5, 0.0),
+            (1.0, 0.0, 0.5),
+            (1.0, 0.0, -0.1),
+        ] {
+            let c = RefineConfig {
+                temperature: t,
+                temperature_exponent: x,
+                floor: f,
+                ..RefineConfig::default()
+            };
+            assert!(c.validate().is_err(), "{t} {x} {f}");
+        }
+    }
+
+    #[test]
+    fn the_temperature_softens_the_posterior_and_keeps_its_choice() {
+        let evidence = Evidence {
+            scores: vec![vec![10.0, 12.0, 30.0]],
+            windows: 4,
+        };
+        let at = |temperature, temperature_exponent| {
+            evidence.probabilities(&RefineConfig {
+                temperature,
+                temperature_exponent,
+                ..RefineConfig::default()
+            })[0]
+                .clone()
+        };
+        let sharp = at(1.0, 0.0);
+        assert!((sharp[0] - 1.0 / (1.0 + (-2f32).exp() + (-20f32).exp())).abs() < 1e-6);
+        // t = 2 * 4^0.5 = 4: exp(-0.5) and exp(-5) against 1.
+        let soft = at(2.0, 0.5);
+        let z = 1.0 + (-0.5f32).exp() + (-5f32).exp();
+        assert!((soft[0] - 1.0 / z).abs() < 1e-6 && (soft[1] - (-0.5f32).exp() / z).abs() < 1e-6);
+        assert!(soft[0] > soft[1] && soft[1] > soft[2]);
+        // A floor of 0.3 spreads 0.1 to each of the three types.
+        let floored = evidence.probabilities(&RefineConfig {
+            floor: 0.3,
+            ..RefineConfig::default()
+        })[0]
+            .clone();
+        let z = 1.0 + (-2f32).exp() + (-20f32).exp();
+        assert!((floored[2] - (0.1 + 0.7 * (-20f32).exp() / z)).abs() < 1e-5);
+        assert!((floored.iter().sum::<f32>() - 1.0).abs() < 1e-6);
     }
 }

@@ -1,7 +1,8 @@
 //! Evaluation curves from the JSON that `vcdn eval` (or `vcdn rollout`) wrote: edge accuracy
 //! against observed frames (median with the quartile band), the confounder scatter (inferred
-//! edge parameter against the true length, per relation kind, with |r|), and rollout error
-//! against horizon for the model and the baseline.
+//! edge parameter against the true length, per relation kind, with |r|), the reliability
+//! diagram of the edge probabilities (accuracy against confidence per bin, with the ECE), and
+//! rollout error against horizon for the model and the baseline.
 
 use plotters::coord::Shift;
 use plotters::element::DashedPathElement;
@@ -38,6 +39,21 @@ pub struct Scatter {
     pub abs_pearson: Option<f64>,
 }
 
+/// One bin of the reliability diagram.
+#[derive(Debug, Clone, Copy)]
+pub struct ReliabilityBin {
+    /// The bin's confidence range.
+    pub lower: f64,
+    /// See `lower`.
+    pub upper: f64,
+    /// Pairs in it.
+    pub count: usize,
+    /// Their mean confidence.
+    pub confidence: f64,
+    /// Their accuracy.
+    pub accuracy: f64,
+}
+
 /// One rollout-error curve.
 #[derive(Debug, Clone)]
 pub struct ErrorCurve {
@@ -60,6 +76,10 @@ pub struct CurvesFigure {
     pub accuracy: Vec<AccuracyAt>,
     /// Inferred edge parameter against the true length, per relation kind (one panel).
     pub scatter: Vec<Scatter>,
+    /// Reliability of the chosen relations' probabilities (one panel), with the ECE.
+    pub reliability: Vec<ReliabilityBin>,
+    /// Expected calibration error of `reliability`.
+    pub ece: Option<f64>,
     /// Rollout error against horizon, model and baseline or one curve per branch (one panel; step 0
     /// is the last history frame, so `errors[0]` is step 1).
     pub errors: Vec<ErrorCurve>,
@@ -108,6 +128,22 @@ impl CurvesFigure {
                     median: num(p, "median")?,
                     q3: num(p, "q3")?,
                 });
+            }
+            if let Some(cal) = report.get("calibration") {
+                for b in cal
+                    .get("bins")
+                    .and_then(Value::as_array)
+                    .ok_or_else(|| bad("'report.calibration.bins' is missing"))?
+                {
+                    fig.reliability.push(ReliabilityBin {
+                        lower: num(b, "lower")?,
+                        upper: num(b, "upper")?,
+                        count: num(b, "count")? as usize,
+                        confidence: num(b, "confidence")?,
+                        accuracy: num(b, "accuracy")?,
+                    });
+                }
+                fig.ece = cal.get("ece").and_then(Value::as_f64);
             }
             let episodes = report
                 .get("per_episode")
@@ -202,6 +238,7 @@ impl CurvesFigure {
         [
             !self.accuracy.is_empty(),
             !self.scatter.is_empty(),
+            self.reliability.iter().any(|b| b.count > 0),
             !self.errors.is_empty(),
         ]
         .iter()
@@ -260,6 +297,60 @@ impl CurvesFigure {
                 .map(|p| Circle::new((p.observed, p.median), s.len(3.0), line.filled())),
         )?;
         series_legend(&mut chart, s, SeriesLabelPosition::LowerRight)
+    }
+
+    /// Accuracy against mean confidence per bin (a bar per non-empty bin, from the bin's
+    /// lower edge, its width the bin's), over the diagonal of perfect calibration.
+    fn reliability_panel<DB: DrawingBackend>(
+        &self,
+        area: &DrawingArea<DB, Shift>,
+        s: Scale,
+    ) -> DrawResult<DB> {
+        let caption = match self.ece {
+            Some(e) => format!("reliability of the edge probabilities (ECE {e:.3})"),
+            None => "reliability of the edge probabilities".to_string(),
+        };
+        let mut chart = chart(area, s, &caption).build_cartesian_2d(0.0..1.0, 0.0..1.0)?;
+        chart
+            .configure_mesh()
+            .x_desc("confidence of the chosen relation")
+            .y_desc("fraction chosen right")
+            .x_label_formatter(&|v| format!("{v:.1}"))
+            .y_label_formatter(&|v| format!("{v:.1}"))
+            .label_style(s.font(10.0))
+            .axis_desc_style(s.font(11.0))
+            .light_line_style(RGBAColor(0, 0, 0, 0.0))
+            .draw()?;
+        let fill = RGBAColor(MODEL_RGBA[0], MODEL_RGBA[1], MODEL_RGBA[2], 0.55);
+        chart
+            .draw_series(
+                self.reliability.iter().filter(|b| b.count > 0).map(|b| {
+                    Rectangle::new([(b.lower, 0.0), (b.upper, b.accuracy)], fill.filled())
+                }),
+            )?
+            .label("accuracy per bin")
+            .legend(move |(x, y)| Rectangle::new([(x, y - 4), (x + 16, y + 4)], fill.filled()));
+        let dot = ShapeStyle::from(&rgb(MODEL_RGBA)).filled();
+        chart
+            .draw_series(
+                self.reliability
+                    .iter()
+                    .filter(|b| b.count > 0)
+                    .map(|b| Circle::new((b.confidence, b.accuracy), s.len(3.0), dot)),
+            )?
+            .label("at the bin's mean confidence")
+            .legend(move |(x, y)| Circle::new((x + 8, y), 3, dot));
+        let diagonal = ShapeStyle::from(&RGBColor(120, 120, 120)).stroke_width(s.len(1.0));
+        chart
+            .draw_series(std::iter::once(DashedPathElement::new(
+                vec![(0.0, 0.0), (1.0, 1.0)],
+                s.len(4.0),
+                s.len(3.0),
+                diagonal,
+            )))?
+            .label("calibrated")
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], diagonal));
+        series_legend(&mut chart, s, SeriesLabelPosition::UpperLeft)
     }
 
     fn scatter_panel<DB: DrawingBackend>(
@@ -423,6 +514,9 @@ impl Figure for CurvesFigure {
         }
         if !self.scatter.is_empty() {
             self.scatter_panel(next.next().expect("one cell per panel"), s)?;
+        }
+        if self.reliability.iter().any(|b| b.count > 0) {
+            self.reliability_panel(next.next().expect("one cell per panel"), s)?;
         }
         if !self.errors.is_empty() {
             self.error_panel(next.next().expect("one cell per panel"), s)?;

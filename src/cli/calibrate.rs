@@ -1,0 +1,201 @@
+//! `vcdn calibrate`: fit the temperature of a checkpoint's graph posterior on validation
+//! episodes with ground truth, so that a relation said to be 80% sure is right about 80% of
+//! the time, and write it into the checkpoint's `config.json` with what it was fitted on.
+
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use candle_core::Device;
+use clap::Args;
+
+use super::common::{
+    eval_entries, perception_source, recorded_command, tracks_with_progress, KeypointsFrom,
+};
+use crate::data::relation::RelationKind;
+use crate::eval::calibration::{fit_temperature, mean_nll, reliability, Scored};
+use crate::model::checkpoint::{Checkpoint, CheckpointConfig};
+use crate::model::discovery::{infer_graphs, load_causal, Variant};
+use crate::model::refine::RefineConfig;
+
+/// Arguments of `vcdn calibrate`.
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// Checkpoint folder with inference + dynamics weights and graph refinement; its
+    /// config.json gets the fitted temperature.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Dataset folder of validation episodes with ground truth (its `valid/` part when it has
+    /// one), never the episodes results are reported on.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Where the keypoints come from.
+    #[arg(long, value_enum, default_value_t = KeypointsFrom::Perception)]
+    pub keypoints: KeypointsFrom,
+    /// Perception checkpoint for --keypoints perception (default: the checkpoint's own).
+    #[arg(long)]
+    pub perception: Option<PathBuf>,
+    /// Observed frame counts (from frame 0) the graphs are inferred from: the temperature is
+    /// fitted over all of them, so that probabilities keep their meaning as frames arrive.
+    #[arg(long, value_delimiter = ',', default_value = "20,40,60,80,100",
+          value_parser = super::common::ranges::count(2, 100_000))]
+    pub observed: Vec<usize>,
+    /// Print the fit without writing it.
+    #[arg(long)]
+    pub dry_run: bool,
+}
+
+/// Runs `vcdn calibrate`.
+pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
+    let device = Device::Cpu;
+    let checkpoint = Checkpoint::Folder(args.checkpoint.clone());
+    let mut loaded = load_causal(&checkpoint, Variant::Full, &device)?;
+    let Some(base) = loaded.model.config.refine else {
+        anyhow::bail!(
+            "{}: the checkpoint refines no graphs (no `refine` settings), so there is no posterior temperature to fit",
+            checkpoint.label()
+        );
+    };
+    let names = loaded.relation_names.clone();
+    let perception = perception_source(args.keypoints, args.perception.as_deref(), &checkpoint)?;
+    let entries = eval_entries(&args.data)?;
+    anyhow::ensure!(
+        !entries.is_empty(),
+        "{} holds no episodes",
+        args.data.display()
+    );
+    let tracks = tracks_with_progress(
+        &entries,
+        perception.as_ref(),
+        &args.data.join(".vcdn-cache"),
+        &device,
+    )?;
+    anyhow::ensure!(
+        tracks.iter().all(|t| t.truth.is_some()),
+        "{}: calibration needs every episode's true graph",
+        args.data.display()
+    );
+    // The scores do not depend on the temperature: refine once per observed count.
+    loaded.model.config.refine = Some(base);
+    let mut pairs: Vec<Scored> = Vec::new();
+    let mut per_count: Vec<(usize, Vec<Scored>)> = Vec::new();
+    for &obs in &args.observed {
+        let group: Vec<&_> = tracks.iter().filter(|t| t.num_frames() >= obs).collect();
+        let graphs = infer_graphs(&loaded.model, &group, 0, obs, &device)?;
+        let mut here = Vec::new();
+        for (g, t) in graphs.iter().zip(&group) {
+            let evidence = g
+                .evidence
+                .as_ref()
+                .context("a refined graph carries its scores")?;
+            let truth: Vec<Option<RelationKind>> = t
+                .truth
+                .as_ref()
+                .expect("checked")
+                .pairs
+                .iter()
+                .map(|p| p.map(|(k, _)| k))
+                .collect();
+            here.extend(Scored::from_evidence(evidence, &truth));
+        }
+        eprintln!("{obs} observed frames: {} pairs on two balls", here.len());
+        pairs.extend(here.iter().cloned());
+        per_count.push((obs, here));
+    }
+    anyhow::ensure!(
+        !pairs.is_empty(),
+        "no pair of the episodes lies on two balls"
+    );
+    let fit = fit_temperature(&pairs, &base, &names);
+    let summary = |config: &RefineConfig| {
+        let rows: Vec<serde_json::Value> = per_count
+            .iter()
+            .map(|(obs, p)| {
+                let r = reliability(
+                    &p.iter()
+                        .map(|x| x.judged(config, &names))
+                        .collect::<Vec<_>>(),
+                );
+                serde_json::json!({
+                    "observed_frames": obs, "pairs": r.pairs, "accuracy": r.accuracy,
+                    "mean_confidence": r.mean_confidence, "ece": r.ece, "brier": r.brier,
+                })
+            })
+            .collect();
+        serde_json::json!({
+            "temperature": config.temperature,
+            "temperature_exponent": config.temperature_exponent,
+            "floor": config.floor,
+            "nll": mean_nll(&pairs, config, &names),
+            "per_observed": rows,
+        })
+    };
+    let (before, after) = (summary(&base), summary(&fit));
+    println!(
+        "fitted on {} pairs of {} episodes ({}): temperature {:.4} x windows^{}, floor {:.2}\n",
+        pairs.len(),
+        tracks.len(),
+        args.data.display(),
+        fit.temperature,
+        fit.temperature_exponent,
+        fit.floor
+    );
+    println!("| observed frames | pairs | accuracy | confidence before / after | ECE before / after | Brier before / after |\n|---|---|---|---|---|---|");
+    for (b, a) in before["per_observed"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(after["per_observed"].as_array().unwrap())
+    {
+        let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "| {} | {} | {:.1}% | {:.1}% / {:.1}% | {:.3} / {:.3} | {:.3} / {:.3} |",
+            b["observed_frames"],
+            b["pairs"],
+            100.0 * f(b, "accuracy"),
+            100.0 * f(b, "mean_confidence"),
+            100.0 * f(a, "mean_confidence"),
+            f(b, "ece"),
+            f(a, "ece"),
+            f(b, "brier"),
+            f(a, "brier")
+        );
+    }
+    if args.dry_run {
+        return Ok(());
+    }
+    let mut cfg = CheckpointConfig::read(&args.checkpoint)?;
+    let section = cfg
+        .other
+        .get_mut(Variant::Full.section())
+        .and_then(|v| v.as_object_mut())
+        .context("the checkpoint's config.json has no dynamics section")?;
+    let refine = section
+        .get_mut("architecture")
+        .and_then(|a| a.get_mut("refine"))
+        .and_then(|r| r.as_object_mut())
+        .context("the checkpoint's config.json has no architecture.refine settings")?;
+    refine.insert("temperature".into(), fit.temperature.into());
+    refine.insert("floor".into(), fit.floor.into());
+    refine.insert(
+        "temperature_exponent".into(),
+        fit.temperature_exponent.into(),
+    );
+    section.insert(
+        "calibration".into(),
+        serde_json::json!({
+            "command": recorded_command(),
+            "data": args.data.display().to_string(),
+            "episodes": tracks.len(),
+            "keypoints": perception.as_ref().map_or("ground truth".to_string(), Checkpoint::label),
+            "observed_frames": args.observed,
+            "before": before,
+            "after": after,
+        }),
+    );
+    cfg.write(&args.checkpoint)?;
+    println!(
+        "\nwrote the temperature into {}",
+        args.checkpoint.join("config.json").display()
+    );
+    Ok(())
+}
