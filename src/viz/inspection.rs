@@ -200,7 +200,6 @@ pub fn log_branch(
             graph: &graph,
             first_frame: branch.first_frame,
             means: &branch.rollout.means,
-            cholesky: &branch.rollout.cholesky,
             spread: &branch.rollout.spread,
             truth: branch.truth.as_deref(),
         },

@@ -28,8 +28,6 @@ pub struct Branch<'a> {
     pub first_frame: usize,
     /// `[step][node]` predicted keypoints (normalised).
     pub means: &'a [Vec<[f32; 2]>],
-    /// `[step][node]` Cholesky factors (log l11, log l22, l21).
-    pub cholesky: &'a [Vec<[f32; 3]>],
     /// `[step][node]` covariance of the futures drawn from the model up to that step
     /// (normalised units squared): the 1-sigma ellipses.
     pub spread: &'a [Vec<[f32; 3]>],
