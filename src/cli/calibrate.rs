@@ -9,7 +9,8 @@ use candle_core::Device;
 use clap::Args;
 
 use super::common::{
-    eval_entries, perception_source, recorded_command, tracks_with_progress, KeypointsFrom,
+    dynamics_section_mut, eval_entries, perception_source, recorded_command, tracks_with_progress,
+    KeypointsFrom,
 };
 use crate::data::relation::RelationKind;
 use crate::eval::calibration::{fit_temperature, mean_nll, reliability, Scored};
@@ -164,11 +165,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let mut cfg = CheckpointConfig::read(&args.checkpoint)?;
-    let section = cfg
-        .other
-        .get_mut(Variant::Full.section())
-        .and_then(|v| v.as_object_mut())
-        .context("the checkpoint's config.json has no dynamics section")?;
+    let section = dynamics_section_mut(&mut cfg)?;
     let refine = section
         .get_mut("architecture")
         .and_then(|a| a.get_mut("refine"))

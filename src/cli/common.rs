@@ -471,3 +471,14 @@ pub fn eval_entries(data: &Path) -> anyhow::Result<Vec<EpisodeEntry>> {
         list_episodes(&data.join("valid"))?
     })
 }
+
+/// The inference + dynamics section of a checkpoint's config, to record into.
+pub fn dynamics_section_mut(
+    cfg: &mut crate::model::checkpoint::CheckpointConfig,
+) -> anyhow::Result<&mut serde_json::Map<String, serde_json::Value>> {
+    use anyhow::Context as _;
+    cfg.other
+        .get_mut(crate::model::discovery::Variant::Full.section())
+        .and_then(|v| v.as_object_mut())
+        .context("the checkpoint's config.json has no dynamics section")
+}

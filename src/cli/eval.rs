@@ -9,8 +9,8 @@ use candle_core::Device;
 use clap::Args;
 
 use super::common::{
-    checkpoint_or_shipped, eval_entries, perception_source, progress, ranges, tracks_with_progress,
-    KeypointsFrom,
+    checkpoint_or_shipped, dynamics_section_mut, eval_entries, perception_source, progress, ranges,
+    tracks_with_progress, KeypointsFrom,
 };
 use crate::eval::discovery::{evaluate, markdown, DiscoveryReport, Protocol};
 use crate::eval::keypoints::evaluate_keypoints;
@@ -164,11 +164,7 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
     }
     if let (Some(name), Some(dir)) = (&args.record_as, checkpoint.folder()) {
         let mut cfg = CheckpointConfig::read(dir)?;
-        let section = cfg
-            .other
-            .get_mut(Variant::Full.section())
-            .and_then(|v| v.as_object_mut())
-            .context("the checkpoint's config.json has no dynamics section")?;
+        let section = dynamics_section_mut(&mut cfg)?;
         let metrics = section
             .entry("metrics")
             .or_insert_with(|| serde_json::json!({}));
