@@ -229,6 +229,7 @@ pub fn perception_bench(repeats: usize) -> Result<Vec<PerceptionBench>> {
         consistency: 0.0,
         revive_dead: false,
         appearance: 0.0,
+        augment_codec: false,
     };
     let dir = tempfile::tempdir().map_err(Error::internal)?;
     let mut run = PerceptionRun::new(dir.path(), options, &device)?;

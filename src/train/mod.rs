@@ -3,6 +3,7 @@
 
 pub mod adam;
 pub mod clock;
+pub mod codec;
 pub mod dynamics;
 pub mod frames;
 pub mod perception;

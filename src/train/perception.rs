@@ -66,6 +66,10 @@ pub struct PerceptionTrainOptions {
     /// Weight of the keypoint-appearance term (0: off; see [`appearance_loss`]).
     #[serde(default)]
     pub appearance: f64,
+    /// Train on a lossy-video copy of every training episode as well (see
+    /// [`super::codec`]; its draws are seeded by `seed`).
+    #[serde(default)]
+    pub augment_codec: bool,
 }
 
 impl PerceptionTrainOptions {
@@ -1088,6 +1092,7 @@ mod tests {
             consistency: 0.0,
             revive_dead: false,
             appearance: 0.0,
+            augment_codec: false,
         }
     }
 

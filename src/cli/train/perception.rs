@@ -97,6 +97,11 @@ pub struct TrainPerceptionArgs {
     /// [default: 0]. With --resume, replaces the run's weight.
     #[arg(long, value_parser = ranges::number(0.0, 1e4))]
     pub appearance: Option<f64>,
+    /// Also train on a copy of every training episode degraded like a lossy video (4:2:0
+    /// chroma, JPEG quantisation at a random quality, sometimes a slight blur), so that the
+    /// keypoints hold on compressed recordings (MP4). With --resume, switches it on.
+    #[arg(long)]
+    pub augment_codec: bool,
     /// Continue the run saved in --out with its recorded options.
     #[arg(long)]
     pub resume: bool,
@@ -243,6 +248,7 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
             consistency: args.consistency.unwrap_or(0.0),
             revive_dead: args.revive_dead,
             appearance: args.appearance.unwrap_or(0.0),
+            augment_codec: args.augment_codec,
         };
         options
             .validate()
@@ -262,8 +268,10 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         train_entries.len(),
         valid_entries.len()
     );
-    let train = FrameBank::load(&train_entries, size, frames_per_episode)?;
-    let valid = FrameBank::load(&valid_entries, size, frames_per_episode)?;
+    let codec_seed = run.options.augment_codec.then_some(run.options.seed);
+    let train = FrameBank::load(&train_entries, size, frames_per_episode, codec_seed)?;
+    // Validation stays on clean frames, comparable with runs trained without the augmentation.
+    let valid = FrameBank::load(&valid_entries, size, frames_per_episode, None)?;
     eprintln!(
         "{} training frames, {} validation frames",
         train.len(),
@@ -371,6 +379,10 @@ fn resume(
     if args.revive_dead && !o.revive_dead {
         run.options.revive_dead = true;
         changed.insert("revive_dead".into(), serde_json::json!([false, true]));
+    }
+    if args.augment_codec && !o.augment_codec {
+        run.options.augment_codec = true;
+        changed.insert("augment_codec".into(), serde_json::json!([false, true]));
     }
     if let Some(w) = args.appearance.filter(|w| *w != o.appearance) {
         run.options.appearance = w;
