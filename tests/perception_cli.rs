@@ -541,3 +541,131 @@ fn identity_terms_train_and_are_kept_on_record() {
     args.push("--consistency=-1");
     assert_clean_failure(&run_in(dir.path(), &args), "out of range");
 }
+
+#[test]
+fn the_codec_augmentation_adds_a_degraded_copy_of_every_training_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    tiny_data(dir.path());
+    let out = train(dir.path(), "plain", "2", &[]);
+    assert!(out.status.success());
+    let plain = String::from_utf8_lossy(&out.stderr).into_owned();
+    let out = train(dir.path(), "codec", "2", &["--augment-codec"]);
+    let codec = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{codec}");
+    // 3 training episodes of 8 frames (one of four held out), twice with the augmentation;
+    // validation stays clean.
+    assert!(
+        plain.contains("24 training frames, 8 validation frames"),
+        "{plain}"
+    );
+    assert!(
+        codec.contains("48 training frames, 8 validation frames"),
+        "{codec}"
+    );
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("codec/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config["perception"]["training"]["augment_codec"], true);
+    // Switched on when resuming a run trained without it, and recorded as a change.
+    let out = train(dir.path(), "plain", "3", &["--resume", "--augment-codec"]);
+    assert!(out.status.success());
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("plain/config.json")).unwrap())
+            .unwrap();
+    let perception = &config["perception"];
+    assert_eq!(perception["training"]["augment_codec"], true);
+    assert_eq!(
+        perception["resume_commands"][0]["changed"]["augment_codec"],
+        serde_json::json!([false, true])
+    );
+}
+
+/// Mean keypoint MSE of `vcdn eval --perception-only` (the shipped perception) on `data`.
+fn shipped_keypoint_mse(dir: &Path, data: &str) -> f64 {
+    let out = run_in(
+        dir,
+        &[
+            "eval",
+            "--data",
+            data,
+            "--perception-only",
+            "--json",
+            "kp.json",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("kp.json")).unwrap()).unwrap();
+    assert_eq!(report["episodes"].as_array().unwrap().len(), 2);
+    report["mean_mse"].as_f64().unwrap()
+}
+
+#[test]
+fn eval_reads_episodes_stored_as_video_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = run_in(
+        dir.path(),
+        &[
+            "simulate",
+            "--episodes",
+            "2",
+            "--frames",
+            "12",
+            "--size",
+            "110",
+            "--out",
+            "data",
+        ],
+    );
+    assert!(out.status.success());
+    let png = shipped_keypoint_mse(dir.path(), "data");
+    // The same episodes with their frames as one animated GIF each (N.gif beside N.json).
+    let gif_data = dir.path().join("gif");
+    std::fs::create_dir(&gif_data).unwrap();
+    for n in 0..2 {
+        std::fs::copy(
+            dir.path().join(format!("data/{n}.json")),
+            gif_data.join(format!("{n}.json")),
+        )
+        .unwrap();
+        let frames = vcdn::data::video::Video::open(&dir.path().join(format!("data/{n}")))
+            .unwrap()
+            .frames;
+        let file = std::fs::File::create(gif_data.join(format!("{n}.gif"))).unwrap();
+        let mut encoder = image::codecs::gif::GifEncoder::new_with_speed(file, 10);
+        encoder
+            .encode_frames(
+                frames
+                    .into_iter()
+                    .map(|f| image::Frame::new(image::DynamicImage::ImageRgb8(f).to_rgba8())),
+            )
+            .unwrap();
+    }
+    let gif = shipped_keypoint_mse(dir.path(), "gif");
+    // A palette of 256 colours moves the keypoints a little, not onto other balls.
+    assert!(gif < 3.0 * png + 1e-3, "GIF {gif}, PNG {png}");
+    let has_ffmpeg = std::process::Command::new("ffmpeg")
+        .arg("-version")
+        .output()
+        .is_ok();
+    if !has_ffmpeg {
+        eprintln!("NOTICE: ffmpeg is not installed; MP4 episodes not checked");
+        return;
+    }
+    // H.264 at ffmpeg's defaults (4:2:0), as examples/compress_dataset.sh writes them.
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/compress_dataset.sh");
+    let status = std::process::Command::new("bash")
+        .arg(script)
+        .args(["data", "mp4"])
+        .current_dir(dir.path())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    assert!(dir.path().join("mp4/0.mp4").is_file() && !dir.path().join("mp4/0").exists());
+    let mp4 = shipped_keypoint_mse(dir.path(), "mp4");
+    assert!(mp4 < 3.0 * png + 1e-3, "MP4 {mp4}, PNG {png}");
+}

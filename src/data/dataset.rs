@@ -13,7 +13,9 @@ pub struct EpisodeEntry {
     pub index: usize,
     /// The ground-truth file (`N.json` preferred over `N.h5` when both exist).
     pub path: PathBuf,
-    /// The frame folder `N/` (may be absent for ground-truth-only datasets).
+    /// The episode's frames: the folder `N/`, or else a video file `N.mp4` (or another
+    /// container of [`VIDEO_EXTENSIONS`]) beside the ground truth, as a recorded or compressed
+    /// copy of a dataset holds them. May be absent for ground-truth-only datasets.
     pub frames: PathBuf,
 }
 
@@ -96,6 +98,23 @@ impl Dataset {
     }
 }
 
+/// Video files that stand in for an episode's frame folder, in order of preference.
+pub const VIDEO_EXTENSIONS: [&str; 6] = ["mp4", "mkv", "webm", "mov", "avi", "gif"];
+
+/// Where an episode's frames are: its folder `N/` when there is one, else the first video
+/// file `N.EXT` of [`VIDEO_EXTENSIONS`], else the (absent) folder.
+pub fn episode_frames(episode_path: &Path) -> PathBuf {
+    let folder = episode::frames_dir(episode_path);
+    if folder.is_dir() {
+        return folder;
+    }
+    VIDEO_EXTENSIONS
+        .iter()
+        .map(|ext| episode_path.with_extension(ext))
+        .find(|p| p.is_file())
+        .unwrap_or(folder)
+}
+
 /// The episodes directly inside `dir`, by index.
 pub fn list_episodes(dir: &Path) -> Result<Vec<EpisodeEntry>> {
     let mut found: std::collections::BTreeMap<usize, PathBuf> = Default::default();
@@ -121,7 +140,7 @@ pub fn list_episodes(dir: &Path) -> Result<Vec<EpisodeEntry>> {
         .into_iter()
         .map(|(index, path)| EpisodeEntry {
             index,
-            frames: episode::frames_dir(&path),
+            frames: episode_frames(&path),
             path,
         })
         .collect())

@@ -399,11 +399,16 @@ pub fn load_tracks(
 const CACHE_FORMAT: &str = "keypoints v2";
 
 /// A fingerprint of what detection reads of an episode: its ground-truth file's bytes and its
-/// frames (names, sizes and modification times).
+/// frames (names, sizes and modification times of the frame files or of the video file).
 fn content_fingerprint(entry: &EpisodeEntry) -> Result<u64> {
     let bytes = std::fs::read(&entry.path).map_err(|e| Error::io(&entry.path, e))?;
     let mut h = fnv1a(&bytes, crate::model::checkpoint::FNV_OFFSET);
-    for f in crate::data::video::frame_files(&entry.frames)? {
+    let files = if entry.frames.is_file() {
+        vec![entry.frames.clone()]
+    } else {
+        crate::data::video::frame_files(&entry.frames)?
+    };
+    for f in files {
         let meta = std::fs::metadata(&f).map_err(|e| Error::io(&f, e))?;
         let modified = meta
             .modified()
