@@ -381,6 +381,70 @@ fn eval_measures_edges_parameters_rollouts_and_extrapolation() {
         "{m}"
     );
 
+    // Counterfactuals: one random single-edge edit per episode, the truth re-simulated from
+    // the scenes the manifest regenerates.
+    assert!(
+        out.contains("counterfactuals: 2 random single-edge edits on 2 episodes"),
+        "{out}"
+    );
+    let c = &json["counterfactual"];
+    assert_eq!(c["cases"], 2);
+    assert_eq!(c["factual"].as_array().unwrap().len(), 40);
+    assert!(c["ratio_final"].as_f64().unwrap().is_finite());
+    // The factual rollout is the evaluation's own (rolled out one episode at a time instead
+    // of in a batch).
+    let (f, e) = (
+        c["factual"][39].as_f64().unwrap(),
+        r["rollout_model"][39].as_f64().unwrap(),
+    );
+    assert!((f - e).abs() <= 1e-5 * e, "{f} {e}");
+    for case in c["per_case"].as_array().unwrap() {
+        // Each edit gives the pair a relation it does not have, and the world changes.
+        let edit = case["edit"].as_str().unwrap();
+        let kind = edit.split('=').nth(1).unwrap();
+        assert_ne!(kind, case["true_relation"].as_str().unwrap(), "{case}");
+        assert!(case["counterfactual_final"].as_f64().unwrap().is_finite());
+    }
+    assert_eq!(m["counterfactual"]["edits"], 2);
+    // An episode that its manifest no longer reproduces is left out; a dataset without a
+    // manifest gets none, with a notice.
+    let path = dir.join("test/1.json");
+    let mut episode: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    let x = episode["states"][5][0][0].as_f64().unwrap();
+    episode["states"][5][0][0] = (x + 1.0).into();
+    std::fs::write(&path, serde_json::to_vec(&episode).unwrap()).unwrap();
+    let run_gt = |json: &str| {
+        run_in(
+            dir,
+            &[
+                "eval",
+                "--checkpoint",
+                "ckpt",
+                "--data",
+                "test",
+                "--keypoints",
+                "ground-truth",
+                "--json",
+                json,
+            ],
+        )
+    };
+    let read = |name: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(dir.join(name)).unwrap()).unwrap()
+    };
+    ok(&run_gt("gt.json"));
+    assert_eq!(read("gt.json")["counterfactual"]["episodes"], 1);
+    std::fs::rename(dir.join("test/manifest.json"), dir.join("manifest.moved")).unwrap();
+    let o = run_gt("gt.json");
+    ok(&o);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("counterfactuals not measured"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(read("gt.json").get("counterfactual").is_none());
+
     // Ground-truth keypoints: zero keypoint error.
     let out = ok(&run_in(
         dir,

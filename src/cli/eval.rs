@@ -12,11 +12,16 @@ use super::common::{
     checkpoint_or_shipped, dynamics_section_mut, eval_entries, perception_source, progress, ranges,
     tracks_with_progress, KeypointsFrom,
 };
+use crate::data::dataset::EpisodeEntry;
+use crate::eval::counterfactual::{
+    evaluate_counterfactuals, known_worlds, markdown as counterfactual_markdown,
+};
 use crate::eval::discovery::{evaluate, markdown, DiscoveryReport, Protocol};
 use crate::eval::keypoints::evaluate_keypoints;
 use crate::io::write_json;
 use crate::model::checkpoint::{load_perception, Checkpoint, CheckpointConfig};
 use crate::model::discovery::{load_causal, CausalSection, Variant};
+use crate::model::tracks::Track;
 
 /// Arguments of `vcdn eval`.
 #[derive(Debug, Args)]
@@ -55,6 +60,11 @@ pub struct EvalArgs {
     /// by the dynamics' likelihood (ablation).
     #[arg(long)]
     pub no_refine: bool,
+    /// Random single-edge edits per episode for the counterfactual error against re-simulated
+    /// truth (datasets written by `vcdn simulate`, whose scenes the manifest regenerates; 0:
+    /// none).
+    #[arg(long, default_value_t = 1, value_parser = ranges::count(0, 100))]
+    pub counterfactuals: usize,
 }
 
 /// Runs `vcdn eval`: causal discovery when the checkpoint has inference + dynamics weights,
@@ -109,29 +119,58 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
         );
     }
     let protocol = Protocol::default();
-    let measure =
-        |data: &Path, perception: Option<&Checkpoint>| -> anyhow::Result<DiscoveryReport> {
-            let entries = eval_entries(data)?;
-            anyhow::ensure!(!entries.is_empty(), "{} holds no episodes", data.display());
-            let cache = data.join(".vcdn-cache");
-            let mut tracks = tracks_with_progress(&entries, perception, &cache, &device)?;
-            if let Some(f) = args.frames {
-                for t in &mut tracks {
-                    t.keypoints.truncate(f);
-                    t.actions.truncate(f);
-                }
+    let measure = |data: &Path,
+                   perception: Option<&Checkpoint>|
+     -> anyhow::Result<(DiscoveryReport, Vec<Track>, Vec<EpisodeEntry>)> {
+        let entries = eval_entries(data)?;
+        anyhow::ensure!(!entries.is_empty(), "{} holds no episodes", data.display());
+        let cache = data.join(".vcdn-cache");
+        let mut tracks = tracks_with_progress(&entries, perception, &cache, &device)?;
+        if let Some(f) = args.frames {
+            for t in &mut tracks {
+                t.keypoints.truncate(f);
+                t.actions.truncate(f);
             }
-            evaluate(
+        }
+        let report = evaluate(
+            &loaded.model,
+            &loaded.relation_names,
+            baseline.as_ref().map(|b| &b.model),
+            &tracks,
+            &protocol,
+            &device,
+        )
+        .with_context(|| format!("evaluating on {}", data.display()))?;
+        Ok((report, tracks, entries))
+    };
+    let (main, tracks, entries) = measure(&args.data, perception.as_ref())?;
+    let counterfactual = if args.counterfactuals == 0 || main.edge_accuracy.is_empty() {
+        None
+    } else {
+        match known_worlds(&args.data, &entries) {
+            Ok(worlds) => evaluate_counterfactuals(
                 &loaded.model,
                 &loaded.relation_names,
-                baseline.as_ref().map(|b| &b.model),
+                loaded
+                    .section
+                    .param_calibration
+                    .as_deref()
+                    .unwrap_or_default(),
                 &tracks,
+                &main.per_episode,
+                &worlds,
                 &protocol,
+                args.counterfactuals,
+                13,
                 &device,
             )
-            .with_context(|| format!("evaluating on {}", data.display()))
-        };
-    let main = measure(&args.data, perception.as_ref())?;
+            .context("counterfactual rollouts")?,
+            Err(why) => {
+                eprintln!("counterfactuals not measured: {why}");
+                None
+            }
+        }
+    };
     println!(
         "## {} ({})\n",
         args.data.display(),
@@ -141,9 +180,12 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
         }
     );
     println!("{}", markdown(&main));
+    if let Some(c) = &counterfactual {
+        println!("{}", counterfactual_markdown(c));
+    }
     let mut extrapolation = Vec::new();
     for dir in &args.extrapolate {
-        let r = measure(dir, None)?;
+        let (r, _, _) = measure(dir, None)?;
         println!(
             "## extrapolation: {} (ground-truth keypoints)\n",
             dir.display()
@@ -151,7 +193,7 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
         println!("{}", markdown(&r));
         extrapolation.push(serde_json::json!({"data": dir.display().to_string(), "report": r}));
     }
-    let everything = serde_json::json!({
+    let mut everything = serde_json::json!({
         "checkpoint": checkpoint.label(),
         "data": args.data.display().to_string(),
         "keypoints": perception.as_ref().map_or("ground truth".to_string(), Checkpoint::label),
@@ -159,6 +201,9 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
         "report": main,
         "extrapolation": extrapolation,
     });
+    if let Some(c) = &counterfactual {
+        everything["counterfactual"] = serde_json::to_value(c)?;
+    }
     if let Some(path) = &args.json {
         write_json(path, &everything)?;
     }
@@ -187,6 +232,18 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
             "rollout_error_step_40_baseline": main.rollout_baseline.as_ref().and_then(|b| b.last()),
             "rollout_episodes": main.rollout_episodes,
         });
+        if let Some(c) = &counterfactual {
+            metrics[name]["counterfactual"] = serde_json::json!({
+                "episodes": c.episodes,
+                "edits": c.cases,
+                "error_step_40_factual": c.factual.last(),
+                "error_step_40_counterfactual": c.counterfactual.last(),
+                "error_step_40_ignoring_edit": c.ignoring_edit.last(),
+                "ratio_step_40": c.ratio_final,
+                "ratio_mean_over_steps": c.ratio_mean,
+                "truth_moved_step_40": c.truth_moved_final,
+            });
+        }
         cfg.write(dir)?;
     }
     Ok(())

@@ -4,5 +4,6 @@
 //! the calibration of its edge probabilities ([`calibration`]).
 
 pub mod calibration;
+pub mod counterfactual;
 pub mod discovery;
 pub mod keypoints;
