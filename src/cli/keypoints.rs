@@ -59,6 +59,7 @@ pub fn run(args: KeypointsArgs) -> anyhow::Result<()> {
             (w, h),
             map.map_size,
             &detections.keypoints,
+            &detections.spread,
         );
         write_json(path, &file)?;
         eprintln!(

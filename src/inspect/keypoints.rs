@@ -20,6 +20,9 @@ pub struct KeypointJson {
     pub x: f64,
     /// Normalised y in [-1, 1] (downward).
     pub y: f64,
+    /// Spatial standard deviation of the keypoint's heatmap (normalised units): about the
+    /// object's size for a keypoint on an object, much larger for one that found none.
+    pub spread: f64,
 }
 
 /// The keypoints of a video, as `vcdn keypoints --json` writes them.
@@ -40,14 +43,15 @@ pub struct KeypointsFile {
 }
 
 impl KeypointsFile {
-    /// The file for `keypoints[t][k]` (in [-1, 1]) detected on frames `width` x `height` by a
-    /// model with heatmaps `map_size` cells wide.
+    /// The file for `keypoints[t][k]` (in [-1, 1]) with their heatmaps' `spread[t][k]`,
+    /// detected on frames `width` x `height` by a model with heatmaps `map_size` cells wide.
     pub fn new(
         checkpoint: String,
         video: String,
         (width, height): (u32, u32),
         map_size: usize,
         keypoints: &[Vec<[f32; 2]>],
+        spread: &[Vec<f32>],
     ) -> Self {
         let px = |v: f64, len: u32| keypoint_to_image_fraction(v, map_size) * len as f64;
         KeypointsFile {
@@ -58,15 +62,18 @@ impl KeypointsFile {
             num_keypoints: keypoints.first().map_or(0, Vec::len),
             keypoints: keypoints
                 .iter()
-                .map(|f| {
+                .zip(spread)
+                .map(|(f, s)| {
                     f.iter()
-                        .map(|p| {
+                        .zip(s)
+                        .map(|(p, s)| {
                             let (x, y) = (p[0] as f64, p[1] as f64);
                             KeypointJson {
                                 x_px: px(x, width),
                                 y_px: px(y, height),
                                 x,
                                 y,
+                                spread: *s as f64,
                             }
                         })
                         .collect()

@@ -617,6 +617,10 @@ pub struct Detections {
     pub keypoints: Vec<Vec<[f32; 2]>>,
     /// Per frame, the softmax heatmaps `[K, h*w]` (when asked for).
     pub heatmaps: Option<Vec<Tensor>>,
+    /// `spread[t][k]`: the spatial standard deviation of keypoint `k`'s softmax heatmap
+    /// (`sqrt(var x + var y)`, normalised units): small for a keypoint on an object, large for
+    /// one whose heatmap finds nothing to sit on (a keypoint more than there are objects).
+    pub spread: Vec<Vec<f32>>,
 }
 
 /// Frames per forward pass of [`Transporter::detect`]: large enough to keep the GEMMs busy,
@@ -636,7 +640,9 @@ impl Transporter {
         on_frames: &mut dyn FnMut(usize),
     ) -> crate::Result<Detections> {
         let mut keypoints = Vec::with_capacity(frames.len());
+        let mut spread = Vec::with_capacity(frames.len());
         let mut maps = heatmaps.then(|| Vec::with_capacity(frames.len()));
+        let predictor = &self.keypoint_predictor;
         for chunk in frames.chunks(DETECT_BATCH) {
             crate::interrupt::check()?;
             let x = preprocess(chunk, self.config.image_size, device)?;
@@ -647,6 +653,17 @@ impl Transporter {
                     "the perception model gave non-finite keypoints",
                 ));
             }
+            // E[x^2] + E[y^2] - |E[x, y]|^2 per keypoint.
+            let second = (prob.broadcast_mul(&predictor.pos_x.sqr()?)?
+                + prob.broadcast_mul(&predictor.pos_y.sqr()?)?)?
+            .sum(D::Minus1)?
+            .to_vec2::<f32>()?;
+            spread.extend(second.iter().zip(&kp).map(|(m2, f)| {
+                m2.iter()
+                    .zip(f)
+                    .map(|(m2, p)| (m2 - p[0] * p[0] - p[1] * p[1]).max(0.0).sqrt())
+                    .collect::<Vec<f32>>()
+            }));
             keypoints.extend(
                 kp.into_iter()
                     .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect::<Vec<_>>()),
@@ -661,6 +678,7 @@ impl Transporter {
         Ok(Detections {
             keypoints,
             heatmaps: maps,
+            spread,
         })
     }
 }
