@@ -148,3 +148,72 @@ fn the_shipped_cloth_checkpoint_predicts_held_out_episodes() {
 
 /// Just above what these five episodes measure, 0.0430 (the baseline: 0.1594).
 const CLOTH_STEP_40_BOUND: f64 = 0.047;
+
+/// A video with fewer balls than the shipped perception has keypoints: the keypoints left
+/// over find no ball (wide heatmaps) and are dropped, so the graph is one of the balls; `vcdn
+/// eval --extrapolate` measures it from pixels beside the ground-truth keypoints.
+#[test]
+fn keypoints_that_find_no_ball_are_dropped_for_fewer_balls() {
+    let dir = tempfile::tempdir().unwrap();
+    for (out, balls, seed) in [("three", "3", "61"), ("five", "5", "62")] {
+        common::ok(&common::run_in(
+            dir.path(),
+            &[
+                "simulate",
+                "--episodes",
+                "2",
+                "--frames",
+                "150",
+                "--balls",
+                balls,
+                "--seed",
+                seed,
+                "--size",
+                "110",
+                "--out",
+                out,
+            ],
+        ));
+    }
+    let dev = Device::Cpu;
+    let perception = load_perception(&shipped("ball"), &dev).unwrap();
+    let entries = Dataset::open(&dir.path().join("three")).unwrap().train;
+    let cache = tempfile::tempdir().unwrap();
+    let all = load_tracks(&entries, Some(&perception), cache.path(), &dev, &mut || ()).unwrap();
+    let used = vcdn::model::tracks::load_tracks_selecting(
+        &entries,
+        Some(&perception),
+        true,
+        cache.path(),
+        &dev,
+        &mut || (),
+    )
+    .unwrap();
+    for (a, u) in all.iter().zip(&used) {
+        assert_eq!(a.num_nodes(), 5);
+        assert_eq!(u.num_nodes(), 3, "track {}", u.name);
+        // The kept keypoints are the ones on the balls: their matching error is small.
+        let mse = u.truth.as_ref().unwrap().keypoint_mse;
+        assert!(mse < 0.01, "{mse}");
+    }
+    let out = common::ok(&common::run_in(
+        dir.path(),
+        &[
+            "eval",
+            "--data",
+            "five",
+            "--extrapolate",
+            "three",
+            "--json",
+            "eval.json",
+        ],
+    ));
+    assert!(out.contains("edge accuracy per number of balls"), "{out}");
+    assert!(out.contains("| 3 | "), "{out}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("eval.json")).unwrap()).unwrap();
+    let x = &json["extrapolation"][0];
+    assert_eq!(x["report"]["nodes"], 3);
+    assert_eq!(x["from_pixels"]["nodes"], 3);
+    assert!(x["from_pixels"]["keypoint_mse_mean"].as_f64().unwrap() > 0.0);
+}

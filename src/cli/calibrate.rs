@@ -67,6 +67,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let tracks = tracks_with_progress(
         &entries,
         perception.as_ref(),
+        false,
         &args.data.join(".vcdn-cache"),
         &device,
     )?;

@@ -12,7 +12,7 @@ use crate::inspect::graph::NamedPair;
 use crate::inspect::source::{SimulationSpec, Source, SourceSpec, World};
 use crate::inspect::{Branch, InspectOptions, Inspection, Models};
 use crate::model::checkpoint::{load_perception, Checkpoint, PERCEPTION_FILE};
-use crate::model::tracks::{load_tracks, Track};
+use crate::model::tracks::{load_tracks_selecting, Track};
 use crate::viz::recording::Sink;
 
 /// Where to send a Rerun recording; the flags of `rerun::clap::RerunArgs`, except that
@@ -342,18 +342,25 @@ pub fn perception_source(
 }
 
 /// Keypoint tracks of `entries` (detected by `perception`, cached in `cache_dir`, or the
-/// true positions), with a progress bar.
+/// true positions), with a progress bar; with `drop_unused`, detected keypoints that found
+/// no object are left out (see [`load_tracks_selecting`]).
 pub fn tracks_with_progress(
     entries: &[EpisodeEntry],
     perception: Option<&Checkpoint>,
+    drop_unused: bool,
     cache_dir: &Path,
     device: &Device,
 ) -> anyhow::Result<Vec<Track>> {
     let loaded = perception.map(|p| load_perception(p, device)).transpose()?;
     let bar = progress(entries.len() as u64, "keypoint tracks");
-    let tracks = load_tracks(entries, loaded.as_ref(), cache_dir, device, &mut || {
-        bar.inc(1)
-    })?;
+    let tracks = load_tracks_selecting(
+        entries,
+        loaded.as_ref(),
+        drop_unused,
+        cache_dir,
+        device,
+        &mut || bar.inc(1),
+    )?;
     bar.finish_and_clear();
     Ok(tracks)
 }

@@ -49,8 +49,9 @@ pub struct EvalArgs {
     /// A perception checkpoint to detect with instead of the checkpoint's own.
     #[arg(long)]
     pub perception: Option<PathBuf>,
-    /// Datasets with other numbers of balls to measure extrapolation on (ground-truth
-    /// keypoints; repeatable).
+    /// Datasets with other numbers of balls to measure extrapolation on (repeatable): from
+    /// ground-truth keypoints, and from pixels where the perception has keypoints enough
+    /// (those that find no ball are dropped before the graph is inferred).
     #[arg(long, value_name = "DIR")]
     pub extrapolate: Vec<PathBuf>,
     /// Only measure keypoints, even when the checkpoint has inference and dynamics weights.
@@ -119,13 +120,16 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
         );
     }
     let protocol = Protocol::default();
+    // `drop_unused`: leave out detected keypoints that find no ball (videos with fewer balls
+    // than the perception has keypoints).
     let measure = |data: &Path,
-                   perception: Option<&Checkpoint>|
+                   perception: Option<&Checkpoint>,
+                   drop_unused: bool|
      -> anyhow::Result<(DiscoveryReport, Vec<Track>, Vec<EpisodeEntry>)> {
         let entries = eval_entries(data)?;
         anyhow::ensure!(!entries.is_empty(), "{} holds no episodes", data.display());
         let cache = data.join(".vcdn-cache");
-        let mut tracks = tracks_with_progress(&entries, perception, &cache, &device)?;
+        let mut tracks = tracks_with_progress(&entries, perception, drop_unused, &cache, &device)?;
         if let Some(f) = args.frames {
             for t in &mut tracks {
                 t.keypoints.truncate(f);
@@ -143,7 +147,7 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
         .with_context(|| format!("evaluating on {}", data.display()))?;
         Ok((report, tracks, entries))
     };
-    let (main, tracks, entries) = measure(&args.data, perception.as_ref())?;
+    let (main, tracks, entries) = measure(&args.data, perception.as_ref(), false)?;
     let counterfactual = if args.counterfactuals == 0 || main.edge_accuracy.is_empty() {
         None
     } else {
@@ -184,14 +188,53 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
         println!("{}", counterfactual_markdown(c));
     }
     let mut extrapolation = Vec::new();
-    for dir in &args.extrapolate {
-        let (r, _, _) = measure(dir, None)?;
-        println!(
-            "## extrapolation: {} (ground-truth keypoints)\n",
-            dir.display()
-        );
-        println!("{}", markdown(&r));
-        extrapolation.push(serde_json::json!({"data": dir.display().to_string(), "report": r}));
+    // The main dataset's own row: measured as asked (its ground-truth-keypoint column is
+    // left to a `--keypoints ground-truth` run).
+    let mut per_count = vec![(main.nodes, Some(&main), None)];
+    let reports: Vec<(PathBuf, DiscoveryReport, Option<DiscoveryReport>)> = args
+        .extrapolate
+        .iter()
+        .map(|dir| -> anyhow::Result<_> {
+            let (truth, _, _) = measure(dir, None, false)?;
+            println!(
+                "## extrapolation: {} (ground-truth keypoints)\n",
+                dir.display()
+            );
+            println!("{}", markdown(&truth));
+            let pixels = match &perception {
+                Some(p) => match measure(dir, Some(p), true) {
+                    Ok((r, _, _)) => {
+                        println!(
+                            "## extrapolation: {} (keypoints from {}, those that find no ball dropped)\n",
+                            dir.display(),
+                            p.label()
+                        );
+                        println!("{}", markdown(&r));
+                        Some(r)
+                    }
+                    Err(e) => {
+                        eprintln!(
+                            "extrapolation from pixels on {} not measured: {e:#}",
+                            dir.display()
+                        );
+                        None
+                    }
+                },
+                None => None,
+            };
+            Ok((dir.clone(), truth, pixels))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    for (dir, truth, pixels) in &reports {
+        per_count.push((truth.nodes, pixels.as_ref(), Some(truth)));
+        let mut entry = serde_json::json!({"data": dir.display().to_string(), "report": truth});
+        if let Some(p) = pixels {
+            entry["from_pixels"] = serde_json::to_value(p)?;
+        }
+        extrapolation.push(entry);
+    }
+    if !args.extrapolate.is_empty() {
+        println!("{}", per_count_markdown(&per_count, perception.is_some()));
     }
     let mut everything = serde_json::json!({
         "checkpoint": checkpoint.label(),
@@ -247,6 +290,39 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
         cfg.write(dir)?;
     }
     Ok(())
+}
+
+/// Edge accuracy at 100 observed frames per number of balls: `(balls, measured as the main
+/// dataset is (from pixels or ground truth), from ground-truth keypoints)`.
+fn per_count_markdown(
+    rows: &[(usize, Option<&DiscoveryReport>, Option<&DiscoveryReport>)],
+    from_pixels: bool,
+) -> String {
+    let at_100 = |r: Option<&DiscoveryReport>| -> String {
+        r.and_then(|r| r.edge_accuracy.iter().find(|p| p.observed_frames == 100))
+            .map_or("-".into(), |p| {
+                format!(
+                    "{:.1}% / {:.1}% / {:.1}%",
+                    100.0 * p.mean,
+                    100.0 * p.median,
+                    100.0 * p.q1
+                )
+            })
+    };
+    let mut s = format!(
+        "edge accuracy per number of balls at 100 observed frames, mean / median / q1\n\n| balls | {} | ground-truth keypoints |\n|---|---|---|\n",
+        if from_pixels { "from pixels" } else { "evaluated" }
+    );
+    let mut rows = rows.to_vec();
+    rows.sort_by_key(|r| r.0);
+    for (balls, first, truth) in rows {
+        s.push_str(&format!(
+            "| {balls} | {} | {} |\n",
+            at_100(first),
+            at_100(truth)
+        ));
+    }
+    s
 }
 
 fn perception(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {

@@ -315,6 +315,41 @@ pub fn load_tracks(
     device: &Device,
     on_episode: &mut dyn FnMut(),
 ) -> Result<Vec<Track>> {
+    load_tracks_selecting(entries, perception, false, cache_dir, device, on_episode)
+}
+
+/// A keypoint whose heatmap spreads wider than this (median over an episode's frames,
+/// normalised units) has found no object to sit on. Measured with the shipped Ball
+/// perception (5 keypoints) on 3- and 4-ball videos: keypoints on a ball 0.21-0.30, the
+/// keypoints left over 0.63-0.89.
+pub const UNUSED_KEYPOINT_SPREAD: f32 = 0.45;
+
+/// The keypoints of a detection that sit on an object: those whose median heatmap spread
+/// over the frames is at most [`UNUSED_KEYPOINT_SPREAD`] (in order). A video with fewer
+/// objects than the perception has keypoints leaves the others unused.
+pub fn used_keypoints(spread: &[Vec<f32>]) -> Vec<usize> {
+    let n = spread.first().map_or(0, Vec::len);
+    (0..n)
+        .filter(|&k| {
+            let mut v: Vec<f32> = spread.iter().map(|f| f[k]).collect();
+            v.sort_by(f32::total_cmp);
+            v.get(v.len() / 2)
+                .is_some_and(|m| *m <= UNUSED_KEYPOINT_SPREAD)
+        })
+        .collect()
+}
+
+/// [`load_tracks`]; with `drop_unused`, detected keypoints that found no object
+/// ([`used_keypoints`]) are dropped before they are matched to the balls, so that a video
+/// with fewer balls than the perception has keypoints gives a graph of its balls.
+pub fn load_tracks_selecting(
+    entries: &[EpisodeEntry],
+    perception: Option<&LoadedPerception>,
+    drop_unused: bool,
+    cache_dir: &Path,
+    device: &Device,
+    on_episode: &mut dyn FnMut(),
+) -> Result<Vec<Track>> {
     let episodes: Vec<EpisodeTruth> = entries
         .iter()
         .map(|e| {
@@ -357,24 +392,42 @@ pub fn load_tracks(
     let mut fresh = false;
     let mut tracks = Vec::with_capacity(entries.len());
     for ((entry, episode), key) in entries.iter().zip(&episodes).zip(&names) {
-        let kp: Vec<Vec<[f32; 2]>> = match cached.get(key) {
-            Some(t) => t
-                .to_vec3::<f32>()
-                .map_err(|e| Error::format(&cache, crate::error::candle_message(&e)))?
-                .into_iter()
-                .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect())
-                .collect(),
-            None => {
-                let video = Video::open(&entry.frames)?;
-                let kp = perception
-                    .model
-                    .detect(&video.frames, false, device, &mut |_| ())?
-                    .keypoints;
-                let t = frames_tensor(&kp, device)?.squeeze(0)?;
-                cached.insert(key.clone(), t);
-                fresh = true;
-                kp
-            }
+        let spread_key = format!("{key}/spread");
+        let (kp, spread): (Vec<Vec<[f32; 2]>>, Vec<Vec<f32>>) =
+            match (cached.get(key), cached.get(&spread_key)) {
+                (Some(t), Some(s)) => {
+                    let bad = |e: candle_core::Error| {
+                        Error::format(&cache, crate::error::candle_message(&e))
+                    };
+                    (
+                        t.to_vec3::<f32>()
+                            .map_err(bad)?
+                            .into_iter()
+                            .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect())
+                            .collect(),
+                        s.to_vec2::<f32>().map_err(bad)?,
+                    )
+                }
+                _ => {
+                    let video = Video::open(&entry.frames)?;
+                    let d = perception
+                        .model
+                        .detect(&video.frames, false, device, &mut |_| ())?;
+                    let t = frames_tensor(&d.keypoints, device)?.squeeze(0)?;
+                    let s = Tensor::new(d.spread.clone(), device)?;
+                    cached.insert(key.clone(), t);
+                    cached.insert(spread_key.clone(), s);
+                    fresh = true;
+                    (d.keypoints, d.spread)
+                }
+            };
+        let kp = if drop_unused {
+            let keep = used_keypoints(&spread);
+            kp.into_iter()
+                .map(|f| keep.iter().map(|&k| f[k]).collect())
+                .collect()
+        } else {
+            kp
         };
         let name = entry.index.to_string();
         tracks.push(match episode {
@@ -385,7 +438,7 @@ pub fn load_tracks(
     }
     if fresh && writable(cache_dir) {
         // Entries of episodes that changed since are dropped with the rewrite.
-        cached.retain(|k, _| names.contains(k));
+        cached.retain(|k, _| names.iter().any(|n| k == n || *k == format!("{n}/spread")));
         let meta = HashMap::from([("perception".to_string(), perception.checkpoint.label())]);
         // The cache only saves time: a dataset folder that cannot take it is used without one.
         let _ = std::fs::create_dir_all(cache_dir)
@@ -396,7 +449,7 @@ pub fn load_tracks(
 }
 
 /// Bumped when what the cache holds changes meaning.
-const CACHE_FORMAT: &str = "keypoints v2";
+const CACHE_FORMAT: &str = "keypoints v3";
 
 /// A fingerprint of what detection reads of an episode: its ground-truth file's bytes and its
 /// frames (names, sizes and modification times of the frame files or of the video file).
@@ -437,6 +490,23 @@ fn writable(dir: &Path) -> bool {
 mod tests {
     use super::*;
     use crate::data::relation::Relation;
+
+    #[test]
+    fn keypoints_whose_heatmaps_spread_wide_most_of_the_time_are_unused() {
+        // Keypoint 1 is wide in most frames, keypoint 2 only in a few (a ball passing behind
+        // another); 0 and 2 stay.
+        let spread: Vec<Vec<f32>> = (0..9)
+            .map(|t| {
+                vec![
+                    0.25,
+                    if t < 2 { 0.3 } else { 0.7 },
+                    if t < 3 { 0.8 } else { 0.2 },
+                ]
+            })
+            .collect();
+        assert_eq!(used_keypoints(&spread), vec![0, 2]);
+        assert!(used_keypoints(&[]).is_empty());
+    }
 
     /// Three balls drifting apart, 12 frames, no relations (built by hand: the model layer
     /// never imports the simulator).

@@ -269,8 +269,8 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
     );
     let (train_entries, valid_entries) = dataset.split();
     let cache = dataset.root.join(".vcdn-cache");
-    let train = tracks_with_progress(&train_entries, perception.as_ref(), &cache, &device)?;
-    let valid = tracks_with_progress(&valid_entries, perception.as_ref(), &cache, &device)?;
+    let train = tracks_with_progress(&train_entries, perception.as_ref(), false, &cache, &device)?;
+    let valid = tracks_with_progress(&valid_entries, perception.as_ref(), false, &cache, &device)?;
     match mean_keypoint_mse(&train) {
         Some(mse) => eprintln!(
             "{} training and {} validation tracks (keypoint MSE against the balls {mse:.4})",
