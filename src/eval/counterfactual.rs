@@ -25,12 +25,10 @@ use crate::data::episode::Episode;
 use crate::data::matching::normalised_truth;
 use crate::data::relation::RelationKind;
 use crate::error::{Error, Result};
-use crate::inspect::source::SimulatedWorld;
-use crate::inspect::{edit_graph, resimulate_with_edits};
 use crate::model::discovery::{rollout_track, CausalModel, PairGraph, Rollout};
 use crate::model::tracks::Track;
 use crate::sim::generate::{episode_seed, Manifest};
-use crate::sim::multibody::simulate_with_scene;
+use crate::sim::multibody::{resimulate_with_edits, simulate_with_scene, MultiBodyConfig, Scene};
 use crate::stats::ParamCalibration;
 
 /// One edit of one episode.
@@ -80,8 +78,10 @@ pub struct CounterfactualReport {
 
 /// A simulated episode with the scene it was simulated from.
 pub struct KnownWorld {
-    /// The scene and configuration that regenerate the episode.
-    pub world: SimulatedWorld,
+    /// The scene the episode started from.
+    pub scene: Scene,
+    /// The configuration it was simulated with.
+    pub config: MultiBodyConfig,
     /// The episode as recorded (its states, forces and relations).
     pub episode: Episode,
 }
@@ -137,10 +137,8 @@ pub fn known_worlds(
                         .all(|(p, q)| (p[0] - q[0]).abs() < 1e-6 && (p[1] - q[1]).abs() < 1e-6)
                 });
             same.then(|| KnownWorld {
-                world: SimulatedWorld {
-                    scene,
-                    config: options.config.clone(),
-                },
+                scene,
+                config: options.config.clone(),
                 episode: recorded,
             })
         })
@@ -209,8 +207,7 @@ pub fn evaluate_counterfactuals(
                 kind,
                 param: None,
             };
-            let graph = edit_graph(
-                &base,
+            let graph = base.edited(
                 std::slice::from_ref(&edit),
                 names,
                 calibration,
@@ -218,7 +215,8 @@ pub fn evaluate_counterfactuals(
             )?;
             let rollout = rollout_track(model, track, history_start, steps, &graph, device)?;
             let resimulated = resimulate_with_edits(
-                &known.world,
+                &known.config,
+                &known.scene,
                 &known.episode,
                 &truth.ball_to_node,
                 from,

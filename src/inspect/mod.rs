@@ -43,7 +43,7 @@ use self::graph::{check_motion, named_pairs, NamedPair};
 use self::source::{Source, Truth};
 use crate::data::edit::Edit;
 use crate::data::matching::normalised_truth;
-use crate::data::relation::{self, Relation, RelationKind};
+use crate::data::relation::{self, RelationKind};
 use crate::error::{Error, Result};
 use crate::model::checkpoint::{load_perception, Checkpoint, CheckpointConfig, LoadedPerception};
 use crate::model::discovery::{
@@ -53,7 +53,7 @@ use crate::model::discovery::{
 use crate::model::graph::Topology;
 use crate::model::perception::PixelMap;
 use crate::model::tracks::Track;
-use crate::sim::multibody::resimulate_edited;
+use crate::sim::multibody::resimulate_with_edits;
 use crate::stats::ParamCalibration;
 
 /// The models of a checkpoint: perception, inference + dynamics, and the no-inference
@@ -431,8 +431,7 @@ impl Inspection {
     /// The inferred graph `base` with `edits` applied (relation names to learned types,
     /// lengths to the model's parameter through the calibration).
     pub fn edited(&self, base: &PairGraph, edits: &[Edit]) -> Result<PairGraph> {
-        edit_graph(
-            base,
+        base.edited(
             edits,
             self.relation_names(),
             self.models.calibration(),
@@ -456,7 +455,8 @@ impl Inspection {
             return Ok(None);
         };
         resimulate_with_edits(
-            world,
+            &world.config,
+            &world.scene,
             episode,
             &truth.ball_to_node,
             self.history.end - 1,
@@ -624,103 +624,4 @@ pub fn rollout_errors(rollout: &Rollout, truth: Option<&[Vec<[f32; 2]>]>) -> Vec
                 / m.len().max(1) as f64
         })
         .collect()
-}
-
-/// `base` with `edits` applied: relation names to the model's learned types (`names`),
-/// lengths to its parameter through `calibration`. An edit that gives no length keeps the
-/// pair's parameter when its type stays, and otherwise starts the new relation at the
-/// keypoints' distance in `last_keypoints` (the last history frame).
-pub fn edit_graph(
-    base: &PairGraph,
-    edits: &[Edit],
-    names: &[RelationKind],
-    calibration: &[ParamCalibration],
-    last_keypoints: &[[f32; 2]],
-) -> Result<PairGraph> {
-    let mut g = base.clone();
-    for e in edits {
-        let p = relation::pair_index(e.i, e.j);
-        let learned = names.iter().position(|n| *n == e.kind).ok_or_else(|| {
-            Error::invalid(format!(
-                "the model has no edge type named {} (its types: {names:?})",
-                e.kind
-            ))
-        })?;
-        let calibration = calibration.iter().find(|c| c.kind == e.kind);
-        let param = match (e.param, calibration) {
-            (Some(v), Some(c)) => c.to_model(v) as f32,
-            (Some(_), None) if e.kind != RelationKind::None => {
-                return Err(Error::invalid(format!(
-                    "the checkpoint has no calibration of {} lengths, so '{}' cannot be set; leave the length out",
-                    e.kind,
-                    match e.kind {
-                        RelationKind::Spring => "rest",
-                        _ => "length",
-                    }
-                )))
-            }
-            _ if names[base.types[p]] == e.kind => base.params[p],
-            (None, Some(c)) => {
-                // A new relation at the keypoints' current distance.
-                let last = last_keypoints;
-                let d = ((last[e.i][0] - last[e.j][0]).powi(2)
-                    + (last[e.i][1] - last[e.j][1]).powi(2))
-                .sqrt();
-                c.to_model(d as f64 * 80.0) as f32
-            }
-            _ => base.params[p],
-        };
-        g.types[p] = learned;
-        g.params[p] = param;
-    }
-    Ok(g)
-}
-
-/// The true ball positions of `episode` (simulated from `world`) under `edits` of keypoint
-/// pairs (`ball_to_node[b]`: the keypoint that follows ball `b`), re-simulated by rapier
-/// from the same scene and forces, the edit acting from frame `from` on. A relation an edit
-/// gives no length to keeps its own when its kind stays, and otherwise starts at the balls'
-/// distance at `from`.
-pub fn resimulate_with_edits(
-    world: &source::SimulatedWorld,
-    episode: &crate::data::episode::Episode,
-    ball_to_node: &[usize],
-    from: usize,
-    edits: &[Edit],
-) -> Result<Vec<Vec<[f64; 2]>>> {
-    let mut relations: Vec<Relation> = episode.relations.clone();
-    let mut node_ball = std::collections::HashMap::new();
-    for (b, &k) in ball_to_node.iter().enumerate() {
-        node_ball.insert(k, b);
-    }
-    for e in edits {
-        let (Some(&a), Some(&b)) = (node_ball.get(&e.i), node_ball.get(&e.j)) else {
-            return Err(Error::invalid(format!(
-                "keypoint {} or {} follows no ball, so the edit cannot be re-simulated",
-                e.i, e.j
-            )));
-        };
-        let r = &mut relations[relation::pair_index(a, b)];
-        let distance = {
-            let (p, q) = (episode.position(from, a), episode.position(from, b));
-            (p[0] - q[0]).hypot(p[1] - q[1])
-        };
-        r.param = match (e.kind, e.param) {
-            (RelationKind::None, _) => 0.0,
-            (_, Some(v)) => v,
-            (k, None) if k == r.kind => r.param,
-            _ => distance,
-        };
-        r.kind = e.kind;
-    }
-    let edited = resimulate_edited(
-        &world.config,
-        &world.scene,
-        &episode.actions,
-        from,
-        &relations,
-    )?;
-    Ok((0..edited.num_frames())
-        .map(|t| edited.positions(t))
-        .collect())
 }

@@ -16,8 +16,10 @@ use super::dynamics::{hard_types, DynamicsConfig, DynamicsModule, EdgeGraph, Rel
 use super::graph::{one_hot, Topology};
 use super::inference::{EdgePosterior, InferenceConfig, InferenceModule};
 use super::refine::{refine_types, Proposal, RefineConfig};
-use crate::data::relation::RelationKind;
+use crate::data::edit::Edit;
+use crate::data::relation::{self, RelationKind};
 use crate::error::{Error, Result};
+use crate::stats::ParamCalibration;
 
 /// Weights of the inference + dynamics model.
 pub const DYNAMICS_FILE: &str = "dynamics.safetensors";
@@ -481,6 +483,57 @@ pub struct PairGraph {
 }
 
 impl PairGraph {
+    /// The graph with `edits` applied: relation names to the model's learned types (`names`),
+    /// lengths to its parameter through `calibration`. An edit that gives no length keeps the
+    /// pair's parameter when its type stays, and otherwise starts the new relation at the
+    /// keypoints' distance in `last_keypoints` (the last history frame).
+    pub fn edited(
+        &self,
+        edits: &[Edit],
+        names: &[RelationKind],
+        calibration: &[ParamCalibration],
+        last_keypoints: &[[f32; 2]],
+    ) -> Result<PairGraph> {
+        let base = self;
+        let mut g = base.clone();
+        for e in edits {
+            let p = relation::pair_index(e.i, e.j);
+            let learned = names.iter().position(|n| *n == e.kind).ok_or_else(|| {
+                Error::invalid(format!(
+                    "the model has no edge type named {} (its types: {names:?})",
+                    e.kind
+                ))
+            })?;
+            let calibration = calibration.iter().find(|c| c.kind == e.kind);
+            let param = match (e.param, calibration) {
+            (Some(v), Some(c)) => c.to_model(v) as f32,
+            (Some(_), None) if e.kind != RelationKind::None => {
+                return Err(Error::invalid(format!(
+                    "the checkpoint has no calibration of {} lengths, so '{}' cannot be set; leave the length out",
+                    e.kind,
+                    match e.kind {
+                        RelationKind::Spring => "rest",
+                        _ => "length",
+                    }
+                )))
+            }
+            _ if names[base.types[p]] == e.kind => base.params[p],
+            (None, Some(c)) => {
+                // A new relation at the keypoints' current distance.
+                let last = last_keypoints;
+                let d = ((last[e.i][0] - last[e.j][0]).powi(2)
+                    + (last[e.i][1] - last[e.j][1]).powi(2))
+                .sqrt();
+                c.to_model(d as f64 * 80.0) as f32
+            }
+            _ => base.params[p],
+        };
+            g.types[p] = learned;
+            g.params[p] = param;
+        }
+        Ok(g)
+    }
+
     /// The most likely graph of an inference.
     pub fn from_inferred(g: &InferredGraph) -> Self {
         PairGraph {

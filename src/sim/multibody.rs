@@ -26,6 +26,7 @@ use rapier2d::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::forces::{ForceProcess, SoftBoundary};
+use crate::data::edit::Edit;
 use crate::data::episode::Episode;
 use crate::data::relation::{self, Relation, RelationKind, MAX_LENGTH};
 use crate::error::{Error, Result};
@@ -452,6 +453,50 @@ pub fn resimulate_edited(
     let mut episode = run_with_switch(cfg, scene, Some(schedule), &mut rng, Some((from, edited)))?;
     episode.relations = edited.to_vec();
     Ok(episode)
+}
+
+/// The true ball positions of `episode` (simulated from `scene` under `cfg`) under `edits` of keypoint
+/// pairs (`ball_to_node[b]`: the keypoint that follows ball `b`), re-simulated by rapier
+/// from the same scene and forces, the edit acting from frame `from` on. A relation an edit
+/// gives no length to keeps its own when its kind stays, and otherwise starts at the balls'
+/// distance at `from`.
+pub fn resimulate_with_edits(
+    cfg: &MultiBodyConfig,
+    scene: &Scene,
+    episode: &Episode,
+    ball_to_node: &[usize],
+    from: usize,
+    edits: &[Edit],
+) -> Result<Vec<Vec<[f64; 2]>>> {
+    let mut relations: Vec<Relation> = episode.relations.clone();
+    let mut node_ball = std::collections::HashMap::new();
+    for (b, &k) in ball_to_node.iter().enumerate() {
+        node_ball.insert(k, b);
+    }
+    for e in edits {
+        let (Some(&a), Some(&b)) = (node_ball.get(&e.i), node_ball.get(&e.j)) else {
+            return Err(Error::invalid(format!(
+                "keypoint {} or {} follows no ball, so the edit cannot be re-simulated",
+                e.i, e.j
+            )));
+        };
+        let r = &mut relations[relation::pair_index(a, b)];
+        let distance = {
+            let (p, q) = (episode.position(from, a), episode.position(from, b));
+            (p[0] - q[0]).hypot(p[1] - q[1])
+        };
+        r.param = match (e.kind, e.param) {
+            (RelationKind::None, _) => 0.0,
+            (_, Some(v)) => v,
+            (k, None) if k == r.kind => r.param,
+            _ => distance,
+        };
+        r.kind = e.kind;
+    }
+    let edited = resimulate_edited(cfg, scene, &episode.actions, from, &relations)?;
+    Ok((0..edited.num_frames())
+        .map(|t| edited.positions(t))
+        .collect())
 }
 
 fn run_with_switch(
