@@ -25,6 +25,7 @@ use crate::data::episode::Episode;
 use crate::data::matching::normalised_truth;
 use crate::data::relation::RelationKind;
 use crate::error::{Error, Result};
+use crate::model::checkpoint::{fnv1a, FNV_OFFSET};
 use crate::model::discovery::{rollout_track, CausalModel, PairGraph, Rollout};
 use crate::model::tracks::Track;
 use crate::sim::generate::{episode_seed, Manifest};
@@ -186,7 +187,8 @@ pub fn evaluate_counterfactuals(
             .map(|t| known.episode.positions(t))
             .collect();
         let factual_err = ball_errors(&factual, &recorded, &truth.ball_to_node);
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ fnv(&track.name));
+        // Seeded by the episode's name, so that its edits do not depend on the others'.
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ fnv1a(track.name.as_bytes(), FNV_OFFSET));
         for _ in 0..edits {
             let balls = truth.ball_to_node.len();
             let a = rng.random_range(0..balls);
@@ -307,13 +309,6 @@ fn ball_errors(rollout: &Rollout, truth: &[Vec<[f64; 2]>], ball_to_node: &[usize
                 / (2 * ball_to_node.len()) as f64
         })
         .collect()
-}
-
-/// A stable hash of an episode's name, so that its edits do not depend on the others'.
-fn fnv(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
-    })
 }
 
 /// The report as a markdown table (steps 1, 10, 20, ... and the mean over steps).

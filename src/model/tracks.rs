@@ -438,7 +438,11 @@ pub fn load_tracks_selecting(
     }
     if fresh && writable(cache_dir) {
         // Entries of episodes that changed since are dropped with the rewrite.
-        cached.retain(|k, _| names.iter().any(|n| k == n || *k == format!("{n}/spread")));
+        let current: std::collections::HashSet<String> = names
+            .iter()
+            .flat_map(|n| [n.clone(), format!("{n}/spread")])
+            .collect();
+        cached.retain(|k, _| current.contains(k));
         let meta = HashMap::from([("perception".to_string(), perception.checkpoint.label())]);
         // The cache only saves time: a dataset folder that cannot take it is used without one.
         let _ = std::fs::create_dir_all(cache_dir)
