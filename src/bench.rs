@@ -336,7 +336,7 @@ pub fn discovery_bench(repeats: usize) -> Result<Vec<PerceptionBench>> {
             .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect())
             .collect(),
     );
-    let refine = model.config.refine.unwrap_or_default();
+    let refine = model.config.refine.clone().unwrap_or_default();
     let mut proposer = model.clone();
     proposer.config.refine = None;
     let proposal = crate::model::discovery::infer_graphs(&proposer, &[&track], 0, 100, &device)?;

@@ -494,6 +494,8 @@ fn calibrate_fits_the_posterior_temperature_and_eval_reports_calibration() {
             "ground-truth",
             "--observed",
             "20,40",
+            "--rounds",
+            "1",
         ],
     ));
     assert!(out.contains("fitted on 24 pairs of 4 episodes"), "{out}");
@@ -507,6 +509,18 @@ fn calibrate_fits_the_posterior_temperature_and_eval_reports_calibration() {
     let x = refine["temperature_exponent"].as_f64().unwrap();
     assert!(
         t > 0.0 && t.is_finite() && (0.0..=1.0).contains(&x),
+        "{refine}"
+    );
+    // One offset per edge type, the first held at 0, each within the fit's range.
+    let bias: Vec<f64> = refine["bias"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| b.as_f64().unwrap())
+        .collect();
+    assert_eq!(bias.len(), 3, "{refine}");
+    assert!(
+        bias[0] == 0.0 && bias.iter().all(|b| b.abs() <= 5.0),
         "{refine}"
     );
     let record = &c["dynamics"]["calibration"];
@@ -576,4 +590,29 @@ fn calibrate_fits_the_posterior_temperature_and_eval_reports_calibration() {
         ],
     ));
     assert_eq!(before, std::fs::read(dir.join("ckpt/config.json")).unwrap());
+    // Without offsets fitted, the checkpoint's own are kept; a second round runs.
+    ok(&run_in(
+        dir,
+        &[
+            "calibrate",
+            "--checkpoint",
+            "ckpt",
+            "--data",
+            "valid",
+            "--keypoints",
+            "ground-truth",
+            "--observed",
+            "20",
+            "--no-bias",
+            "--rounds",
+            "2",
+        ],
+    ));
+    let c = config(dir);
+    assert_eq!(
+        c["dynamics"]["architecture"]["refine"]["bias"],
+        refine["bias"]
+    );
+    assert_eq!(c["dynamics"]["calibration"]["rounds"], 2);
+    assert_eq!(c["dynamics"]["calibration"]["fit_bias"], false);
 }

@@ -13,7 +13,7 @@ use super::common::{
     KeypointsFrom,
 };
 use crate::data::relation::RelationKind;
-use crate::eval::calibration::{fit_temperature, mean_nll, reliability, Scored};
+use crate::eval::calibration::{fit_posterior, mean_nll, reliability, Scored};
 use crate::model::checkpoint::{Checkpoint, CheckpointConfig};
 use crate::model::discovery::{infer_graphs, load_causal, Variant};
 use crate::model::refine::RefineConfig;
@@ -40,6 +40,14 @@ pub struct CalibrateArgs {
     #[arg(long, value_delimiter = ',', default_value = "20,40,60,80,100",
           value_parser = super::common::ranges::count(2, 100_000))]
     pub observed: Vec<usize>,
+    /// Fit the temperature and the floor only, keeping the checkpoint's type offsets.
+    #[arg(long)]
+    pub no_bias: bool,
+    /// Rounds of refinement and fit: each round after the first refines the episodes again
+    /// under the posterior the round before fitted (its type offsets change some choices,
+    /// and with them the other pairs' scores).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=5))]
+    pub rounds: u32,
     /// Print the fit without writing it.
     #[arg(long)]
     pub dry_run: bool,
@@ -50,7 +58,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
     let checkpoint = Checkpoint::Folder(args.checkpoint.clone());
     let mut loaded = load_causal(&checkpoint, Variant::Full, &device)?;
-    let Some(base) = loaded.model.config.refine else {
+    let Some(base) = loaded.model.config.refine.clone() else {
         anyhow::bail!(
             "{}: the checkpoint refines no graphs (no `refine` settings), so there is no posterior temperature to fit",
             checkpoint.label()
@@ -76,39 +84,60 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         "{}: calibration needs every episode's true graph",
         args.data.display()
     );
-    // The scores do not depend on the temperature: refine once per observed count.
-    loaded.model.config.refine = Some(base);
-    let mut pairs: Vec<Scored> = Vec::new();
-    let mut per_count: Vec<(usize, Vec<Scored>)> = Vec::new();
-    for &obs in &args.observed {
-        let group: Vec<&_> = tracks.iter().filter(|t| t.num_frames() >= obs).collect();
-        let graphs = infer_graphs(&loaded.model, &group, 0, obs, &device)?;
-        let mut here = Vec::new();
-        for (g, t) in graphs.iter().zip(&group) {
-            let evidence = g
-                .evidence
-                .as_ref()
-                .context("a refined graph carries its scores")?;
-            let truth: Vec<Option<RelationKind>> = t
-                .truth
-                .as_ref()
-                .expect("checked")
-                .pairs
-                .iter()
-                .map(|p| p.map(|(k, _)| k))
-                .collect();
-            here.extend(Scored::from_evidence(evidence, &truth));
+    // The scores do not depend on the temperature, but the refinement's choices depend on the
+    // type offsets, and every pair's scores on the others' choices: each round refines under
+    // the posterior fitted by the round before.
+    let scored = |config: &RefineConfig, loaded: &mut crate::model::discovery::LoadedCausal| {
+        loaded.model.config.refine = Some(config.clone());
+        let mut per_count: Vec<(usize, Vec<Scored>)> = Vec::new();
+        for &obs in &args.observed {
+            let group: Vec<&_> = tracks.iter().filter(|t| t.num_frames() >= obs).collect();
+            let graphs = infer_graphs(&loaded.model, &group, 0, obs, &device)?;
+            let mut here = Vec::new();
+            for (g, t) in graphs.iter().zip(&group) {
+                let evidence = g
+                    .evidence
+                    .as_ref()
+                    .context("a refined graph carries its scores")?;
+                let truth: Vec<Option<RelationKind>> = t
+                    .truth
+                    .as_ref()
+                    .expect("checked")
+                    .pairs
+                    .iter()
+                    .map(|p| p.map(|(k, _)| k))
+                    .collect();
+                here.extend(Scored::from_evidence(evidence, &truth));
+            }
+            eprintln!("{obs} observed frames: {} pairs on two balls", here.len());
+            per_count.push((obs, here));
         }
-        eprintln!("{obs} observed frames: {} pairs on two balls", here.len());
-        pairs.extend(here.iter().cloned());
-        per_count.push((obs, here));
-    }
+        anyhow::Ok(per_count)
+    };
+    let all = |per_count: &[(usize, Vec<Scored>)]| -> Vec<Scored> {
+        per_count
+            .iter()
+            .flat_map(|(_, p)| p.iter().cloned())
+            .collect()
+    };
+    let first = scored(&base, &mut loaded)?;
+    let mut pairs = all(&first);
     anyhow::ensure!(
         !pairs.is_empty(),
         "no pair of the episodes lies on two balls"
     );
-    let fit = fit_temperature(&pairs, &base, &names);
-    let summary = |config: &RefineConfig| {
+    let mut fit = fit_posterior(&pairs, &base, &names, !args.no_bias);
+    let mut per_count = first.clone();
+    for round in 2..=args.rounds {
+        eprintln!(
+            "round {round}: refining under temperature {:.4} x windows^{}, floor {:.2}, offsets {:?}",
+            fit.temperature, fit.temperature_exponent, fit.floor, fit.bias
+        );
+        per_count = scored(&fit, &mut loaded)?;
+        pairs = all(&per_count);
+        fit = fit_posterior(&pairs, &fit, &names, !args.no_bias);
+    }
+    let summary = |config: &RefineConfig, per_count: &[(usize, Vec<Scored>)]| {
         let rows: Vec<serde_json::Value> = per_count
             .iter()
             .map(|(obs, p)| {
@@ -127,21 +156,29 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
             "temperature": config.temperature,
             "temperature_exponent": config.temperature_exponent,
             "floor": config.floor,
-            "nll": mean_nll(&pairs, config, &names),
+            "bias": config.bias,
+            "nll": mean_nll(&all(per_count), config, &names),
             "per_observed": rows,
         })
     };
-    let (before, after) = (summary(&base), summary(&fit));
+    let (before, after) = (summary(&base, &first), summary(&fit, &per_count));
+    let offsets: Vec<String> = fit
+        .bias
+        .iter()
+        .zip(&names)
+        .map(|(b, n)| format!("{n} {b:+.2}"))
+        .collect();
     println!(
-        "fitted on {} pairs of {} episodes ({}): temperature {:.4} x windows^{}, floor {:.2}\n",
+        "fitted on {} pairs of {} episodes ({}): temperature {:.4} x windows^{}, floor {:.2}, type offsets [{}]\n",
         pairs.len(),
         tracks.len(),
         args.data.display(),
         fit.temperature,
         fit.temperature_exponent,
-        fit.floor
+        fit.floor,
+        offsets.join(", ")
     );
-    println!("| observed frames | pairs | accuracy | confidence before / after | ECE before / after | Brier before / after |\n|---|---|---|---|---|---|");
+    println!("| observed frames | pairs | accuracy before / after | confidence before / after | ECE before / after | Brier before / after |\n|---|---|---|---|---|---|");
     for (b, a) in before["per_observed"]
         .as_array()
         .unwrap()
@@ -150,10 +187,11 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     {
         let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
         println!(
-            "| {} | {} | {:.1}% | {:.1}% / {:.1}% | {:.3} / {:.3} | {:.3} / {:.3} |",
+            "| {} | {} | {:.1}% / {:.1}% | {:.1}% / {:.1}% | {:.3} / {:.3} | {:.3} / {:.3} |",
             b["observed_frames"],
             b["pairs"],
             100.0 * f(b, "accuracy"),
+            100.0 * f(a, "accuracy"),
             100.0 * f(b, "mean_confidence"),
             100.0 * f(a, "mean_confidence"),
             f(b, "ece"),
@@ -178,6 +216,11 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         "temperature_exponent".into(),
         fit.temperature_exponent.into(),
     );
+    if fit.bias.is_empty() {
+        refine.remove("bias");
+    } else {
+        refine.insert("bias".into(), fit.bias.clone().into());
+    }
     section.insert(
         "calibration".into(),
         serde_json::json!({
@@ -186,6 +229,8 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
             "episodes": tracks.len(),
             "keypoints": perception.as_ref().map_or("ground truth".to_string(), Checkpoint::label),
             "observed_frames": args.observed,
+            "rounds": args.rounds,
+            "fit_bias": !args.no_bias,
             "before": before,
             "after": after,
         }),

@@ -195,13 +195,30 @@ impl Scored {
             windows: self.windows,
         };
         let probs = evidence.probabilities(config).remove(0);
-        let best = self
-            .scores
-            .iter()
-            .enumerate()
-            .min_by(|a, b| a.1.total_cmp(b.1))
-            .map_or(0, |(k, _)| k);
+        let best = config.choose(&self.scores, self.windows);
         Judged::new(&probs, names, names[best], self.truth)
+    }
+
+    /// The probability `config` gives the true relation (its learned types summed), computed
+    /// without allocating: the fit evaluates it millions of times.
+    fn truth_probability(&self, config: &RefineConfig, names: &[RelationKind]) -> f64 {
+        let t = config.temperature_at(self.windows);
+        let best = self.scores.iter().copied().fold(f64::INFINITY, f64::min);
+        let logit =
+            |k: usize| (best - self.scores[k]) / t + config.bias.get(k).copied().unwrap_or(0.0);
+        let top = (0..self.scores.len())
+            .map(logit)
+            .fold(f64::NEG_INFINITY, f64::max);
+        let (mut z, mut truth) = (0.0, 0.0);
+        for (k, name) in names.iter().enumerate().take(self.scores.len()) {
+            let e = (logit(k) - top).exp();
+            z += e;
+            if *name == self.truth {
+                truth += e;
+            }
+        }
+        let hits = names.iter().filter(|n| **n == self.truth).count();
+        (1.0 - config.floor) * truth / z + config.floor * hits as f64 / self.scores.len() as f64
     }
 }
 
@@ -211,64 +228,95 @@ pub fn mean_nll(pairs: &[Scored], config: &RefineConfig, names: &[RelationKind])
     let n = pairs.len().max(1) as f64;
     pairs
         .iter()
-        .map(|p| {
-            let j = p.judged(config, names);
-            let q = j
-                .probabilities
-                .iter()
-                .find(|(k, _)| *k == p.truth)
-                .map_or(0.0, |(_, q)| *q);
-            -q.max(1e-12).ln()
-        })
+        .map(|p| -p.truth_probability(config, names).max(1e-12).ln())
         .sum::<f64>()
         / n
 }
 
-/// The temperature, its exponent and the floor (see [`RefineConfig::temperature`]) that
-/// minimise the mean negative log-likelihood of the true relations of `pairs`: for each
-/// exponent of 0, 0.25, ..., 1 and floor of 0, 0.02, ..., 0.3 a golden-section search over
-/// log-temperature in [-3, 12].
-pub fn fit_temperature(
+/// The minimum of `f` over `[a, b]` by 40 steps of golden-section search.
+fn golden(f: impl Fn(f64) -> f64, mut a: f64, mut b: f64) -> f64 {
+    let g = (5f64.sqrt() - 1.0) / 2.0;
+    let (mut c, mut d) = (b - g * (b - a), a + g * (b - a));
+    let (mut fc, mut fd) = (f(c), f(d));
+    for _ in 0..40 {
+        if fc < fd {
+            b = d;
+            d = c;
+            fd = fc;
+            c = b - g * (b - a);
+            fc = f(c);
+        } else {
+            a = c;
+            c = d;
+            fc = fd;
+            d = a + g * (b - a);
+            fd = f(d);
+        }
+    }
+    (a + b) / 2.0
+}
+
+/// The posterior (see [`RefineConfig::temperature`]) that minimises the mean negative
+/// log-likelihood of the true relations of `pairs`: for each exponent of 0, 0.25, ..., 1 and
+/// floor of 0, 0.02, ..., 0.3, the log-temperature in [-3, 12] and, with `fit_bias`, the
+/// offsets of every type but the first in [-5, 5] (the first stays 0: only differences
+/// matter), by three rounds of coordinate descent. Without `fit_bias` the offsets of `base`
+/// are kept.
+pub fn fit_posterior(
     pairs: &[Scored],
     base: &RefineConfig,
     names: &[RelationKind],
+    fit_bias: bool,
 ) -> RefineConfig {
-    let at = |exponent: f64, floor: f64, log_t: f64| RefineConfig {
-        temperature: log_t.exp(),
-        temperature_exponent: exponent,
-        floor,
-        ..*base
-    };
-    let mut best = (f64::INFINITY, *base);
+    let types = pairs.first().map_or(names.len(), |p| p.scores.len());
+    let nll = |c: &RefineConfig| mean_nll(pairs, c, names);
+    let mut best = (f64::INFINITY, base.clone());
     let floors: Vec<f64> = (0..=15).map(|i| 0.02 * i as f64).collect();
     for (exponent, floor) in [0.0, 0.25, 0.5, 0.75, 1.0]
         .into_iter()
         .flat_map(|x| floors.iter().map(move |&f| (x, f)))
     {
-        let f = |log_t: f64| mean_nll(pairs, &at(exponent, floor, log_t), names);
-        let g = (5f64.sqrt() - 1.0) / 2.0;
-        let (mut a, mut b) = (-3.0f64, 12.0f64);
-        let (mut c, mut d) = (b - g * (b - a), a + g * (b - a));
-        let (mut fc, mut fd) = (f(c), f(d));
-        for _ in 0..60 {
-            if fc < fd {
-                b = d;
-                d = c;
-                fd = fc;
-                c = b - g * (b - a);
-                fc = f(c);
+        let mut c = RefineConfig {
+            temperature_exponent: exponent,
+            floor,
+            bias: if fit_bias {
+                vec![0.0; types]
             } else {
-                a = c;
-                c = d;
-                fc = fd;
-                d = a + g * (b - a);
-                fd = f(d);
+                base.bias.clone()
+            },
+            ..base.clone()
+        };
+        let rounds = if fit_bias { 3 } else { 1 };
+        for _ in 0..rounds {
+            let log_t = golden(
+                |l| {
+                    nll(&RefineConfig {
+                        temperature: l.exp(),
+                        ..c.clone()
+                    })
+                },
+                -3.0,
+                12.0,
+            );
+            c.temperature = log_t.exp();
+            if fit_bias {
+                for k in 1..types {
+                    let b = golden(
+                        |b| {
+                            let mut trial = c.clone();
+                            trial.bias[k] = b;
+                            nll(&trial)
+                        },
+                        -5.0,
+                        5.0,
+                    );
+                    c.bias[k] = b;
+                }
             }
         }
-        let log_t = (a + b) / 2.0;
-        let nll = f(log_t);
-        if nll < best.0 {
-            best = (nll, at(exponent, floor, log_t));
+        let here = nll(&c);
+        if here < best.0 {
+            best = (here, c);
         }
     }
     best.1
@@ -335,7 +383,7 @@ mod tests {
                 }
             })
             .collect();
-        let fit = fit_temperature(&pairs, &RefineConfig::default(), &names);
+        let fit = fit_posterior(&pairs, &RefineConfig::default(), &names, false);
         assert!((fit.temperature / 40.0 - 1.0).abs() < 0.15, "{fit:?}");
         let before = mean_nll(&pairs, &RefineConfig::default(), &names);
         assert!(mean_nll(&pairs, &fit, &names) < before);
@@ -346,6 +394,58 @@ mod tests {
                 .collect::<Vec<_>>(),
         );
         assert!(r.ece < 0.03, "{r:?}");
+    }
+
+    #[test]
+    fn the_fitted_offsets_recover_a_lean_towards_one_type() {
+        use rand::{Rng, SeedableRng};
+        // Truth drawn from softmax(-scores / 30 + [0, -1, 0.8]): the likelihood alone would
+        // favour the second type too often and the third too rarely.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let names = [N, S, R];
+        let lean = [0.0, -1.0, 0.8];
+        let pairs: Vec<Scored> = (0..6000)
+            .map(|_| {
+                let scores: Vec<f64> = (0..3).map(|_| rng.random_range(0.0..120.0)).collect();
+                let w: Vec<f64> = scores
+                    .iter()
+                    .zip(lean)
+                    .map(|(s, b)| (-s / 30.0 + b).exp())
+                    .collect();
+                let mut u = rng.random_range(0.0..w.iter().sum::<f64>());
+                let mut k = 0;
+                while u >= w[k] && k < 2 {
+                    u -= w[k];
+                    k += 1;
+                }
+                Scored {
+                    scores,
+                    windows: 1,
+                    truth: names[k],
+                }
+            })
+            .collect();
+        let plain = fit_posterior(&pairs, &RefineConfig::default(), &names, false);
+        let fit = fit_posterior(&pairs, &RefineConfig::default(), &names, true);
+        assert!(plain.bias.is_empty(), "{plain:?}");
+        assert_eq!(fit.bias[0], 0.0);
+        assert!((fit.bias[1] + 1.0).abs() < 0.2, "{fit:?}");
+        assert!((fit.bias[2] - 0.8).abs() < 0.2, "{fit:?}");
+        assert!((fit.temperature / 30.0 - 1.0).abs() < 0.15, "{fit:?}");
+        assert!(mean_nll(&pairs, &fit, &names) < mean_nll(&pairs, &plain, &names));
+        // The offsets move the choice: more pairs chosen right than by the scores alone.
+        let right = |c: &RefineConfig| {
+            pairs
+                .iter()
+                .filter(|p| p.judged(c, &names).correct())
+                .count()
+        };
+        assert!(
+            right(&fit) > right(&plain),
+            "{} {}",
+            right(&fit),
+            right(&plain)
+        );
     }
 
     #[test]

@@ -148,6 +148,13 @@ impl CausalConfig {
         }
         if let Some(r) = &self.refine {
             r.validate()?;
+            if !r.bias.is_empty() && r.bias.len() != self.prior.len() {
+                return Err(format!(
+                    "the refinement's type offsets need one per edge type ({}), got {:?}",
+                    self.prior.len(),
+                    r.bias
+                ));
+            }
         }
         let sum: f64 = self.prior.iter().sum();
         let finite = sum.is_finite() && self.prior.iter().all(|p| p.is_finite());
@@ -881,6 +888,16 @@ mod tests {
         let mut c = tiny();
         c.prior = vec![0.5, 0.3, 0.3];
         assert!(c.validate().unwrap_err().contains("sum to 1"));
+        let mut c = tiny();
+        c.refine = Some(RefineConfig {
+            bias: vec![0.0, 1.0],
+            ..RefineConfig::default()
+        });
+        assert!(c.validate().unwrap_err().contains("type offsets"));
+        if let Some(r) = c.refine.as_mut() {
+            r.bias.push(-1.0);
+        }
+        assert!(c.validate().is_ok());
     }
 
     /// A track of `n` keypoints on circles of different speeds, `frames` long (no simulator:

@@ -6,8 +6,9 @@
 //! module, given a graph, says how well it explains what was seen. Refinement is coordinate
 //! ascent on the posterior of the types: for each pair in turn, every edge type is tried with
 //! the other pairs held, scored by the Gaussian negative log-likelihood of short rollouts from
-//! every window inside the observed frames plus the prior's `-ln p(type)`, and the best kept;
-//! sweeps repeat until nothing changes. The edge parameters stay the inference module's. The
+//! every window inside the observed frames plus the prior's `-ln p(type)`, and the best kept
+//! (after the calibrated posterior's offset per type, [`RefineConfig::bias`]); sweeps repeat
+//! until nothing changes. The edge parameters stay the inference module's. The
 //! reported probabilities of a pair are its conditional posterior given the final graph of
 //! the others, `softmax(-score)`.
 //!
@@ -28,7 +29,7 @@ use super::tracks::{frames_tensor, Track};
 use crate::error::Result;
 
 /// How graphs are refined.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RefineConfig {
     /// Rollout steps of each scored window (fewer when the observed frames are short).
     pub rollout: usize,
@@ -58,6 +59,13 @@ pub struct RefineConfig {
     /// reads as a force), and no temperature alone says so.
     #[serde(default)]
     pub floor: f64,
+    /// Per learned edge type, an offset added to its tempered log-probability before the
+    /// softmax and before the refinement chooses: a pair's logits are `-score / t + bias[k]`
+    /// (empty: no offsets). The likelihood's errors lean one way (pairs without a relation
+    /// read as weak springs when the detector jitters), which an offset per type corrects;
+    /// `vcdn calibrate` fits it with the temperature.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub bias: Vec<f64>,
 }
 
 fn unit_temperature() -> f64 {
@@ -74,6 +82,7 @@ impl Default for RefineConfig {
             temperature: 1.0,
             temperature_exponent: 0.0,
             floor: 0.0,
+            bias: Vec::new(),
         }
     }
 }
@@ -90,13 +99,36 @@ impl RefineConfig {
             && self.temperature > 0.0
             && self.temperature <= 1e6
             && (0.0..=2.0).contains(&self.temperature_exponent)
-            && (0.0..0.5).contains(&self.floor);
+            && (0.0..0.5).contains(&self.floor)
+            && self.bias.iter().all(|b| b.is_finite() && b.abs() <= 20.0);
         if !fits {
             return Err(format!(
-                "graph refinement needs a rollout, sweep count and stride of 1 to 100, a smoothing of at most 50 frames, a temperature above 0 (at most 1e6), a temperature exponent of 0 to 2 and a floor in [0, 0.5), got {self:?}"
+                "graph refinement needs a rollout, sweep count and stride of 1 to 100, a smoothing of at most 50 frames, a temperature above 0 (at most 1e6), a temperature exponent of 0 to 2, a floor in [0, 0.5) and type offsets of at most 20 in size, got {self:?}"
             ));
         }
         Ok(())
+    }
+
+    /// The posterior's temperature for scores summed over `windows` windows.
+    pub fn temperature_at(&self, windows: usize) -> f64 {
+        self.temperature * (windows as f64).powf(self.temperature_exponent)
+    }
+
+    /// A pair's logits `-score / t + bias[k]` from its types' scores over `windows` windows
+    /// (up to a constant: the best score is subtracted first).
+    pub fn logits(&self, scores: &[f64], windows: usize) -> Vec<f64> {
+        let t = self.temperature_at(windows);
+        let best = scores.iter().copied().fold(f64::INFINITY, f64::min);
+        scores
+            .iter()
+            .enumerate()
+            .map(|(k, s)| (best - s) / t + self.bias.get(k).copied().unwrap_or(0.0))
+            .collect()
+    }
+
+    /// The type a pair's scores choose: the largest logit (see [`RefineConfig::logits`]).
+    pub fn choose(&self, scores: &[f64], windows: usize) -> usize {
+        argmax(&self.logits(scores, windows))
     }
 }
 
@@ -179,12 +211,12 @@ pub struct Evidence {
 impl Evidence {
     /// The conditional posterior of every pair at the temperature and floor of `config`.
     pub fn probabilities(&self, config: &RefineConfig) -> Vec<Vec<f32>> {
-        let t = config.temperature * (self.windows as f64).powf(config.temperature_exponent);
         self.scores
             .iter()
             .map(|scores| {
-                let best = scores.iter().copied().fold(f64::INFINITY, f64::min);
-                let e: Vec<f64> = scores.iter().map(|s| ((best - s) / t).exp()).collect();
+                let logits = config.logits(scores, self.windows);
+                let top = logits.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = logits.iter().map(|l| (l - top).exp()).collect();
                 let z: f64 = e.iter().sum();
                 let even = config.floor / scores.len().max(1) as f64;
                 e.iter()
@@ -284,7 +316,7 @@ pub fn refine_types(
                 })
                 .collect();
             let scores = score(&candidates)?;
-            let best = argmin(&scores);
+            let best = config.choose(&scores, w);
             if best != types[p] {
                 types[p] = best;
                 changed = true;
@@ -307,11 +339,15 @@ pub fn refine_types(
     }))
 }
 
-fn argmin(v: &[f64]) -> usize {
-    v.iter()
-        .enumerate()
-        .min_by(|a, b| a.1.total_cmp(b.1))
-        .map_or(0, |(i, _)| i)
+/// The first index of the largest value.
+fn argmax(v: &[f64]) -> usize {
+    let mut best = 0;
+    for (i, x) in v.iter().enumerate() {
+        if x.total_cmp(&v[best]).is_gt() {
+            best = i;
+        }
+    }
+    best
 }
 
 #[cfg(test)]
@@ -379,5 +415,35 @@ mod tests {
         let z = 1.0 + (-2f32).exp() + (-20f32).exp();
         assert!((floored[2] - (0.1 + 0.7 * (-20f32).exp() / z)).abs() < 1e-5);
         assert!((floored.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn type_offsets_shift_the_posterior_and_the_choice() {
+        let config = RefineConfig {
+            temperature: 1.0,
+            bias: vec![0.0, 2.5, 0.0],
+            ..RefineConfig::default()
+        };
+        // Type 0 scores 2 nats better; an offset of 2.5 for type 1 outweighs it.
+        let scores = [10.0, 12.0, 30.0];
+        assert_eq!(RefineConfig::default().choose(&scores, 4), 0);
+        assert_eq!(config.choose(&scores, 4), 1);
+        let probs = Evidence {
+            scores: vec![scores.to_vec()],
+            windows: 4,
+        }
+        .probabilities(&config)
+        .remove(0);
+        let z = 1.0 + (0.5f32).exp() + (-20f32).exp();
+        assert!((probs[1] - (0.5f32).exp() / z).abs() < 1e-6, "{probs:?}");
+        // Ties keep the first type.
+        assert_eq!(RefineConfig::default().choose(&[3.0, 3.0, 3.0], 1), 0);
+        for bad in [vec![f64::NAN], vec![0.0, 21.0]] {
+            let c = RefineConfig {
+                bias: bad,
+                ..RefineConfig::default()
+            };
+            assert!(c.validate().is_err());
+        }
     }
 }
