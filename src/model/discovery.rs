@@ -155,6 +155,16 @@ impl CausalConfig {
                     r.bias
                 ));
             }
+            if r.searched_types
+                .iter()
+                .any(|&t| t == 0 || t >= self.prior.len())
+            {
+                return Err(format!(
+                    "the refinement's searched types must be relations, 1 to {}, got {:?}",
+                    self.prior.len() - 1,
+                    r.searched_types
+                ));
+            }
         }
         let sum: f64 = self.prior.iter().sum();
         let finite = sum.is_finite() && self.prior.iter().all(|p| p.is_finite());
@@ -274,7 +284,7 @@ impl CausalModel {
             Some(r) => InferredGraph {
                 probs: r.probs,
                 types: r.types,
-                params: graph.params,
+                params: r.params,
                 evidence: Some(r.evidence),
             },
             None => graph,
@@ -898,6 +908,80 @@ mod tests {
             r.bias.push(-1.0);
         }
         assert!(c.validate().is_ok());
+        for bad in [vec![0], vec![3]] {
+            if let Some(r) = c.refine.as_mut() {
+                r.searched_types = bad;
+            }
+            assert!(c.validate().unwrap_err().contains("searched types"));
+        }
+    }
+
+    /// With a parameter search the refinement keeps the parameters of pairs without a
+    /// relation, moves the others to the grid's best (within its reach, positive), and its
+    /// reported probabilities still choose each pair's type under the parameters found.
+    #[test]
+    fn the_parameter_search_moves_only_related_pairs_and_within_reach() {
+        let dev = Device::Cpu;
+        let track = circling_track(4, 30);
+        let mut config = tiny();
+        config.refine = Some(RefineConfig {
+            rollout: 3,
+            sweeps: 4,
+            stride: 2,
+            smoothing: 0,
+            ..RefineConfig::default()
+        });
+        let plain = seeded_model(config.clone(), 3);
+        let before = infer_graphs(&plain, &[&track], 0, 30, &dev)
+            .unwrap()
+            .remove(0);
+        if let Some(r) = config.refine.as_mut() {
+            r.param_search = 2;
+        }
+        let searching = seeded_model(config, 3);
+        let proposal = infer_graphs(&searching, &[&track], 0, 30, &dev);
+        let searched = proposal.unwrap().remove(0);
+        let mut moved = 0;
+        for p in 0..searched.types.len() {
+            let (a, b) = (before.params[p], searched.params[p]);
+            if searched.types[p] == 0 {
+                assert_eq!(a, b, "pair {p} has no relation");
+            } else {
+                // Two steps of 0.1 and three of 0.025 at most.
+                assert!((a - b).abs() <= 0.2 + 0.075 + 1e-5 && b > 0.0, "{a} -> {b}");
+                moved += (a != b) as usize;
+            }
+            let best = searched.probs[p]
+                .iter()
+                .enumerate()
+                .max_by(|x, y| x.1.total_cmp(y.1))
+                .unwrap()
+                .0;
+            assert_eq!(best, searched.types[p]);
+        }
+        assert!(
+            moved > 0 || searched.types.iter().all(|&t| t == 0),
+            "{searched:?}"
+        );
+        // Restricted to type 2, the pairs of type 1 keep their parameters.
+        let mut config = tiny();
+        config.refine = Some(RefineConfig {
+            rollout: 3,
+            sweeps: 4,
+            stride: 2,
+            smoothing: 0,
+            param_search: 2,
+            searched_types: vec![2],
+            ..RefineConfig::default()
+        });
+        let only = infer_graphs(&seeded_model(config, 3), &[&track], 0, 30, &dev)
+            .unwrap()
+            .remove(0);
+        for p in 0..only.types.len() {
+            if only.types[p] != 2 {
+                assert_eq!(only.params[p], before.params[p], "pair {p}");
+            }
+        }
     }
 
     /// A track of `n` keypoints on circles of different speeds, `frames` long (no simulator:

@@ -25,6 +25,14 @@ use super::graph::{EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
 /// a trap where the mean gets no gradient (measured: the loss stalled at the bound).
 pub const LOG_STD_RANGE: (f64, f64) = (-4.0, 3.0);
 
+/// Predicted positions are held within `[-POSITION_LIMIT, POSITION_LIMIT]` (normalised units;
+/// the frame spans [-1, 1] and the Multi-Body walls hold the balls near ±0.9). A history
+/// frame that is wrong (a ball leaving the frame, its keypoint found elsewhere) hands the
+/// force laws a stretch far outside anything they were trained on, and a rollout can then
+/// diverge to infinity within a few steps (measured: NaN errors by step 10 on one episode
+/// of 50); held in bounds, it is scored as the poor prediction it is.
+pub const POSITION_LIMIT: f64 = 3.0;
+
 /// How an edge acts on its two keypoints.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -287,7 +295,8 @@ impl DynamicsModule {
         let mut out = Vec::with_capacity(steps);
         for s in 0..steps {
             let act = actions.narrow(1, s, hlen)?;
-            let p = self.step(topology, &window, &act, graph)?;
+            let mut p = self.step(topology, &window, &act, graph)?;
+            p.mean = p.mean.clamp(-POSITION_LIMIT, POSITION_LIMIT)?;
             window = Tensor::cat(&[&window.narrow(1, 1, hlen - 1)?, &p.mean.unsqueeze(1)?], 1)?;
             out.push(p);
         }
@@ -341,8 +350,10 @@ impl DynamicsModule {
                     rng.sample(rand_distr::StandardNormal),
                 );
                 let c = &chol[3 * i..3 * i + 3];
-                drawn[2 * i] = mean[2 * i] + c[0].exp() * z1 / scale;
-                drawn[2 * i + 1] = mean[2 * i + 1] + (c[2] * z1 + c[1].exp() * z2) / scale;
+                let limit = POSITION_LIMIT as f32;
+                drawn[2 * i] = (mean[2 * i] + c[0].exp() * z1 / scale).clamp(-limit, limit);
+                drawn[2 * i + 1] =
+                    (mean[2 * i + 1] + (c[2] * z1 + c[1].exp() * z2) / scale).clamp(-limit, limit);
             }
             out.push(
                 (0..n)
@@ -586,5 +597,70 @@ mod central_tests {
             assert!(a[3] > 0.0 && b[3] < 0.0, "{a:?} {b:?}");
             assert!(a[4] > 0.0 && b[4] < 0.0, "{a:?} {b:?}");
         }
+    }
+}
+
+#[cfg(test)]
+mod rollout_tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    /// A history whose last frame puts one keypoint a whole frame away from where it was (a
+    /// ball that left the picture, found elsewhere), under a graph of stiff springs with
+    /// lengths far from the distances: every predicted and sampled position stays finite and
+    /// within the bounds, step after step.
+    #[test]
+    fn a_wild_history_gives_a_bounded_rollout() {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let config = crate::model::discovery::CausalConfig::ball().dynamics;
+        let module = DynamicsModule::new(config, vb).unwrap();
+        // Weights far larger than trained ones, so the laws' output is huge.
+        for var in varmap.all_vars() {
+            let big = (var.as_tensor() * 40.0).unwrap();
+            var.set(&big).unwrap();
+        }
+        let n = 4;
+        let topo = Topology::new(n, &dev).unwrap();
+        let history = Tensor::new(
+            &[[
+                [[0.1f32, 0.1], [0.5, 0.2], [-0.3, 0.4], [0.9, -0.4]],
+                [[0.1f32, 0.1], [0.5, 0.2], [-0.3, 0.4], [-0.1, 0.6]],
+            ]],
+            &dev,
+        )
+        .unwrap();
+        let steps = 40;
+        let actions = Tensor::zeros((1, 2 + steps - 1, n, 2), DType::F32, &dev).unwrap();
+        let pairs = topo.num_pairs();
+        let weights = Tensor::from_vec(
+            (0..pairs).flat_map(|_| [0f32, 0.0, 1.0]).collect(),
+            (1, pairs, 3),
+            &dev,
+        )
+        .unwrap();
+        let graph = EdgeGraph {
+            weights,
+            param: Tensor::full(2.5f32, (1, pairs, 1), &dev).unwrap(),
+        };
+        let preds = module
+            .rollout(&topo, &history, &actions, &graph, steps)
+            .unwrap();
+        let mut far = 0f32;
+        for p in &preds {
+            let v: Vec<f32> = p.mean.flatten_all().unwrap().to_vec1().unwrap();
+            assert!(v
+                .iter()
+                .all(|x| x.is_finite() && x.abs() <= POSITION_LIMIT as f32));
+            far = v.iter().fold(far, |m, x| m.max(x.abs()));
+        }
+        // The weights did make it diverge: without the bounds it would have left them.
+        assert!(far >= POSITION_LIMIT as f32 - 1e-4, "{far}");
+        let spread = module
+            .sampled_spread(&topo, &history, &actions, &graph, steps, 8, 3)
+            .unwrap();
+        assert!(spread.iter().flatten().flatten().all(|c| c.is_finite()));
     }
 }

@@ -66,6 +66,24 @@ pub struct RefineConfig {
     /// `vcdn calibrate` fits it with the temperature.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub bias: Vec<f64>,
+    /// Search the edge parameter of every pair with a relation by the same likelihood, after
+    /// the types are settled: `param_search` steps of 0.1 keypoint units either side of the
+    /// inference module's value, then steps of 0.025 around the best (0: keep the inference
+    /// module's). The inference module's length is the pair's mean distance plus a bounded
+    /// offset, so a spring whose balls spend the episode far from its rest length is out of
+    /// its reach; the dynamics' force law, given a length, says where the spring pulls to.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub param_search: usize,
+    /// The learned edge types whose parameters are searched (empty: every type but the
+    /// first). A rod holds its pair near its length, so the pair's mean distance already is
+    /// one (measured on the Ball validation episodes: searching rods too took their abs(r)
+    /// from 0.994 to 0.981, searching springs took theirs from 0.785 to 0.885).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub searched_types: Vec<usize>,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 fn unit_temperature() -> f64 {
@@ -83,6 +101,8 @@ impl Default for RefineConfig {
             temperature_exponent: 0.0,
             floor: 0.0,
             bias: Vec::new(),
+            param_search: 0,
+            searched_types: Vec::new(),
         }
     }
 }
@@ -95,6 +115,7 @@ impl RefineConfig {
             && (1..=100).contains(&self.sweeps)
             && (1..=100).contains(&self.stride)
             && self.smoothing <= 50
+            && self.param_search <= 20
             && self.temperature.is_finite()
             && self.temperature > 0.0
             && self.temperature <= 1e6
@@ -103,7 +124,7 @@ impl RefineConfig {
             && self.bias.iter().all(|b| b.is_finite() && b.abs() <= 20.0);
         if !fits {
             return Err(format!(
-                "graph refinement needs a rollout, sweep count and stride of 1 to 100, a smoothing of at most 50 frames, a temperature above 0 (at most 1e6), a temperature exponent of 0 to 2, a floor in [0, 0.5) and type offsets of at most 20 in size, got {self:?}"
+                "graph refinement needs a rollout, sweep count and stride of 1 to 100, a smoothing of at most 50 frames, a parameter search of at most 20 steps, a temperature above 0 (at most 1e6), a temperature exponent of 0 to 2, a floor in [0, 0.5) and type offsets of at most 20 in size, got {self:?}"
             ));
         }
         Ok(())
@@ -196,6 +217,9 @@ pub struct RefinedTypes {
     pub evidence: Evidence,
     /// Sweeps over the pairs that were made (the last moved no pair, or the limit was hit).
     pub passes: usize,
+    /// `params[p]`: the edge parameter of pair `p`: the proposal's, or the likelihood's best
+    /// with [`RefineConfig::param_search`].
+    pub params: Vec<f32>,
 }
 
 /// What a refined graph's probabilities come from: per pair, the score of each type given the
@@ -259,18 +283,23 @@ pub fn refine_types(
     let log_prior: Vec<f64> = prior.iter().map(|p| p.ln()).collect();
     let pairs = proposal.types.len();
     let w = windows.count;
-    let param = Tensor::from_vec(proposal.params.to_vec(), (1, pairs, 1), device)?;
-    // Scores of candidate graphs, all windows of all candidates in one batch.
-    let score = |candidates: &[Vec<usize>]| -> Result<Vec<f64>> {
+    // Scores of candidate graphs (types and parameters), all windows of all candidates in
+    // one batch.
+    let score = |candidates: &[(Vec<usize>, Vec<f32>)]| -> Result<Vec<f64>> {
         let c = candidates.len();
-        let weights = one_hot(candidates, k, device)?
+        let types: Vec<Vec<usize>> = candidates.iter().map(|(t, _)| t.clone()).collect();
+        let weights = one_hot(&types, k, device)?
             .unsqueeze(1)?
             .repeat((1, w, 1, 1))?
             .reshape((c * w, pairs, k))?;
-        let edges = EdgeGraph {
-            weights,
-            param: param.repeat((c * w, 1, 1))?,
-        };
+        let flat: Vec<f32> = candidates
+            .iter()
+            .flat_map(|(_, p)| p.iter().copied())
+            .collect();
+        let param = Tensor::from_vec(flat, (c, 1, pairs, 1), device)?
+            .repeat((1, w, 1, 1))?
+            .reshape((c * w, pairs, 1))?;
+        let edges = EdgeGraph { weights, param };
         let preds = dynamics.rollout(
             &topology,
             &windows.history.repeat((c, 1, 1, 1))?,
@@ -294,37 +323,76 @@ pub fn refine_types(
             .to_vec1()?;
         Ok(nll
             .iter()
-            .zip(candidates)
+            .zip(&types)
             .map(|(&l, types)| l as f64 - types.iter().map(|&t| log_prior[t]).sum::<f64>())
             .collect())
     };
     let mut types = proposal.types.to_vec();
+    let mut params = proposal.params.to_vec();
     let mut conditional = vec![vec![0f64; k]; pairs];
+    let mut passes = 0;
     // Up to `sweeps` sweeps that may move pairs, and one more when the last of them moved
     // some pair, so that every pair is scored against the graph of the others as it ends.
-    let mut passes = 0;
-    for _ in 0..=config.sweeps {
-        passes += 1;
-        let mut changed = false;
-        for p in 0..pairs {
-            crate::interrupt::check()?;
-            let candidates: Vec<Vec<usize>> = (0..k)
-                .map(|t| {
-                    let mut c = types.clone();
-                    c[p] = t;
-                    c
-                })
-                .collect();
-            let scores = score(&candidates)?;
-            let best = config.choose(&scores, w);
-            if best != types[p] {
-                types[p] = best;
-                changed = true;
+    let mut sweep =
+        |types: &mut Vec<usize>, params: &[f32], conditional: &mut Vec<Vec<f64>>| -> Result<()> {
+            for _ in 0..=config.sweeps {
+                passes += 1;
+                let mut changed = false;
+                for p in 0..pairs {
+                    crate::interrupt::check()?;
+                    let candidates: Vec<(Vec<usize>, Vec<f32>)> = (0..k)
+                        .map(|t| {
+                            let mut c = types.clone();
+                            c[p] = t;
+                            (c, params.to_vec())
+                        })
+                        .collect();
+                    let scores = score(&candidates)?;
+                    let best = config.choose(&scores, w);
+                    if best != types[p] {
+                        types[p] = best;
+                        changed = true;
+                    }
+                    conditional[p] = scores;
+                }
+                if !changed {
+                    break;
+                }
             }
-            conditional[p] = scores;
+            Ok(())
+        };
+    sweep(&mut types, &params, &mut conditional)?;
+    if config.param_search > 0 {
+        // Type 0 is no relation (see `CausalConfig::prior`): its parameter acts on nothing.
+        let searched = |t: usize| {
+            t != 0 && (config.searched_types.is_empty() || config.searched_types.contains(&t))
+        };
+        for p in (0..pairs).filter(|&p| searched(types[p])) {
+            for (step, reach) in [(0.1f32, config.param_search as i32), (0.025, 3)] {
+                let centre = params[p];
+                let candidates: Vec<(Vec<usize>, Vec<f32>)> = (-reach..=reach)
+                    .map(|i| centre + i as f32 * step)
+                    .filter(|&l| l > 0.0)
+                    .map(|l| {
+                        let mut c = params.clone();
+                        c[p] = l;
+                        (types.clone(), c)
+                    })
+                    .collect();
+                let scores = score(&candidates)?;
+                let best = scores
+                    .iter()
+                    .enumerate()
+                    .min_by(|a, b| a.1.total_cmp(b.1))
+                    .map_or(0, |(i, _)| i);
+                params[p] = candidates[best].1[p];
+            }
         }
-        if !changed {
-            break;
+        // The types again, scored under the parameters found; a pair that ends as a type
+        // that is not searched keeps the proposal's parameter.
+        sweep(&mut types, &params, &mut conditional)?;
+        for p in (0..pairs).filter(|&p| !searched(types[p])) {
+            params[p] = proposal.params[p];
         }
     }
     let evidence = Evidence {
@@ -336,10 +404,10 @@ pub fn refine_types(
         probs: evidence.probabilities(config),
         evidence,
         passes,
+        params,
     }))
 }
 
-/// The first index of the largest value.
 fn argmax(v: &[f64]) -> usize {
     let mut best = 0;
     for (i, x) in v.iter().enumerate() {
