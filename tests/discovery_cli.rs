@@ -615,4 +615,41 @@ fn calibrate_fits_the_posterior_temperature_and_eval_reports_calibration() {
     );
     assert_eq!(c["dynamics"]["calibration"]["rounds"], 2);
     assert_eq!(c["dynamics"]["calibration"]["fit_bias"], false);
+    // The spring lengths searched by the likelihood: written with the fit, by learned type.
+    // A learned type that is a relation (type 0 is the silent one): the one searched.
+    let names: Vec<String> = config(dir)["dynamics"]["relation_names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n.as_str().unwrap().to_string())
+        .collect();
+    let searched = (1..names.len()).find(|&t| names[t] != "none").unwrap();
+    fn args(search: &str) -> [&str; 15] {
+        [
+            "calibrate",
+            "--checkpoint",
+            "ckpt",
+            "--data",
+            "valid",
+            "--keypoints",
+            "ground-truth",
+            "--observed",
+            "20",
+            "--rounds",
+            "1",
+            "--param-search",
+            "2",
+            "--search",
+            search,
+        ]
+    }
+    ok(&run_in(dir, &args(&names[searched])));
+    let c = config(dir);
+    let refine = &c["dynamics"]["architecture"]["refine"];
+    assert_eq!(refine["param_search"], 2);
+    assert_eq!(refine["searched_types"], serde_json::json!([searched]));
+    let before = std::fs::read(dir.join("ckpt/config.json")).unwrap();
+    assert_clean_failure(&run_in(dir, &args("none")), "--search none");
+    assert_clean_failure(&run_in(dir, &args("spirng")), "unknown relation 'spirng'");
+    assert_eq!(before, std::fs::read(dir.join("ckpt/config.json")).unwrap());
 }

@@ -40,6 +40,15 @@ pub struct CalibrateArgs {
     #[arg(long, value_delimiter = ',', default_value = "20,40,60,80,100",
           value_parser = super::common::ranges::count(2, 100_000))]
     pub observed: Vec<usize>,
+    /// Search the edge parameters of pairs of the `--search` relations by the likelihood,
+    /// this many steps of 0.1 keypoint units either side of the inference module's (0: off;
+    /// default: the checkpoint's setting). Written into the checkpoint with the fit.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(0..=20))]
+    pub param_search: Option<u32>,
+    /// The relations whose parameters `--param-search` searches, e.g. `spring` (default: the
+    /// checkpoint's setting; every relation when it has none).
+    #[arg(long, value_delimiter = ',')]
+    pub search: Option<Vec<String>>,
     /// Fit the temperature and the floor only, keeping the checkpoint's type offsets.
     #[arg(long)]
     pub no_bias: bool,
@@ -65,6 +74,35 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         );
     };
     let names = loaded.relation_names.clone();
+    let mut base = base;
+    if let Some(steps) = args.param_search {
+        base.param_search = steps as usize;
+    }
+    if let Some(kinds) = &args.search {
+        base.searched_types = kinds
+            .iter()
+            .map(|name| {
+                let kind = RelationKind::from_name(name.trim())?;
+                anyhow::ensure!(
+                    kind != RelationKind::None,
+                    "--search none: a pair without a relation has no parameter to search"
+                );
+                names
+                    .iter()
+                    .position(|n| *n == kind)
+                    .filter(|&t| t != 0)
+                    .with_context(|| {
+                        format!(
+                            "--search {name}: the checkpoint has no learned relation of that kind to search (its types: {})",
+                            names.iter().map(|n| n.name()).collect::<Vec<_>>().join(", ")
+                        )
+                    })
+            })
+            .collect::<anyhow::Result<_>>()?;
+    }
+    let mut candidate = loaded.model.config.clone();
+    candidate.refine = Some(base.clone());
+    candidate.validate().map_err(anyhow::Error::msg)?;
     let perception = perception_source(args.keypoints, args.perception.as_deref(), &checkpoint)?;
     let entries = eval_entries(&args.data)?;
     anyhow::ensure!(
@@ -216,11 +254,24 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         "temperature_exponent".into(),
         fit.temperature_exponent.into(),
     );
-    if fit.bias.is_empty() {
-        refine.remove("bias");
-    } else {
-        refine.insert("bias".into(), fit.bias.clone().into());
-    }
+    let mut set = |key: &str, value: serde_json::Value, empty: bool| {
+        if empty {
+            refine.remove(key);
+        } else {
+            refine.insert(key.into(), value);
+        }
+    };
+    set("bias", fit.bias.clone().into(), fit.bias.is_empty());
+    set(
+        "param_search",
+        fit.param_search.into(),
+        fit.param_search == 0,
+    );
+    set(
+        "searched_types",
+        fit.searched_types.clone().into(),
+        fit.searched_types.is_empty(),
+    );
     section.insert(
         "calibration".into(),
         serde_json::json!({
