@@ -25,13 +25,25 @@ use super::graph::{EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
 /// a trap where the mean gets no gradient (measured: the loss stalled at the bound).
 pub const LOG_STD_RANGE: (f64, f64) = (-4.0, 3.0);
 
-/// Predicted positions are held within `[-POSITION_LIMIT, POSITION_LIMIT]` (normalised units;
-/// the frame spans [-1, 1] and the Multi-Body walls hold the balls near ±0.9). A history
-/// frame that is wrong (a ball leaving the frame, its keypoint found elsewhere) hands the
-/// force laws a stretch far outside anything they were trained on, and a rollout can then
-/// diverge to infinity within a few steps (measured: NaN errors by step 10 on one episode
-/// of 50); held in bounds, it is scored as the poor prediction it is.
+/// A rollout's predicted positions are held within `[-POSITION_LIMIT, POSITION_LIMIT]`
+/// (normalised units; the frame spans [-1, 1] and the Multi-Body walls hold the balls near
+/// ±0.9), and each step moves a keypoint at most [`MAX_STEP`] per axis. A history frame that
+/// is wrong (a ball leaving the picture, its keypoint found elsewhere for a few frames) hands
+/// the force laws a velocity and a stretch far outside anything they were trained on, and a
+/// rollout can then diverge to infinity within a few steps (measured: NaN errors by step 10
+/// on one held-out episode of 50); held in bounds, it stays the poor but finite prediction
+/// of one keypoint.
 pub const POSITION_LIMIT: f64 = 3.0;
+
+/// The most a keypoint moves per frame and axis in a rollout: the fastest ball of the 380
+/// training episodes moves 0.151 units per frame along an axis (the 99.9th percentile of
+/// all steps 0.111), so this bound never binds on motion the model has seen.
+pub const MAX_STEP: f64 = 0.25;
+
+/// `mean` held within [`MAX_STEP`] of `last` per axis and within [`POSITION_LIMIT`].
+fn bounded(last: &Tensor, mean: &Tensor) -> Result<Tensor> {
+    (last + (mean - last)?.clamp(-MAX_STEP, MAX_STEP)?)?.clamp(-POSITION_LIMIT, POSITION_LIMIT)
+}
 
 /// How an edge acts on its two keypoints.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -281,7 +293,8 @@ impl DynamicsModule {
 
     /// Autoregressive rollout of `steps` steps after `history` `[B, H, N, 2]`; `actions`
     /// `[B, H + steps - 1, N, 2]` covers the history frames and every predicted frame but the
-    /// last (the action of frame `t` is known when frame `t + 1` is predicted).
+    /// last (the action of frame `t` is known when frame `t + 1` is predicted). The means
+    /// are held in bounds ([`POSITION_LIMIT`], [`MAX_STEP`]).
     pub fn rollout(
         &self,
         topology: &Topology,
@@ -290,13 +303,41 @@ impl DynamicsModule {
         graph: &EdgeGraph,
         steps: usize,
     ) -> Result<Vec<Prediction>> {
+        self.rollout_with(topology, history, actions, graph, steps, true)
+    }
+
+    /// [`DynamicsModule::rollout`] without the bounds, for training: every prediction gets
+    /// its gradient, however far off it is.
+    pub fn training_rollout(
+        &self,
+        topology: &Topology,
+        history: &Tensor,
+        actions: &Tensor,
+        graph: &EdgeGraph,
+        steps: usize,
+    ) -> Result<Vec<Prediction>> {
+        self.rollout_with(topology, history, actions, graph, steps, false)
+    }
+
+    fn rollout_with(
+        &self,
+        topology: &Topology,
+        history: &Tensor,
+        actions: &Tensor,
+        graph: &EdgeGraph,
+        steps: usize,
+        bound: bool,
+    ) -> Result<Vec<Prediction>> {
         let hlen = self.config.history;
         let mut window = history.clone();
         let mut out = Vec::with_capacity(steps);
         for s in 0..steps {
             let act = actions.narrow(1, s, hlen)?;
             let mut p = self.step(topology, &window, &act, graph)?;
-            p.mean = p.mean.clamp(-POSITION_LIMIT, POSITION_LIMIT)?;
+            if bound {
+                let last = window.narrow(1, hlen - 1, 1)?.squeeze(1)?;
+                p.mean = bounded(&last, &p.mean)?;
+            }
             window = Tensor::cat(&[&window.narrow(1, 1, hlen - 1)?, &p.mean.unsqueeze(1)?], 1)?;
             out.push(p);
         }
@@ -340,6 +381,7 @@ impl DynamicsModule {
         let mut out = Vec::with_capacity(steps);
         for s in 0..steps {
             let p = self.step(topology, &window, &actions.narrow(1, s, hlen)?, &graph)?;
+            let last: Vec<f32> = window.narrow(1, hlen - 1, 1)?.flatten_all()?.to_vec1()?;
             let mean: Vec<f32> = p.mean.flatten_all()?.to_vec1()?;
             let chol: Vec<f32> = p.cholesky.flatten_all()?.to_vec1()?;
             let scale = ACCELERATION_SCALE as f32;
@@ -350,10 +392,16 @@ impl DynamicsModule {
                     rng.sample(rand_distr::StandardNormal),
                 );
                 let c = &chol[3 * i..3 * i + 3];
-                let limit = POSITION_LIMIT as f32;
-                drawn[2 * i] = (mean[2 * i] + c[0].exp() * z1 / scale).clamp(-limit, limit);
-                drawn[2 * i + 1] =
-                    (mean[2 * i + 1] + (c[2] * z1 + c[1].exp() * z2) / scale).clamp(-limit, limit);
+                let draw = [
+                    mean[2 * i] + c[0].exp() * z1 / scale,
+                    mean[2 * i + 1] + (c[2] * z1 + c[1].exp() * z2) / scale,
+                ];
+                for d in 0..2 {
+                    let from = last[2 * i + d];
+                    let step = (draw[d] - from).clamp(-MAX_STEP as f32, MAX_STEP as f32);
+                    drawn[2 * i + d] =
+                        (from + step).clamp(-POSITION_LIMIT as f32, POSITION_LIMIT as f32);
+                }
             }
             out.push(
                 (0..n)
@@ -608,8 +656,8 @@ mod rollout_tests {
 
     /// A history whose last frame puts one keypoint a whole frame away from where it was (a
     /// ball that left the picture, found elsewhere), under a graph of stiff springs with
-    /// lengths far from the distances: every predicted and sampled position stays finite and
-    /// within the bounds, step after step.
+    /// lengths far from the distances: every predicted and sampled position stays finite,
+    /// within the frame's bounds and within a step's reach of the one before.
     #[test]
     fn a_wild_history_gives_a_bounded_rollout() {
         let dev = Device::Cpu;
@@ -648,16 +696,42 @@ mod rollout_tests {
         let preds = module
             .rollout(&topo, &history, &actions, &graph, steps)
             .unwrap();
-        let mut far = 0f32;
+        let mut last: Vec<f32> = history
+            .narrow(1, 1, 1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let mut fastest = 0f32;
         for p in &preds {
             let v: Vec<f32> = p.mean.flatten_all().unwrap().to_vec1().unwrap();
             assert!(v
                 .iter()
                 .all(|x| x.is_finite() && x.abs() <= POSITION_LIMIT as f32));
-            far = v.iter().fold(far, |m, x| m.max(x.abs()));
+            for (a, b) in v.iter().zip(&last) {
+                fastest = fastest.max((a - b).abs());
+            }
+            last = v;
         }
-        // The weights did make it diverge: without the bounds it would have left them.
-        assert!(far >= POSITION_LIMIT as f32 - 1e-4, "{far}");
+        assert!(fastest <= MAX_STEP as f32 + 1e-5, "{fastest}");
+        // The weights did make it run off: the step bound binds.
+        assert!(fastest >= MAX_STEP as f32 - 1e-4, "{fastest}");
+        // Unbounded, the same rollout leaves the bounds (what training sees).
+        let raw = module
+            .training_rollout(&topo, &history, &actions, &graph, steps)
+            .unwrap();
+        let v: Vec<f32> = raw[steps - 1]
+            .mean
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(
+            v.iter()
+                .any(|x| !x.is_finite() || x.abs() > POSITION_LIMIT as f32),
+            "{v:?}"
+        );
         let spread = module
             .sampled_spread(&topo, &history, &actions, &graph, steps, 8, 3)
             .unwrap();

@@ -446,7 +446,7 @@ impl DynamicsRun {
         if self.adam.step < o.param_warmup {
             graph.param = graph.param.zeros_like()?;
         }
-        let preds = self.model.dynamics.rollout(
+        let preds = self.model.dynamics.training_rollout(
             topology,
             &batch.history,
             &batch.actions,
