@@ -725,7 +725,19 @@ mod tests {
         let model = seeded_model(tiny(), 3);
         let n = 3;
         let topo = Topology::new(n, &dev).unwrap();
-        let hist = Tensor::randn(0f32, 0.3, (1, 3, n, 2), &dev).unwrap();
+        // Positions spread over the frame, moving a few hundredths of a unit per frame like
+        // the balls do (a rollout moves a keypoint at most `MAX_STEP` per frame).
+        let base = Tensor::randn(0f32, 0.3, (1, 1, n, 2), &dev).unwrap();
+        let vel = Tensor::randn(0f32, 0.03, (1, 1, n, 2), &dev).unwrap();
+        let hist = Tensor::cat(
+            &[
+                &base,
+                &(&base + &vel).unwrap(),
+                &(&base + (&vel * 2.0).unwrap()).unwrap(),
+            ],
+            1,
+        )
+        .unwrap();
         let acts = Tensor::zeros((1, 3 + 9, n, 2), DType::F32, &dev).unwrap();
         let graph = PairGraph {
             types: vec![1, 0, 2],
