@@ -381,7 +381,6 @@ impl DynamicsModule {
         let mut out = Vec::with_capacity(steps);
         for s in 0..steps {
             let p = self.step(topology, &window, &actions.narrow(1, s, hlen)?, &graph)?;
-            let last: Vec<f32> = window.narrow(1, hlen - 1, 1)?.flatten_all()?.to_vec1()?;
             let mean: Vec<f32> = p.mean.flatten_all()?.to_vec1()?;
             let chol: Vec<f32> = p.cholesky.flatten_all()?.to_vec1()?;
             let scale = ACCELERATION_SCALE as f32;
@@ -392,17 +391,16 @@ impl DynamicsModule {
                     rng.sample(rand_distr::StandardNormal),
                 );
                 let c = &chol[3 * i..3 * i + 3];
-                let draw = [
-                    mean[2 * i] + c[0].exp() * z1 / scale,
-                    mean[2 * i + 1] + (c[2] * z1 + c[1].exp() * z2) / scale,
-                ];
-                for d in 0..2 {
-                    let from = last[2 * i + d];
-                    let step = (draw[d] - from).clamp(-MAX_STEP as f32, MAX_STEP as f32);
-                    drawn[2 * i + d] =
-                        (from + step).clamp(-POSITION_LIMIT as f32, POSITION_LIMIT as f32);
-                }
+                drawn[2 * i] = mean[2 * i] + c[0].exp() * z1 / scale;
+                drawn[2 * i + 1] = mean[2 * i + 1] + (c[2] * z1 + c[1].exp() * z2) / scale;
             }
+            // The draws held in the rollout's bounds, like the means.
+            let last = window.narrow(1, hlen - 1, 1)?.squeeze(1)?;
+            let next = bounded(
+                &last,
+                &Tensor::from_vec(drawn, (samples, n, 2), history.device())?,
+            )?;
+            let drawn: Vec<f32> = next.flatten_all()?.to_vec1()?;
             out.push(
                 (0..n)
                     .map(|k| {
@@ -426,8 +424,7 @@ impl DynamicsModule {
                     })
                     .collect(),
             );
-            let next = Tensor::from_vec(drawn, (samples, 1, n, 2), history.device())?;
-            window = Tensor::cat(&[&window.narrow(1, 1, hlen - 1)?, &next], 1)?;
+            window = Tensor::cat(&[&window.narrow(1, 1, hlen - 1)?, &next.unsqueeze(1)?], 1)?;
         }
         Ok(out)
     }
