@@ -51,8 +51,8 @@ use crate::model::discovery::{
     PairGraph, Rollout, Variant,
 };
 use crate::model::graph::Topology;
-use crate::model::perception::PixelMap;
-use crate::model::tracks::Track;
+use crate::model::perception::{Detections, PixelMap};
+use crate::model::tracks::{found_keypoints, Track};
 use crate::sim::multibody::resimulate_with_edits;
 use crate::stats::ParamCalibration;
 
@@ -266,12 +266,12 @@ impl Inspection {
                 history.start, history.end, history.end
             )));
         }
-        let keypoints = models
-            .perception
-            .model
-            .detect(&source.frames, false, &device, on_frames)?
-            .keypoints;
-        let track = track_of(&source, keypoints, models.perception.config.num_keypoints)?;
+        let detections =
+            models
+                .perception
+                .model
+                .detect(&source.frames, false, &device, on_frames)?;
+        let track = track_of(&source, &detections, models.perception.config.num_keypoints)?;
         check_motion(
             &track,
             observe.clone(),
@@ -568,9 +568,11 @@ impl Inspection {
     }
 }
 
-/// The keypoint track of `source`'s frames: aligned to the balls (and their forces) of a
-/// Multi-Body truth, with the drags of a cloth episode, or bare.
-pub fn track_of(source: &Source, keypoints: Vec<Vec<[f32; 2]>>, k: usize) -> Result<Track> {
+/// The keypoint track of `source`'s frames detected by the perception (`k` keypoints), the
+/// frames where a keypoint lost its object filled in ([`found_keypoints`]): aligned to the
+/// balls (and their forces) of a Multi-Body truth, with the drags of a cloth episode, or bare.
+pub fn track_of(source: &Source, detections: &Detections, k: usize) -> Result<Track> {
+    let (keypoints, lost) = found_keypoints(detections.keypoints.clone(), &detections.spread);
     Ok(match &source.truth {
         Some(Truth::Ball { episode, .. }) => {
             Track::detected(source.name.clone(), keypoints, episode).map_err(|e| {
@@ -582,7 +584,8 @@ pub fn track_of(source: &Source, keypoints: Vec<Vec<[f32; 2]>>, k: usize) -> Res
         }
         Some(Truth::Cloth(c)) => Track::cloth_detected(source.name.clone(), keypoints, c),
         None => Track::from_keypoints(source.name.clone(), keypoints),
-    })
+    }
+    .marking_lost(lost))
 }
 
 /// An error naming the first step of `rollout` whose prediction is not finite.

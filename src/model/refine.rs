@@ -6,7 +6,8 @@
 //! module, given a graph, says how well it explains what was seen. Refinement is coordinate
 //! ascent on the posterior of the types: for each pair in turn, every edge type is tried with
 //! the other pairs held, scored by the Gaussian negative log-likelihood of short rollouts from
-//! every window inside the observed frames plus the prior's `-ln p(type)`, and the best kept
+//! every window inside the observed frames (but those that see a keypoint that lost its
+//! object, whose position there is filled in) plus the prior's `-ln p(type)`, and the best kept
 //! (after the calibrated posterior's offset per type, [`RefineConfig::bias`]); sweeps repeat
 //! until nothing changes. The edge parameters stay the inference module's. The
 //! reported probabilities of a pair are its conditional posterior given the final graph of
@@ -164,7 +165,8 @@ struct Windows {
 
 impl Windows {
     /// Every `stride`-th window of `history + steps` frames inside `start..start + len`, with
-    /// `steps` at most `rollout` (None when not even one step fits).
+    /// `steps` at most `rollout` (None when not even one step fits), less those that see a
+    /// frame where a keypoint lost its object ([`Track::lost`]).
     fn new(
         track: &Track,
         start: usize,
@@ -185,7 +187,20 @@ impl Windows {
             .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect())
             .collect();
         let actions = &track.actions[start..start + len];
-        let starts: Vec<usize> = (0..=len - history - steps).step_by(config.stride).collect();
+        // A window that holds a frame where some keypoint lost its object scores a filled-in
+        // position, not the world: such windows are left out, unless that leaves none.
+        let every: Vec<usize> = (0..=len - history - steps).step_by(config.stride).collect();
+        let clean: Vec<usize> = every
+            .iter()
+            .copied()
+            .filter(|&s| {
+                // The moving average reaches `smoothing` frames either side.
+                let from = (start + s).saturating_sub(config.smoothing).max(start);
+                let to = (start + s + history + steps + config.smoothing).min(start + len);
+                !track.any_lost(from..to)
+            })
+            .collect();
+        let starts = if clean.is_empty() { every } else { clean };
         let gather = |offset: usize, frames: usize, source: &[Vec<[f32; 2]>]| -> Result<Tensor> {
             let parts: Vec<Tensor> = starts
                 .iter()
@@ -513,5 +528,39 @@ mod tests {
             };
             assert!(c.validate().is_err());
         }
+    }
+
+    #[test]
+    fn windows_that_see_a_lost_keypoint_are_left_out() {
+        let dev = Device::Cpu;
+        // Two keypoints moving steadily over 30 frames; keypoint 1 lost in frame 15.
+        let keypoints: Vec<Vec<[f32; 2]>> = (0..30)
+            .map(|t| vec![[0.01 * t as f32, 0.0], [0.5, -0.02 * t as f32]])
+            .collect();
+        let mut lost = vec![vec![false; 2]; 30];
+        lost[15][1] = true;
+        let track = Track::from_keypoints("t".into(), keypoints.clone()).marking_lost(lost);
+        let count = |track: &Track, smoothing| {
+            let config = RefineConfig {
+                rollout: 5,
+                stride: 2,
+                smoothing,
+                ..RefineConfig::default()
+            };
+            Windows::new(track, 0, 30, 2, &config, &dev)
+                .unwrap()
+                .unwrap()
+                .count
+        };
+        // Starts 0, 2, ..., 22; a window spans 7 frames. Without smoothing the starts 10, 12
+        // and 14 see frame 15; a 5-frame average also reaches two frames out (8 and 16).
+        assert_eq!(count(&track, 0), 12 - 3);
+        assert_eq!(count(&track, 2), 12 - 5);
+        let clean = Track::from_keypoints("c".into(), keypoints.clone());
+        assert_eq!(count(&clean, 2), 12);
+        // Lost everywhere: every window is scored rather than none.
+        let everywhere =
+            Track::from_keypoints("e".into(), keypoints).marking_lost(vec![vec![true; 2]; 30]);
+        assert_eq!(count(&everywhere, 2), 12);
     }
 }

@@ -43,8 +43,12 @@ pub struct Track {
     /// What the track is of, for messages and reports (a dataset episode's index `N`, or the
     /// source's name).
     pub name: String,
-    /// `[T][N]` keypoint positions.
+    /// `[T][N]` keypoint positions (of a detection, with the frames where a keypoint lost its
+    /// object filled in: see [`found_keypoints`]).
     pub keypoints: Vec<Vec<[f32; 2]>>,
+    /// `[T][N]`: whether keypoint `k` lost its object in frame `t` (its position there is
+    /// filled in, not seen). All false for ground truth and for plain keypoint lists.
+    pub lost: Vec<Vec<bool>>,
     /// `[T][N]` forces on each keypoint's ball (zero where unknown).
     pub actions: Vec<Vec<[f32; 2]>>,
     /// Ground truth aligned to the keypoints, for simulated or reference episodes (for cloth, the
@@ -61,6 +65,20 @@ impl Track {
     /// Keypoints `N` per frame (0 for an empty track).
     pub fn num_nodes(&self) -> usize {
         self.keypoints.first().map_or(0, Vec::len)
+    }
+
+    /// Whether some keypoint lost its object in one of `frames`.
+    pub fn any_lost(&self, frames: std::ops::Range<usize>) -> bool {
+        self.lost[frames].iter().flatten().any(|&l| l)
+    }
+
+    /// The track with `lost` (`[T][N]`, see [`found_keypoints`]) as its lost frames, cut to
+    /// the track's frames.
+    pub fn marking_lost(mut self, mut lost: Vec<Vec<bool>>) -> Self {
+        lost.truncate(self.num_frames());
+        debug_assert_eq!(lost.len(), self.num_frames());
+        self.lost = lost;
+        self
     }
 
     /// Frames `range` with each keypoint at the true position of the ball it follows (a
@@ -83,10 +101,12 @@ impl Track {
     /// A track without ground truth (a plain video), no actions.
     pub fn from_keypoints(name: String, keypoints: Vec<Vec<[f32; 2]>>) -> Self {
         let actions = keypoints.iter().map(|f| vec![[0.0; 2]; f.len()]).collect();
+        let lost = keypoints.iter().map(|f| vec![false; f.len()]).collect();
         Track {
             name,
             keypoints,
             actions,
+            lost,
             truth: None,
         }
     }
@@ -339,6 +359,52 @@ pub fn used_keypoints(spread: &[Vec<f32>]) -> Vec<usize> {
         .collect()
 }
 
+/// A keypoint whose heatmap spreads wider than this in one frame has lost its object there
+/// (mostly a ball at or beyond the picture's edge): measured with the shipped Ball perception
+/// on the 50 validation episodes of seed 31 (37,500 keypoint frames), a keypoint lands more
+/// than 0.1 units from its ball in 1% of the frames with a spread up to 0.35, 7% at 0.35-0.4,
+/// 31% at 0.4-0.45, 53% at 0.45-0.5 and 95-100% above 0.6. The same bound as
+/// [`UNUSED_KEYPOINT_SPREAD`]: lost in most frames is unused.
+pub const LOST_KEYPOINT_SPREAD: f32 = UNUSED_KEYPOINT_SPREAD;
+
+/// Detected keypoints with the frames where a keypoint lost its object (its heatmap spread
+/// above [`LOST_KEYPOINT_SPREAD`]) filled in, and which those are (`lost[t][k]`). A lost
+/// keypoint lands somewhere else and jumps back when its ball returns; a jump like that
+/// reads as a huge acceleration to the inference module and the dynamics. The filled
+/// position is linear in time between the nearest frames where the keypoint was found (held
+/// at the first or last of them at the track's ends). A keypoint that is unused (see
+/// [`used_keypoints`]) has no object to lose: it keeps its detections and is never marked.
+pub fn found_keypoints(
+    mut keypoints: Vec<Vec<[f32; 2]>>,
+    spread: &[Vec<f32>],
+) -> (Vec<Vec<[f32; 2]>>, Vec<Vec<bool>>) {
+    let n = keypoints.first().map_or(0, Vec::len);
+    let used = used_keypoints(spread);
+    let mut lost: Vec<Vec<bool>> = keypoints.iter().map(|f| vec![false; f.len()]).collect();
+    for &k in &used {
+        for (t, frame) in lost.iter_mut().enumerate() {
+            frame[k] = spread.get(t).is_some_and(|s| s[k] > LOST_KEYPOINT_SPREAD);
+        }
+        let found: Vec<usize> = (0..keypoints.len()).filter(|&t| !lost[t][k]).collect();
+        for t in (0..keypoints.len()).filter(|&t| lost[t][k]) {
+            let after = found.partition_point(|&f| f < t);
+            keypoints[t][k] = match (after.checked_sub(1).map(|i| found[i]), found.get(after)) {
+                (Some(a), Some(&b)) => {
+                    let w = (t - a) as f32 / (b - a) as f32;
+                    let (p, q) = (keypoints[a][k], keypoints[b][k]);
+                    [p[0] + w * (q[0] - p[0]), p[1] + w * (q[1] - p[1])]
+                }
+                (Some(a), None) => keypoints[a][k],
+                (None, Some(&b)) => keypoints[b][k],
+                // A used keypoint is found in at least half the frames.
+                (None, None) => keypoints[t][k],
+            };
+        }
+    }
+    debug_assert!(lost.iter().all(|f| f.len() == n));
+    (keypoints, lost)
+}
+
 /// [`load_tracks`]; with `drop_unused`, detected keypoints that found no object
 /// ([`used_keypoints`]) are dropped before they are matched to the balls, so that a video
 /// with fewer balls than the perception has keypoints gives a graph of its balls.
@@ -421,19 +487,29 @@ pub fn load_tracks_selecting(
                     (d.keypoints, d.spread)
                 }
             };
-        let kp = if drop_unused {
+        let (kp, spread) = if drop_unused {
             let keep = used_keypoints(&spread);
-            kp.into_iter()
-                .map(|f| keep.iter().map(|&k| f[k]).collect())
-                .collect()
+            (
+                kp.iter()
+                    .map(|f| keep.iter().map(|&k| f[k]).collect())
+                    .collect(),
+                spread
+                    .iter()
+                    .map(|f| keep.iter().map(|&k| f[k]).collect())
+                    .collect(),
+            )
         } else {
-            kp
+            (kp, spread)
         };
+        let (kp, lost) = found_keypoints(kp, &spread);
         let name = entry.index.to_string();
-        tracks.push(match episode {
-            EpisodeTruth::Ball(e) => Track::detected(name, kp, e)?,
-            EpisodeTruth::Cloth(e) => Track::cloth_detected(name, kp, e),
-        });
+        tracks.push(
+            match episode {
+                EpisodeTruth::Ball(e) => Track::detected(name, kp, e)?,
+                EpisodeTruth::Cloth(e) => Track::cloth_detected(name, kp, e),
+            }
+            .marking_lost(lost),
+        );
         on_episode();
     }
     if fresh && writable(cache_dir) {
@@ -510,6 +586,59 @@ mod tests {
             .collect();
         assert_eq!(used_keypoints(&spread), vec![0, 2]);
         assert!(used_keypoints(&[]).is_empty());
+    }
+
+    #[test]
+    fn lost_keypoints_are_filled_in_between_the_frames_where_they_were_found() {
+        // Keypoint 0 found throughout; keypoint 1 lost in frames 2-3 (interior) and 7 (the
+        // end); keypoint 2 wide in most frames (unused: never marked, kept as detected).
+        let frames = 8;
+        let keypoints: Vec<Vec<[f32; 2]>> = (0..frames)
+            .map(|t| {
+                let t = t as f32;
+                vec![[0.1 * t, 0.0], [0.9, 0.9], [-0.2 * t, 0.3]]
+            })
+            .collect();
+        let mut keypoints = keypoints;
+        keypoints[1][1] = [0.0, -0.4];
+        keypoints[4][1] = [0.6, -0.1];
+        keypoints[5][1] = [0.7, 0.0];
+        keypoints[0][1] = [-0.3, -0.7];
+        let spread: Vec<Vec<f32>> = (0..frames)
+            .map(|t| {
+                let lost1 = matches!(t, 2 | 3 | 7);
+                vec![
+                    0.25,
+                    if lost1 { 0.9 } else { 0.3 },
+                    if t == 0 { 0.3 } else { 0.8 },
+                ]
+            })
+            .collect();
+        let (filled, lost) = found_keypoints(keypoints.clone(), &spread);
+        let marked: Vec<usize> = (0..frames).filter(|&t| lost[t][1]).collect();
+        assert_eq!(marked, vec![2, 3, 7]);
+        assert!(lost.iter().all(|f| !f[0] && !f[2]));
+        // Frames 2 and 3 lie a third and two thirds of the way from frame 1 to frame 4.
+        let close =
+            |a: [f32; 2], b: [f32; 2]| (a[0] - b[0]).abs() < 1e-6 && (a[1] - b[1]).abs() < 1e-6;
+        assert!(close(filled[2][1], [0.2, -0.3]), "{:?}", filled[2][1]);
+        assert!(close(filled[3][1], [0.4, -0.2]), "{:?}", filled[3][1]);
+        // Past the last frame found: held there.
+        assert_eq!(filled[7][1], keypoints[6][1]);
+        for t in 0..frames {
+            assert_eq!(filled[t][0], keypoints[t][0]);
+            assert_eq!(filled[t][2], keypoints[t][2]);
+        }
+        // Found at the start only after a lost stretch: held at the first frame found.
+        let spread_start: Vec<Vec<f32>> = (0..frames)
+            .map(|t| vec![if t < 2 { 0.9 } else { 0.3 }; 3])
+            .collect();
+        let (filled, lost) = found_keypoints(keypoints.clone(), &spread_start);
+        assert!(lost[0][0] && lost[1][0] && !lost[2][0]);
+        assert_eq!(filled[0][0], keypoints[2][0]);
+        // Nothing lost: the detections as they are.
+        let steady = vec![vec![0.25f32; 3]; frames];
+        assert_eq!(found_keypoints(keypoints.clone(), &steady).0, keypoints);
     }
 
     /// Three balls drifting apart, 12 frames, no relations (built by hand: the model layer

@@ -61,6 +61,7 @@ pub fn log_observation(rec: &RecordingStream, ins: &Inspection) -> Result<()> {
         rec,
         &pngs,
         &ins.track.keypoints,
+        &ins.track.lost,
         &pairs,
         ins.map,
         dt,

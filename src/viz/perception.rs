@@ -10,6 +10,7 @@ use crate::data::video::{Video, VideoKind};
 use crate::error::{Error, Result};
 use crate::io::encode_png;
 use crate::model::perception::{Detections, PixelMap};
+use crate::model::tracks::found_keypoints;
 
 fn tensor_err(e: candle_core::Error) -> Error {
     Error::invalid(format!("tensor to image: {e}"))
@@ -74,18 +75,32 @@ pub fn peak_normalised(prob: &Tensor, side: usize) -> Result<Tensor> {
         .map_err(tensor_err)
 }
 
-/// Logs one frame's keypoints (and their trails) over the frame at `paths::KEYPOINTS`.
-pub fn log_keypoints(rec: &RecordingStream, history: &[Vec<[f32; 2]>], radius: f32) -> Result<()> {
+/// Logs one frame's keypoints (and their trails) over the frame at `paths::KEYPOINTS`; a
+/// keypoint that lost its object in this frame (`lost[k]`, see
+/// [`crate::model::tracks::found_keypoints`]) is drawn faint and labelled "lost".
+pub fn log_keypoints(
+    rec: &RecordingStream,
+    history: &[Vec<[f32; 2]>],
+    lost: &[bool],
+    radius: f32,
+) -> Result<()> {
     let Some(now) = history.last() else {
         return Ok(());
     };
     let k = now.len();
+    let is_lost = |j: usize| lost.get(j).copied().unwrap_or(false);
     rec.log(
         paths::KEYPOINTS,
         &rerun::Points2D::new(now.clone())
-            .with_colors((0..k).map(style::keypoint_rgba))
+            .with_colors((0..k).map(|j| style::keypoint_rgba_lost(j, is_lost(j))))
             .with_radii(vec![radius; k])
-            .with_labels((0..k).map(|j| j.to_string())),
+            .with_labels((0..k).map(|j| {
+                if is_lost(j) {
+                    format!("{j} lost")
+                } else {
+                    j.to_string()
+                }
+            })),
     )
     .map_err(rr)?;
     let trails: Vec<Vec<[f32; 2]>> = (0..k)
@@ -221,6 +236,7 @@ pub fn log_keypoint_video(
         ]),
     )
     .map_err(rr)?;
+    let (_, lost) = found_keypoints(detections.keypoints.clone(), &detections.spread);
     let mut history: Vec<Vec<[f32; 2]>> = Vec::new();
     for t in 0..video.len() {
         crate::interrupt::check()?;
@@ -235,7 +251,7 @@ pub fn log_keypoint_video(
         if history.len() > super::episode::TRAIL_FRAMES {
             history.remove(0);
         }
-        log_keypoints(rec, &history, radius)?;
+        log_keypoints(rec, &history, &lost[t], radius)?;
         if let Some(maps) = &detections.heatmaps {
             let heat = peak_normalised(&maps[t], map.map_size)?;
             let layer = image::imageops::resize(

@@ -35,13 +35,15 @@ pub struct Branch<'a> {
     pub truth: Option<&'a [Vec<[f32; 2]>]>,
 }
 
-/// Logs the frames (encoded PNGs) with keypoints and the inferred graph over them. The
+/// Logs the frames (encoded PNGs) with keypoints (`lost[t][k]`: drawn faint) and the inferred
+/// graph over them. The
 /// keypoints and the graph are drawn until frame `until` (the first predicted frame) and
 /// cleared there, so that from then on each branch's view shows its own prediction alone.
 pub fn log_observation(
     rec: &RecordingStream,
     frames_png: &[Vec<u8>],
     keypoints: &[Vec<[f32; 2]>],
+    lost: &[Vec<bool>],
     graph: &[DrawnPair],
     map: PixelMap,
     dt_secs: f64,
@@ -74,7 +76,8 @@ pub fn log_observation(
             .iter()
             .map(|f| f.iter().map(|p| map.keypoint(*p)).collect())
             .collect();
-        super::perception::log_keypoints(rec, &history, 1.5)?;
+        let lost_now = lost.get(t).map_or(&[][..], Vec::as_slice);
+        super::perception::log_keypoints(rec, &history, lost_now, 1.5)?;
         let px: Vec<[f32; 2]> = kp.iter().map(|p| map.keypoint(*p)).collect();
         super::graph::log_graph_overlay(rec, paths::INFERRED_OVERLAY, graph, &px)?;
     }

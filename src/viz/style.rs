@@ -83,6 +83,12 @@ pub fn keypoint_rgba(k: usize) -> [u8; 4] {
     [r, g, b, 255]
 }
 
+/// RGBA colour of keypoint `k`, faint where it `lost` its object (its position filled in).
+pub fn keypoint_rgba_lost(k: usize, lost: bool) -> [u8; 4] {
+    let [r, g, b, _] = keypoint_rgba(k);
+    [r, g, b, if lost { 90 } else { 255 }]
+}
+
 /// Colours of branches in plots and view titles, in order (`factual` first): Okabe and Ito's
 /// palette for colour-blind readers, chosen apart from the keypoints' tab10 where possible.
 pub const BRANCH_PALETTE: [[u8; 3]; 6] = [
@@ -115,7 +121,10 @@ pub fn legend_markdown() -> String {
     let hex = |c: [u8; 4]| format!("#{:02x}{:02x}{:02x}", c[0], c[1], c[2]);
     format!(
         "**Keypoints** are numbered 0, 1, ... and keep one colour everywhere \
-         (matplotlib's tab10: 0 blue, 1 orange, 2 green, 3 red, 4 purple, ...).\n\n\
+         (matplotlib's tab10: 0 blue, 1 orange, 2 green, 3 red, 4 purple, ...). A faint \
+         keypoint labelled *lost* has lost its ball in that frame (its heatmap spreads wide, \
+         mostly a ball at the picture's edge): its position is filled in from the frames \
+         around, and the graph's refinement does not score those frames.\n\n\
          **Relations** are drawn, not written: a **spring** is a thin coil ({spring}), a \
          **rod** a thick bar ({rod}); the more sure the model is, the more opaque and wider \
          the line. Kind, parameter and confidence of each pair: the *Graph* table, or click \
