@@ -22,8 +22,8 @@ fn shipped(name: &str) -> Checkpoint {
 }
 
 /// On the five reference demos (the reference's own engine and renderer), from pixels: the
-/// README reports keypoint MSE 0.00068 over the first 100 frames, edge accuracy 90% median
-/// and 92% mean at 100 observed frames, and a step-40 error of 0.078 against the baseline's
+/// README reports keypoint MSE 0.00068 over the first 100 frames, edge accuracy 100% median
+/// and 94% mean at 100 observed frames, and a step-40 error of 0.073 against the baseline's
 /// 0.214.
 #[test]
 fn the_shipped_ball_checkpoint_on_the_reference_demos() {
@@ -81,10 +81,10 @@ fn the_shipped_ball_checkpoint_on_the_reference_demos() {
         at100.median, at100.mean
     );
     assert!(at100.median >= 0.9, "{at100:?}");
-    assert!(at100.mean >= 0.91, "{at100:?}");
-    assert!(model_40 <= 0.09, "{model_40}");
+    assert!(at100.mean >= 0.92, "{at100:?}");
+    assert!(model_40 <= 0.085, "{model_40}");
     assert!(
-        model_40 <= 0.45 * baseline_40,
+        model_40 <= 0.4 * baseline_40,
         "{model_40} vs {baseline_40}"
     );
 }
