@@ -83,10 +83,7 @@ fn the_shipped_ball_checkpoint_on_the_reference_demos() {
     assert!(at100.median >= 0.9, "{at100:?}");
     assert!(at100.mean >= 0.92, "{at100:?}");
     assert!(model_40 <= 0.085, "{model_40}");
-    assert!(
-        model_40 <= 0.4 * baseline_40,
-        "{model_40} vs {baseline_40}"
-    );
+    assert!(model_40 <= 0.4 * baseline_40, "{model_40} vs {baseline_40}");
 }
 
 /// On the first five of the README's 20 held-out cloth episodes (`vcdn simulate --env cloth
