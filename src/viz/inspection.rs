@@ -60,8 +60,7 @@ pub fn log_observation(rec: &RecordingStream, ins: &Inspection) -> Result<()> {
     vr::log_observation(
         rec,
         &pngs,
-        &ins.track.keypoints,
-        &ins.track.lost,
+        &ins.track,
         &pairs,
         ins.map,
         dt,

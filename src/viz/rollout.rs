@@ -12,6 +12,7 @@ use super::style;
 use crate::data::relation::{self, RelationKind};
 use crate::error::{Error, Result};
 use crate::model::perception::PixelMap;
+use crate::model::tracks::Track;
 use crate::sim::render::View;
 
 fn rr(e: rerun::RecordingStreamError) -> Error {
@@ -35,21 +36,21 @@ pub struct Branch<'a> {
     pub truth: Option<&'a [Vec<[f32; 2]>]>,
 }
 
-/// Logs the frames (encoded PNGs) with keypoints (`lost[t][k]`: drawn faint) and the inferred
-/// graph over them. The
+/// Logs the frames (encoded PNGs) with the track's keypoints (those it lost drawn faint) and
+/// the inferred graph over them. The
 /// keypoints and the graph are drawn until frame `until` (the first predicted frame) and
 /// cleared there, so that from then on each branch's view shows its own prediction alone.
 pub fn log_observation(
     rec: &RecordingStream,
     frames_png: &[Vec<u8>],
-    keypoints: &[Vec<[f32; 2]>],
-    lost: &[Vec<bool>],
+    track: &Track,
     graph: &[DrawnPair],
     map: PixelMap,
     dt_secs: f64,
     until: usize,
 ) -> Result<()> {
     let trail = super::episode::TRAIL_FRAMES;
+    let keypoints = &track.keypoints;
     for (t, png) in frames_png.iter().enumerate() {
         crate::interrupt::check()?;
         rec.set_time_sequence(paths::TIMELINE_FRAME, t as i64);
@@ -76,7 +77,7 @@ pub fn log_observation(
             .iter()
             .map(|f| f.iter().map(|p| map.keypoint(*p)).collect())
             .collect();
-        let lost_now = lost.get(t).map_or(&[][..], Vec::as_slice);
+        let lost_now = track.lost.get(t).map_or(&[][..], Vec::as_slice);
         super::perception::log_keypoints(rec, &history, lost_now, 1.5)?;
         let px: Vec<[f32; 2]> = kp.iter().map(|p| map.keypoint(*p)).collect();
         super::graph::log_graph_overlay(rec, paths::INFERRED_OVERLAY, graph, &px)?;
