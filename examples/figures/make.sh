@@ -9,13 +9,13 @@ vcdn figure keypoints --simulate --seed 3 --scale 1 --out "$out/keypoints.png"
 vcdn figure keypoints --simulate --seed 3 --scale 1 --cell 96 --animate 0..48 --out "$out/keypoints.gif"
 vcdn figure dynamics --simulate --seed 3 --baseline --scale 1 --out "$out/dynamics.png"
 vcdn figure counterfactual --simulate --seed 3 --edit 1-0=none --edit 3-2=rod --at 10,20,40 --scale 1 --out "$out/counterfactual.png"
-# Held-out episodes (seed 47, never used for training or for a choice), with 3- and 4-ball
+# Held-out episodes (seed 48, never used for training or for a choice), with 3- and 4-ball
 # episodes for the accuracy per ball count.
-[ -d data/ball_test47 ] || vcdn simulate --episodes 50 --frames 150 --seed 47 --out data/ball_test47
-[ -d data/ball_b3_63 ] || vcdn simulate --episodes 50 --frames 150 --balls 3 --seed 63 --out data/ball_b3_63
-[ -d data/ball_b4_64 ] || vcdn simulate --episodes 50 --frames 150 --balls 4 --seed 64 --out data/ball_b4_64
-vcdn eval --checkpoint checkpoints/ball --data data/ball_test47 --extrapolate data/ball_b3_63 --extrapolate data/ball_b4_64 --json "$out/eval_ball_test47.json"
-vcdn figure curves --from "$out/eval_ball_test47.json" --title "checkpoints/ball on 50 held-out episodes, from pixels" --scale 1 --out "$out/curves.png"
+[ -d data/ball_test48 ] || vcdn simulate --episodes 50 --frames 150 --seed 48 --out data/ball_test48
+[ -d data/ball_b3_73 ] || vcdn simulate --episodes 50 --frames 150 --balls 3 --seed 73 --out data/ball_b3_73
+[ -d data/ball_b4_74 ] || vcdn simulate --episodes 50 --frames 150 --balls 4 --seed 74 --out data/ball_b4_74
+vcdn eval --checkpoint checkpoints/ball --data data/ball_test48 --extrapolate data/ball_b3_73 --extrapolate data/ball_b4_74 --json "$out/eval_ball_test48.json"
+vcdn figure curves --from "$out/eval_ball_test48.json" --title "checkpoints/ball on 50 held-out episodes, from pixels" --scale 1 --out "$out/curves.png"
 # The Fabric world: keypoints and predictions of checkpoints/cloth on a held-out episode.
 if [ ! -d data/cloth_test ]; then
   vcdn simulate --env cloth --episodes 20 --frames 150 --seed 12 --out data/cloth_test
