@@ -221,6 +221,18 @@ fn infer_prints_named_relations_and_rejects_bad_input() {
         assert!(["none", "spring", "rod"].contains(&p["relation"].as_str().unwrap()));
     }
     assert_eq!(json["keypoints"].as_array().unwrap().len(), 40);
+    // Which keypoints lost their object in which observed frames, as the report says.
+    let lost = json["lost"].as_array().unwrap();
+    assert_eq!(lost.len(), 40);
+    let nodes = json["keypoints"][0].as_array().unwrap().len();
+    for k in 0..nodes {
+        let count = lost
+            .iter()
+            .filter(|f| f.as_array().unwrap()[k].as_bool().unwrap())
+            .count();
+        let line = format!("keypoint {k} lost its object in {count} of the 40 observed frames");
+        assert_eq!(out.contains(&line), count > 0, "{k}: {count}\n{out}");
+    }
     // The graph was refined by the dynamics' likelihood, as the checkpoint says; without the
     // refinement the inference module's own probabilities come out.
     let refine = &config(dir)["dynamics"]["architecture"]["refine"];

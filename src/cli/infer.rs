@@ -60,6 +60,20 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         observe.end,
         args.video.display()
     );
+    // Keypoints that lost their ball in some observed frames: their positions there are
+    // filled in (see `found_keypoints`), which a reader of the graph should know.
+    for k in 0..ins.nodes() {
+        let lost = ins.track.lost[observe.clone()]
+            .iter()
+            .filter(|f| f[k])
+            .count();
+        if lost > 0 {
+            println!(
+                "keypoint {k} lost its object in {lost} of the {} observed frames (filled in there)",
+                observe.len()
+            );
+        }
+    }
     let mut header = String::from("| pair |");
     for (k, _) in &pairs[0].probabilities {
         header.push_str(&format!(" P({k}) |"));
@@ -83,7 +97,8 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
                 "checkpoint": checkpoint.label(),
                 "video": args.video.display().to_string(),
                 "frames": [observe.start, observe.end],
-                "keypoints": ins.track.keypoints[observe].to_vec(),
+                "keypoints": ins.track.keypoints[observe.clone()].to_vec(),
+                "lost": ins.track.lost[observe].to_vec(),
                 "pairs": pairs,
             }),
         )?;
