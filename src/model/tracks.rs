@@ -378,13 +378,8 @@ pub fn found_keypoints(
     mut keypoints: Vec<Vec<[f32; 2]>>,
     spread: &[Vec<f32>],
 ) -> (Vec<Vec<[f32; 2]>>, Vec<Vec<bool>>) {
-    let n = keypoints.first().map_or(0, Vec::len);
-    let used = used_keypoints(spread);
-    let mut lost: Vec<Vec<bool>> = keypoints.iter().map(|f| vec![false; f.len()]).collect();
-    for &k in &used {
-        for (t, frame) in lost.iter_mut().enumerate() {
-            frame[k] = spread.get(t).is_some_and(|s| s[k] > LOST_KEYPOINT_SPREAD);
-        }
+    let lost = lost_keypoints(spread);
+    for k in used_keypoints(spread) {
         let found: Vec<usize> = (0..keypoints.len()).filter(|&t| !lost[t][k]).collect();
         for t in (0..keypoints.len()).filter(|&t| lost[t][k]) {
             let after = found.partition_point(|&f| f < t);
@@ -401,8 +396,27 @@ pub fn found_keypoints(
             };
         }
     }
-    debug_assert!(lost.iter().all(|f| f.len() == n));
     (keypoints, lost)
+}
+
+/// `lost[t][k]`: whether keypoint `k` lost its object in frame `t` (its heatmap spread above
+/// [`LOST_KEYPOINT_SPREAD`]); an unused keypoint ([`used_keypoints`]) is never lost.
+pub fn lost_keypoints(spread: &[Vec<f32>]) -> Vec<Vec<bool>> {
+    let mut lost: Vec<Vec<bool>> = spread.iter().map(|f| vec![false; f.len()]).collect();
+    for k in used_keypoints(spread) {
+        for (frame, s) in lost.iter_mut().zip(spread) {
+            frame[k] = s[k] > LOST_KEYPOINT_SPREAD;
+        }
+    }
+    lost
+}
+
+/// Each frame's entries at `keep`, in order.
+fn pick<T: Copy>(frames: &[Vec<T>], keep: &[usize]) -> Vec<Vec<T>> {
+    frames
+        .iter()
+        .map(|f| keep.iter().map(|&k| f[k]).collect())
+        .collect()
 }
 
 /// [`load_tracks`]; with `drop_unused`, detected keypoints that found no object
@@ -489,15 +503,7 @@ pub fn load_tracks_selecting(
             };
         let (kp, spread) = if drop_unused {
             let keep = used_keypoints(&spread);
-            (
-                kp.iter()
-                    .map(|f| keep.iter().map(|&k| f[k]).collect())
-                    .collect(),
-                spread
-                    .iter()
-                    .map(|f| keep.iter().map(|&k| f[k]).collect())
-                    .collect(),
-            )
+            (pick(&kp, &keep), pick(&spread, &keep))
         } else {
             (kp, spread)
         };

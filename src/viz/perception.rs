@@ -10,7 +10,7 @@ use crate::data::video::{Video, VideoKind};
 use crate::error::{Error, Result};
 use crate::io::encode_png;
 use crate::model::perception::{Detections, PixelMap};
-use crate::model::tracks::found_keypoints;
+use crate::model::tracks::lost_keypoints;
 
 fn tensor_err(e: candle_core::Error) -> Error {
     Error::invalid(format!("tensor to image: {e}"))
@@ -77,7 +77,7 @@ pub fn peak_normalised(prob: &Tensor, side: usize) -> Result<Tensor> {
 
 /// Logs one frame's keypoints (and their trails) over the frame at `paths::KEYPOINTS`; a
 /// keypoint that lost its object in this frame (`lost[k]`, see
-/// [`crate::model::tracks::found_keypoints`]) is drawn faint and labelled "lost".
+/// [`crate::model::tracks::lost_keypoints`]) is drawn faint and labelled "lost".
 pub fn log_keypoints(
     rec: &RecordingStream,
     history: &[Vec<[f32; 2]>],
@@ -236,7 +236,7 @@ pub fn log_keypoint_video(
         ]),
     )
     .map_err(rr)?;
-    let (_, lost) = found_keypoints(detections.keypoints.clone(), &detections.spread);
+    let lost = lost_keypoints(&detections.spread);
     let mut history: Vec<Vec<[f32; 2]>> = Vec::new();
     for t in 0..video.len() {
         crate::interrupt::check()?;
