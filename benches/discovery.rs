@@ -8,7 +8,7 @@ fn main() -> anyhow::Result<()> {
     );
     for r in vcdn::bench::discovery_bench(5)? {
         println!(
-            "{} at batch {}: {:.2} ms ({:.1}/s)",
+            "{} at batch {}: {:.4} ms ({:.1}/s)",
             r.what, r.batch, r.ms, r.per_sec
         );
     }

@@ -285,13 +285,27 @@ pub fn discovery_bench(repeats: usize) -> Result<Vec<PerceptionBench>> {
         VarBuilder::from_varmap(&pvars, DType::F32, &device),
     )?;
     perception.freeze()?;
+    // The variables, seeded; the model then runs on their values as constants.
     let varmap = VarMap::new();
-    let model = CausalModel::new(
+    CausalModel::new(
         CausalConfig::ball(),
         Variant::Full,
         VarBuilder::from_varmap(&varmap, DType::F32, &device),
     )?;
     seeded_linear_init(&varmap, 0)?;
+    // Constant weights, as a loaded checkpoint gives (variables would keep the training path).
+    let constants: std::collections::HashMap<String, Tensor> = varmap
+        .data()
+        .lock()
+        .expect("var map lock")
+        .iter()
+        .map(|(name, var)| (name.clone(), var.as_tensor().detach()))
+        .collect();
+    let model = CausalModel::new(
+        CausalConfig::ball(),
+        Variant::Full,
+        VarBuilder::from_tensors(constants, DType::F32, &device),
+    )?;
     let n = PerceptionConfig::ball().num_keypoints;
     let topology = Topology::new(n, &device)?;
     let frames = Tensor::randn(0f32, 1.0, (100, 3, 64, 64), &device)?;

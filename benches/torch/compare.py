@@ -14,6 +14,11 @@ def lines(path):
     return [json.loads(l) for l in Path(path).read_text().splitlines() if l.strip()]
 
 
+def ms(v):
+    """Milliseconds to three significant digits (a fused rollout step takes microseconds)."""
+    return f"{v:.0f}" if v >= 100 else f"{v:.2f}" if v >= 1 else f"{v:.3f}"
+
+
 def key(r):
     return (r["what"], r["batch"])
 
@@ -32,8 +37,8 @@ def table(title, vcdn, torch, gflop, peak):
         if ratio:
             ratios.append(ratio)
         cells = [
-            r["what"], str(r["batch"]), f"{r['ms']:.2f}",
-            f"{t:.2f}" if t else "-",
+            r["what"], str(r["batch"]), ms(r["ms"]),
+            ms(t) if t else "-",
             f"{ratio:.2f}x" if ratio else "-",
             f"{g * 1e3 / r['ms']:.0f}" if g else "-",
             f"{g * 1e3 / t:.0f}" if g and t else "-",

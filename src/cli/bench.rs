@@ -137,10 +137,10 @@ fn report(
             .gflop
             .map_or("-".to_string(), |g| format!("{:.0}", g * 1e3 / r.ms));
         println!(
-            "| {} | {} | {:.2} | {:.1} {} | {rate} |",
+            "| {} | {} | {} | {:.1} {} | {rate} |",
             r.what,
             r.batch,
-            r.ms,
+            milliseconds(r.ms),
             r.per_sec,
             unit(&r.what)
         );
@@ -149,4 +149,15 @@ fn report(
         println!("\npeak resident memory: {mib:.0} MiB");
     }
     Ok(())
+}
+
+/// Milliseconds with three significant digits (a fused rollout step takes microseconds).
+fn milliseconds(ms: f64) -> String {
+    if ms >= 100.0 {
+        format!("{ms:.0}")
+    } else if ms >= 1.0 {
+        format!("{ms:.2}")
+    } else {
+        format!("{ms:.3}")
+    }
 }

@@ -16,6 +16,7 @@ use candle_core::{IndexOp, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use super::dynamics_fused::{FusedCentral, Inputs};
 use super::features::{edge_features, lengths, ACCELERATION_SCALE, ACTION_SCALE, VELOCITY_SCALE};
 use super::graph::{EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
 
@@ -328,6 +329,72 @@ impl DynamicsModule {
         steps: usize,
         bound: bool,
     ) -> Result<Vec<Prediction>> {
+        // Inference on the CPU: the fused path (same arithmetic, no gradients).
+        if bound {
+            if let Some(fused) = self.fused(history)? {
+                return fused_rollout(&fused, topology, history, actions, graph, steps);
+            }
+        }
+        self.candle_rollout(topology, history, actions, graph, steps, bound)
+    }
+
+    /// The negative log-likelihood of `future` `[B, steps, N, 2]` under the bounded rollout
+    /// after `history` (see [`DynamicsModule::rollout`]), summed over the steps and keypoints
+    /// of each batch element ([`gaussian_nll`] per step): `[B]`.
+    pub fn rollout_nll(
+        &self,
+        topology: &Topology,
+        history: &Tensor,
+        actions: &Tensor,
+        graph: &EdgeGraph,
+        future: &Tensor,
+    ) -> Result<Vec<f32>> {
+        let (batch, steps, n, _) = future.dims4()?;
+        if let Some(fused) = self.fused(history)? {
+            let preds = fused_rollout(&fused, topology, history, actions, graph, steps)?;
+            let truth: Vec<f32> = future.flatten_all()?.to_vec1()?;
+            // Summed in f64: a window's total is thousands of terms.
+            let mut total = vec![0f64; batch];
+            let acc = ACCELERATION_SCALE as f32;
+            for (s, p) in preds.iter().enumerate() {
+                let mean: Vec<f32> = p.mean.flatten_all()?.to_vec1()?;
+                let chol: Vec<f32> = p.cholesky.flatten_all()?.to_vec1()?;
+                for (b, total) in total.iter_mut().enumerate() {
+                    for k in 0..n {
+                        let (m, c) = (&mean[(b * n + k) * 2..], &chol[(b * n + k) * 3..]);
+                        let t = &truth[((b * steps + s) * n + k) * 2..];
+                        let (e1, e2) = ((t[0] - m[0]) * acc, (t[1] - m[1]) * acc);
+                        let z1 = e1 * (-c[0]).exp();
+                        let z2 = (e2 - c[2] * z1) * (-c[1]).exp();
+                        *total += ((z1 * z1 + z2 * z2) * 0.5 + c[0] + c[1]) as f64;
+                    }
+                }
+            }
+            return Ok(total.into_iter().map(|t| t as f32).collect());
+        }
+        let preds = self.rollout(topology, history, actions, graph, steps)?;
+        let mut total: Option<Tensor> = None;
+        for (s, p) in preds.iter().enumerate() {
+            let nll = gaussian_nll(p, &future.narrow(1, s, 1)?.squeeze(1)?)?;
+            total = Some(match total {
+                Some(t) => (t + nll)?,
+                None => nll,
+            });
+        }
+        total.expect("at least one step").sum(1)?.to_vec1()
+    }
+
+    /// The rollout as candle ops (bounded or not), whatever the form: what training
+    /// differentiates, and what the fused inference path is tested against.
+    pub fn candle_rollout(
+        &self,
+        topology: &Topology,
+        history: &Tensor,
+        actions: &Tensor,
+        graph: &EdgeGraph,
+        steps: usize,
+        bound: bool,
+    ) -> Result<Vec<Prediction>> {
         let hlen = self.config.history;
         let mut window = history.clone();
         let mut out = Vec::with_capacity(steps);
@@ -346,6 +413,37 @@ impl DynamicsModule {
 }
 
 impl DynamicsModule {
+    /// The fused inference form of this module's networks for inputs like `like` (None for
+    /// the message form, or tensors that are not f32 on the CPU: those take the candle path).
+    pub fn fused(&self, like: &Tensor) -> Result<Option<FusedCentral>> {
+        let Body::Central {
+            node_decoder,
+            force_encoders,
+        } = &self.body
+        else {
+            return Ok(None);
+        };
+        if !like.device().is_cpu() || like.dtype() != candle_core::DType::F32 {
+            return Ok(None);
+        }
+        Ok(Some(FusedCentral {
+            history: self.config.history,
+            edge_types: self.config.edge_types,
+            sided_law: self.config.sided_law,
+            edge_param: self.config.edge_param,
+            log_std_range: (LOG_STD_RANGE.0 as f32, self.config.log_std_max as f32),
+            max_step: MAX_STEP as f32,
+            position_limit: POSITION_LIMIT as f32,
+            stretch_scale: STRETCH_SCALE as f32,
+            node_decoder: node_decoder.fused()?,
+            force_encoders: force_encoders
+                .iter()
+                .map(|e| e.fused())
+                .collect::<Result<_>>()?,
+            isa: vcdn_kernels::isa(),
+        }))
+    }
+
     /// The spread of `samples` futures drawn from the model: each step's positions drawn from
     /// its predicted Gaussians and fed back as the next step's history, so that each draw
     /// carries the model's own uncertainty through its dynamics (momentum, damping and
@@ -428,6 +526,64 @@ impl DynamicsModule {
         }
         Ok(out)
     }
+}
+
+/// [`DynamicsModule::rollout`] through `fused`, with the inputs copied out of their tensors
+/// and each step's prediction put back into tensors.
+pub(crate) fn fused_rollout(
+    fused: &FusedCentral,
+    topology: &Topology,
+    history: &Tensor,
+    actions: &Tensor,
+    graph: &EdgeGraph,
+    steps: usize,
+) -> Result<Vec<Prediction>> {
+    let (batch, _, n, _) = history.dims4()?;
+    let (ab, action_frames, an, _) = actions.dims4()?;
+    let pairs = topology.num_pairs();
+    let k = fused.edge_types;
+    if ab != batch || an != n || action_frames + 1 < fused.history + steps {
+        candle_core::bail!(
+            "a rollout of {steps} steps after {} history frames of {batch}x{n} keypoints needs actions for {} frames, got {:?}",
+            fused.history,
+            fused.history + steps - 1,
+            actions.dims()
+        );
+    }
+    if graph.weights.dims() != [batch, pairs, k] || graph.param.dims() != [batch, pairs, 1] {
+        candle_core::bail!(
+            "a graph of {batch}x{pairs} pairs and {k} edge types does not fit weights {:?} and parameters {:?}",
+            graph.weights.dims(),
+            graph.param.dims()
+        );
+    }
+    let values = |t: &Tensor| -> Result<Vec<f32>> { t.flatten_all()?.to_vec1::<f32>() };
+    let (history_v, actions_v) = (values(history)?, values(actions)?);
+    let (weights_v, param_v) = (values(&graph.weights)?, values(&graph.param)?);
+    let out = fused.rollout(
+        Inputs {
+            batch,
+            nodes: n,
+            history: &history_v,
+            actions: &actions_v,
+            action_frames,
+            weights: &weights_v,
+            param: &param_v,
+        },
+        steps,
+        true,
+    );
+    let device = history.device();
+    (0..steps)
+        .map(|s| {
+            let m = &out.means[s * batch * n * 2..(s + 1) * batch * n * 2];
+            let c = &out.cholesky[s * batch * n * 3..(s + 1) * batch * n * 3];
+            Ok(Prediction {
+                mean: Tensor::from_slice(m, (batch, n, 2), device)?,
+                cholesky: Tensor::from_slice(c, (batch, n, 3), device)?,
+            })
+        })
+        .collect()
 }
 
 /// Edge features of the central form from positions and per-frame velocities `[B, N, 2]` and
@@ -733,5 +889,138 @@ mod rollout_tests {
             .sampled_spread(&topo, &history, &actions, &graph, steps, 8, 3)
             .unwrap();
         assert!(spread.iter().flatten().flatten().all(|c| c.is_finite()));
+    }
+
+    /// The fused rollout gives the candle graph's means and Cholesky factors to float
+    /// rounding, on every instruction set this CPU runs, for hard and soft graphs, with and
+    /// without the sided law and the edge parameter, with actions, over enough steps for the
+    /// bounds to matter.
+    #[test]
+    fn the_fused_rollout_is_the_candle_rollout() {
+        use rand::Rng;
+        let dev = Device::Cpu;
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
+        for (case, (sided, edge_param, hidden, history)) in [
+            (true, true, 64, 2),
+            (false, true, 16, 3),
+            (true, false, 8, 2),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let mut config = crate::model::discovery::CausalConfig::ball().dynamics;
+            config.sided_law = sided;
+            config.edge_param = edge_param;
+            config.hidden = hidden;
+            config.history = history;
+            let varmap = VarMap::new();
+            let module =
+                DynamicsModule::new(config, VarBuilder::from_varmap(&varmap, DType::F32, &dev))
+                    .unwrap();
+            crate::model::graph::seeded_linear_init(&varmap, case as u64).unwrap();
+            // Larger weights in one case, so that some rollouts hit the bounds.
+            if case == 2 {
+                for var in varmap.all_vars() {
+                    var.set(&(var.as_tensor() * 8.0).unwrap()).unwrap();
+                }
+            }
+            for (batch, n, soft) in [(1usize, 5usize, false), (19, 4, true), (3, 6, false)] {
+                let topo = Topology::new(n, &dev).unwrap();
+                let pairs = topo.num_pairs();
+                let steps = 12;
+                let hist: Vec<f32> = (0..batch * history * n * 2)
+                    .map(|_| rng.random_range(-0.8f32..0.8))
+                    .collect();
+                let acts: Vec<f32> = (0..batch * (history + steps - 1) * n * 2)
+                    .map(|_| {
+                        if rng.random_bool(0.3) {
+                            rng.random_range(-900f32..900.0)
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect();
+                let weights: Vec<f32> = (0..batch * pairs)
+                    .flat_map(|_| {
+                        if soft {
+                            let w = [
+                                rng.random::<f32>(),
+                                rng.random::<f32>(),
+                                rng.random::<f32>(),
+                            ];
+                            let z: f32 = w.iter().sum();
+                            w.map(|v| v / z)
+                        } else {
+                            let mut w = [0f32; 3];
+                            w[rng.random_range(0..3)] = 1.0;
+                            w
+                        }
+                    })
+                    .collect();
+                let param: Vec<f32> = (0..batch * pairs)
+                    .map(|_| rng.random_range(0.1f32..1.2))
+                    .collect();
+                let history_t = Tensor::from_vec(hist, (batch, history, n, 2), &dev).unwrap();
+                let actions_t =
+                    Tensor::from_vec(acts, (batch, history + steps - 1, n, 2), &dev).unwrap();
+                let graph = EdgeGraph {
+                    weights: Tensor::from_vec(weights, (batch, pairs, 3), &dev).unwrap(),
+                    param: Tensor::from_vec(param, (batch, pairs, 1), &dev).unwrap(),
+                };
+                let want: Vec<_> = module
+                    .candle_rollout(&topo, &history_t, &actions_t, &graph, steps, true)
+                    .unwrap();
+                if case == 2 {
+                    // The case is there for the bounds: some first step is clamped.
+                    let last: Vec<f32> = history_t
+                        .narrow(1, history - 1, 1)
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1()
+                        .unwrap();
+                    let first: Vec<f32> = want[0].mean.flatten_all().unwrap().to_vec1().unwrap();
+                    let widest = first
+                        .iter()
+                        .zip(&last)
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0f32, f32::max);
+                    assert!((widest - MAX_STEP as f32).abs() < 1e-5, "{widest}");
+                }
+                let mut fused = module.fused(&history_t).unwrap().expect("central form");
+                for isa in [
+                    vcdn_kernels::Isa::Scalar,
+                    vcdn_kernels::Isa::Avx2,
+                    vcdn_kernels::Isa::Avx512,
+                ] {
+                    if !isa.supported() {
+                        continue;
+                    }
+                    fused.isa = isa;
+                    let got = fused_rollout(&fused, &topo, &history_t, &actions_t, &graph, steps)
+                        .unwrap();
+                    // With the large weights the rollouts are chaotic and rounding grows
+                    // without bound after a few steps (they are held by the bounds there).
+                    let checked = if case == 2 { 4 } else { steps };
+                    for (s, (g, w)) in got.iter().zip(&want).enumerate().take(checked) {
+                        for (what, a, b) in [
+                            ("mean", &g.mean, &w.mean),
+                            ("cholesky", &g.cholesky, &w.cholesky),
+                        ] {
+                            let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+                            let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+                            for (x, y) in a.iter().zip(&b) {
+                                // Errors compound over the steps of a chaotic rollout.
+                                let tol = 1e-4 * (1.0 + y.abs()) * (1 + s) as f32;
+                                assert!(
+                                    (x - y).abs() <= tol,
+                                    "case {case}, batch {batch}, {n} nodes, {isa:?}, step {s} {what}: {x} vs {y}"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
     }
 }

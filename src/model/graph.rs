@@ -13,6 +13,9 @@ use candle_nn::{Linear, VarBuilder};
 #[derive(Debug, Clone)]
 pub struct Mlp {
     layers: Vec<Linear>,
+    /// The fused inference kernel, built on first use when the weights are constants (a
+    /// loaded checkpoint, never a training run's variables, which change).
+    fused: std::sync::OnceLock<vcdn_kernels::FusedMlp>,
 }
 
 impl Mlp {
@@ -23,13 +26,72 @@ impl Mlp {
             .enumerate()
             .map(|(i, w)| candle_nn::linear(w[0], w[1], vb.pp(i.to_string())))
             .collect::<Result<_>>()?;
-        Ok(Mlp { layers })
+        Ok(Mlp {
+            layers,
+            fused: std::sync::OnceLock::new(),
+        })
     }
 
-    /// Applies the MLP to the last dimension of `x` (any leading dimensions).
+    /// The same layers as one inference-only kernel on plain rows (weights copied out).
+    pub fn fused(&self) -> Result<vcdn_kernels::FusedMlp> {
+        let mut values = Vec::with_capacity(self.layers.len());
+        for layer in &self.layers {
+            let (out, inp) = layer.weight().dims2()?;
+            let w: Vec<f32> = layer.weight().flatten_all()?.to_vec1()?;
+            let b: Vec<f32> = match layer.bias() {
+                Some(b) => b.to_vec1()?,
+                None => vec![0.0; out],
+            };
+            values.push((w, b, out, inp));
+        }
+        let layers: Vec<(&[f32], &[f32], usize, usize)> = values
+            .iter()
+            .map(|(w, b, o, i)| (w.as_slice(), b.as_slice(), *o, *i))
+            .collect();
+        vcdn_kernels::FusedMlp::new(&layers).map_err(candle_core::Error::msg)
+    }
+
+    /// Whether nothing can take a gradient through `self` applied to `x`: constant weights
+    /// and an input that depends on no variable, f32 on the CPU. The fused kernel runs then.
+    fn is_constant_on_cpu(&self, x: &Tensor) -> bool {
+        let constant = |t: &Tensor| !t.track_op();
+        x.device().is_cpu()
+            && x.dtype() == candle_core::DType::F32
+            && constant(x)
+            && self
+                .layers
+                .iter()
+                .all(|l| constant(l.weight()) && l.bias().is_none_or(constant))
+    }
+
+    /// Applies the MLP to the last dimension of `x` (any leading dimensions): the fused
+    /// kernel when no gradient can flow (see [`Mlp::fused`]), candle ops otherwise.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let lead: usize = dims[..dims.len() - 1].iter().product();
+        if self.is_constant_on_cpu(x) {
+            let fused = match self.fused.get() {
+                Some(f) => f,
+                None => {
+                    let built = self.fused()?;
+                    self.fused.get_or_init(|| built)
+                }
+            };
+            if fused.inputs() != dims[dims.len() - 1] {
+                candle_core::bail!(
+                    "an MLP of {} inputs was given rows of {}",
+                    fused.inputs(),
+                    dims[dims.len() - 1]
+                );
+            }
+            let input: Vec<f32> = x.flatten_all()?.to_vec1()?;
+            let mut out = vec![0f32; lead * fused.outputs()];
+            fused.forward(vcdn_kernels::isa(), &input, lead, &mut out);
+            let mut shape = dims;
+            let last = shape.len() - 1;
+            shape[last] = fused.outputs();
+            return Tensor::from_vec(out, shape, x.device());
+        }
         let mut h = x.reshape((lead, dims[dims.len() - 1]))?;
         for (i, layer) in self.layers.iter().enumerate() {
             h = layer.forward(&h)?;
@@ -293,6 +355,45 @@ pub fn one_hot(types: &[Vec<usize>], k: usize, device: &Device) -> Result<Tensor
 mod tests {
     use super::*;
     use candle_nn::VarMap;
+
+    /// With constant weights the MLP runs the fused kernel and gives candle's rows to float
+    /// rounding; with a training run's variables it stays differentiable.
+    #[test]
+    fn an_mlp_of_constants_is_fused_and_one_of_variables_keeps_its_gradient() {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let dims = [7, 64, 33, 3];
+        let trained = Mlp::new(&dims, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
+        seeded_linear_init(&varmap, 3).unwrap();
+        let constants: std::collections::HashMap<String, Tensor> = varmap
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+            .collect();
+        let loaded =
+            Mlp::new(&dims, VarBuilder::from_tensors(constants, DType::F32, &dev)).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 9, 7), &dev).unwrap();
+        let want = trained.forward(&x).unwrap();
+        assert!(
+            want.track_op(),
+            "the variables' path must stay differentiable"
+        );
+        assert!(!trained.is_constant_on_cpu(&x) && loaded.is_constant_on_cpu(&x));
+        let got = loaded.forward(&x).unwrap();
+        assert_eq!(got.dims(), &[2, 9, 3]);
+        let (g, w): (Vec<f32>, Vec<f32>) = (
+            got.flatten_all().unwrap().to_vec1().unwrap(),
+            want.flatten_all().unwrap().to_vec1().unwrap(),
+        );
+        for (a, b) in g.iter().zip(&w) {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+        }
+        // An input of the wrong width is an error, not a panic.
+        let bad = Tensor::zeros((4, 6), DType::F32, &dev).unwrap();
+        assert!(loaded.forward(&bad).is_err());
+    }
 
     #[test]
     fn topology_indices_agree() {

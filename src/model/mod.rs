@@ -7,6 +7,8 @@
 //! - [`inference`]: keypoint tracks to a posterior over edge types and edge parameters.
 //! - [`features`]: the unit scales and per-edge geometry both graph modules see.
 //! - [`dynamics`]: history + graph to the next keypoints (Gaussian), rollouts.
+//! - [`dynamics_fused`]: the central-force step for inference on plain arrays (one kernel
+//!   call per network).
 //! - [`discovery`]: inference + dynamics (and the no-inference baseline) as one checkpoint.
 //! - [`refine`]: the inferred graph settled pair by pair by the dynamics' likelihood.
 //! - [`tracks`]: keypoint tracks from ground truth or a perception checkpoint (cached).
@@ -14,6 +16,7 @@
 pub mod checkpoint;
 pub mod discovery;
 pub mod dynamics;
+pub mod dynamics_fused;
 pub mod features;
 pub mod graph;
 pub mod inference;

@@ -23,7 +23,7 @@
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::dynamics::{gaussian_nll, DynamicsModule, EdgeGraph};
+use super::dynamics::{DynamicsModule, EdgeGraph};
 use super::features::moving_average;
 use super::graph::{one_hot, Topology};
 use super::tracks::{frames_tensor, Track};
@@ -160,7 +160,6 @@ struct Windows {
     actions: Tensor,
     future: Tensor,
     count: usize,
-    steps: usize,
 }
 
 impl Windows {
@@ -213,7 +212,6 @@ impl Windows {
             actions: gather(0, history + steps - 1, actions)?,
             future: gather(history, steps, &observed)?,
             count: starts.len(),
-            steps,
         }))
     }
 }
@@ -315,27 +313,14 @@ pub fn refine_types(
             .repeat((1, w, 1, 1))?
             .reshape((c * w, pairs, 1))?;
         let edges = EdgeGraph { weights, param };
-        let preds = dynamics.rollout(
+        let per_window = dynamics.rollout_nll(
             &topology,
             &windows.history.repeat((c, 1, 1, 1))?,
             &windows.actions.repeat((c, 1, 1, 1))?,
             &edges,
-            windows.steps,
+            &windows.future.repeat((c, 1, 1, 1))?,
         )?;
-        let future = windows.future.repeat((c, 1, 1, 1))?;
-        let mut total: Option<Tensor> = None;
-        for (s, p) in preds.iter().enumerate() {
-            let nll = gaussian_nll(p, &future.narrow(1, s, 1)?.squeeze(1)?)?;
-            total = Some(match total {
-                Some(t) => (t + nll)?,
-                None => nll,
-            });
-        }
-        let nll: Vec<f32> = total
-            .expect("at least one step")
-            .reshape((c, w * n))?
-            .sum(1)?
-            .to_vec1()?;
+        let nll: Vec<f32> = per_window.chunks(w).map(|v| v.iter().sum()).collect();
         Ok(nll
             .iter()
             .zip(&types)

@@ -11,7 +11,9 @@
 //!   the math and the layouts);
 //! - [`conv_leaky_inference`]: a convolution with the LeakyReLU applied in place (inference);
 //! - [`batch_norm_leaky_train`], [`batch_norm_leaky_eval`]: BatchNorm2d and LeakyReLU as one
-//!   op (see [`norm`]).
+//!   op (see [`norm`]);
+//! - [`FusedMlp`]: a stack of linear layers with ReLU between them on plain f32 rows, for the
+//!   graph networks' inference (see [`mlp`]).
 //!
 //! The SIMD path is chosen once at run time from the CPU's features ([`isa`]): AVX-512
 //! (avx512f with AVX2 and FMA), AVX2 (with FMA), or portable scalar code; the environment
@@ -23,9 +25,11 @@
 
 pub mod conv;
 mod direct;
+pub mod mlp;
 pub mod norm;
 pub mod simd;
 
 pub use conv::{conv2d, conv_leaky_inference, conv_transpose2d};
+pub use mlp::FusedMlp;
 pub use norm::{batch_norm_leaky_eval, batch_norm_leaky_train};
 pub use simd::{isa, Isa};
