@@ -86,7 +86,7 @@ impl Mlp {
             }
             let input: Vec<f32> = x.flatten_all()?.to_vec1()?;
             let mut out = vec![0f32; lead * fused.outputs()];
-            fused.forward(vcdn_kernels::isa(), &input, lead, &mut out);
+            fused.forward_parallel(vcdn_kernels::isa(), &input, lead, &mut out);
             let mut shape = dims;
             let last = shape.len() - 1;
             shape[last] = fused.outputs();

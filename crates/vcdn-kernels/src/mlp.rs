@@ -163,6 +163,26 @@ impl FusedMlp {
     }
 }
 
+impl FusedMlp {
+    /// [`FusedMlp::forward`] with the rows split over the rayon threads when there are enough
+    /// of them to pay for the hand-off (a block of [`PARALLEL_ROWS`] rows at least per task).
+    pub fn forward_parallel(&self, isa: Isa, x: &[f32], rows: usize, out: &mut [f32]) {
+        use rayon::prelude::*;
+        let threads = rayon::current_num_threads();
+        if threads < 2 || rows < 2 * PARALLEL_ROWS {
+            return self.forward(isa, x, rows, out);
+        }
+        let per_task = rows.div_ceil(threads).max(PARALLEL_ROWS).div_ceil(ROWS) * ROWS;
+        let (i, o) = (self.inputs(), self.outputs());
+        x.par_chunks(per_task * i)
+            .zip(out.par_chunks_mut(per_task * o))
+            .for_each(|(x, out)| self.forward(isa, x, x.len() / i, out));
+    }
+}
+
+/// Fewest rows per task of [`FusedMlp::forward_parallel`] (about 50 µs of work at 64 wide).
+pub const PARALLEL_ROWS: usize = 256;
+
 /// One layer on `rows <= ROWS` rows, dispatched on `isa`.
 fn dense(isa: Isa, layer: &Layer, x: &[f32], rows: usize, relu: bool, y: &mut [f32]) {
     assert!(isa.supported(), "{isa:?} is not supported by this CPU");
@@ -551,6 +571,38 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_parallel_forward_is_the_forward() {
+        let dims = [9usize, 64, 64, 5];
+        let layers: Vec<(Vec<f32>, Vec<f32>, usize, usize)> = dims
+            .windows(2)
+            .enumerate()
+            .map(|(l, w)| {
+                (
+                    values(w[0] * w[1], l as u64),
+                    values(w[1], l as u64 + 9),
+                    w[1],
+                    w[0],
+                )
+            })
+            .collect();
+        let refs: Vec<(&[f32], &[f32], usize, usize)> = layers
+            .iter()
+            .map(|(w, b, o, i)| (w.as_slice(), b.as_slice(), *o, *i))
+            .collect();
+        let mlp = FusedMlp::new(&refs).unwrap();
+        let rows = 3 * PARALLEL_ROWS + 7;
+        let x = values(rows * 9, 4);
+        let (mut a, mut b) = (vec![0f32; rows * 5], vec![0f32; rows * 5]);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        pool.install(|| mlp.forward_parallel(crate::isa(), &x, rows, &mut a));
+        mlp.forward(crate::isa(), &x, rows, &mut b);
+        assert_eq!(a, b);
     }
 
     #[test]
