@@ -114,7 +114,8 @@ fn a_resume_keeps_its_options_and_refuses_conflicting_ones() {
     assert_eq!(last["changed"]["lr"], serde_json::json!([0.002, 0.0005]));
     assert_eq!(last["changed"]["steps"], serde_json::json!([6, 8]));
 
-    // The dynamics: the keypoint source and the architecture are the run's.
+    // The dynamics: the architecture is the run's; the keypoint source may change (a
+    // fine-tuning stage), recorded.
     let dynamics = |extra: &[&str]| {
         let mut args = vec![
             "train", "dynamics", "--data", "data", "--out", "ckpt", "--resume",
@@ -122,10 +123,6 @@ fn a_resume_keeps_its_options_and_refuses_conflicting_ones() {
         args.extend_from_slice(extra);
         run_in(dir, &args)
     };
-    assert_clean_failure(
-        &dynamics(&["--keypoints", "ground-truth", "--steps", "9"]),
-        "--keypoints GroundTruth conflicts with the resumed run's Perception",
-    );
     assert_clean_failure(
         &dynamics(&["--hidden", "16", "--steps", "9"]),
         "--hidden 16 conflicts",
@@ -138,6 +135,20 @@ fn a_resume_keeps_its_options_and_refuses_conflicting_ones() {
     let cfg = config(&dir.join("ckpt/config.json"));
     assert_eq!(cfg["dynamics"]["training"]["rollout"], 2);
     assert_eq!(cfg["dynamics"]["summary"]["steps_done"], 5);
+    ok(&dynamics(&["--keypoints", "ground-truth", "--steps", "6"]));
+    let cfg = config(&dir.join("ckpt/config.json"));
+    assert_eq!(cfg["dynamics"]["summary"]["steps_done"], 6);
+    assert_eq!(cfg["dynamics"]["keypoints"], "ground truth");
+    let last = cfg["dynamics"]["resume_commands"]
+        .as_array()
+        .unwrap()
+        .last()
+        .unwrap()
+        .clone();
+    assert_eq!(
+        last["changed"]["keypoints"],
+        serde_json::json!(["Perception", "GroundTruth"])
+    );
 }
 
 #[test]

@@ -13,9 +13,31 @@ use candle_nn::{Linear, VarBuilder};
 #[derive(Debug, Clone)]
 pub struct Mlp {
     layers: Vec<Linear>,
-    /// The fused inference kernel, built on first use when the weights are constants (a
+    /// The fused inference kernels, built on first use when the weights are constants (a
     /// loaded checkpoint, never a training run's variables, which change).
-    fused: std::sync::OnceLock<vcdn_kernels::FusedMlp>,
+    kernels: Box<FusedKernels>,
+}
+
+/// See [`Mlp::kernels`].
+#[derive(Debug, Clone, Default)]
+struct FusedKernels {
+    /// The whole stack.
+    mlp: std::sync::OnceLock<vcdn_kernels::FusedMlp>,
+    /// The stack with its first layer split for edge rows (see [`Mlp::forward_edges`]).
+    edges: std::sync::OnceLock<EdgeSplit>,
+}
+
+/// An MLP whose input rows are `[edge features, receiver's node row, sender's node row]`,
+/// with its first layer `W = [W_e | W_r | W_s]` split by those parts: `W_e e + W_r h_r +
+/// W_s h_s`, where `W_r h` and `W_s h` are computed once per node instead of once per edge.
+#[derive(Debug, Clone)]
+struct EdgeSplit {
+    /// `e -> W_e e + b`.
+    edge: vcdn_kernels::FusedMlp,
+    /// `h -> [W_r h, W_s h]` (no bias).
+    ends: vcdn_kernels::FusedMlp,
+    /// The layers after the first (None: the MLP has one layer).
+    tail: Option<vcdn_kernels::FusedMlp>,
 }
 
 impl Mlp {
@@ -28,7 +50,7 @@ impl Mlp {
             .collect::<Result<_>>()?;
         Ok(Mlp {
             layers,
-            fused: std::sync::OnceLock::new(),
+            kernels: Box::default(),
         })
     }
 
@@ -64,19 +86,167 @@ impl Mlp {
                 .all(|l| constant(l.weight()) && l.bias().is_none_or(constant))
     }
 
+    /// The MLP on every window of `k` consecutive frames of `x` `[S, T, F]`, the window's
+    /// frames concatenated (`[x[t], ..., x[t + k - 1]]`, `k F` inputs): `[S, T - k + 1, out]`.
+    /// A temporal convolution; fused, the windows are read where they lie.
+    pub fn forward_windows(&self, x: &Tensor, k: usize) -> Result<Tensor> {
+        let (s, t, f) = x.dims3()?;
+        if k == 0 || t < k {
+            candle_core::bail!("windows of {k} frames do not fit sequences of {t}");
+        }
+        let len = t + 1 - k;
+        if self.is_constant_on_cpu(x) {
+            let fused = self.fused_kernel()?;
+            if fused.inputs() != k * f {
+                candle_core::bail!(
+                    "an MLP of {} inputs was given windows of {k} x {f}",
+                    fused.inputs()
+                );
+            }
+            let values: Vec<f32> = x.flatten_all()?.to_vec1()?;
+            let offsets: Vec<usize> = (0..s)
+                .flat_map(|q| (0..len).map(move |w| (q * t + w) * f))
+                .collect();
+            let mut out = vec![0f32; s * len * fused.outputs()];
+            fused.forward_gather(vcdn_kernels::isa(), &values, &offsets, &mut out);
+            return Tensor::from_vec(out, (s, len, fused.outputs()), x.device());
+        }
+        // Each window copied out first: candle concatenates contiguous tensors along the
+        // last dimension with row copies, but strided ones element by element.
+        let windows: Vec<Tensor> = (0..k)
+            .map(|i| x.narrow(1, i, len)?.contiguous())
+            .collect::<Result<_>>()?;
+        self.forward(&Tensor::cat(&windows, D::Minus1)?)
+    }
+
+    /// The MLP on the rows `[edges[b, k], nodes[b, receiver k], nodes[b, sender k]]` of every
+    /// directed edge `k` of `topology` (`edges` `[B, E, Fe]`, `nodes` `[B, N, Fn]`):
+    /// `[B, E, out]`. Fused, the first layer's node parts run once per node (see
+    /// [`EdgeSplit`]); otherwise the rows are gathered and concatenated.
+    pub fn forward_edges(
+        &self,
+        topology: &Topology,
+        edges: &Tensor,
+        nodes: &Tensor,
+    ) -> Result<Tensor> {
+        let (b, e, fe) = edges.dims3()?;
+        let (nb, n, fnode) = nodes.dims3()?;
+        if nb != b || n != topology.nodes || e != topology.num_edges() {
+            candle_core::bail!(
+                "edge rows {:?} and node rows {:?} do not fit a graph of {} nodes",
+                edges.dims(),
+                nodes.dims(),
+                topology.nodes
+            );
+        }
+        if !(self.is_constant_on_cpu(edges) && self.is_constant_on_cpu(nodes)) {
+            let (hr, hs) = topology.ends(nodes)?;
+            return self.forward(&Tensor::cat(&[edges, &hr, &hs], D::Minus1)?);
+        }
+        let split = match self.kernels.edges.get() {
+            Some(s) => s,
+            None => {
+                let built = self.split_first_layer(fe, fnode)?;
+                self.kernels.edges.get_or_init(|| built)
+            }
+        };
+        let isa = vcdn_kernels::isa();
+        let h1 = split.edge.outputs();
+        if split.edge.inputs() != fe || split.ends.inputs() != fnode {
+            candle_core::bail!(
+                "an MLP split for edge rows of {} + 2 x {} features was given {fe} + 2 x {fnode}",
+                split.edge.inputs(),
+                split.ends.inputs()
+            );
+        }
+        let ev: Vec<f32> = edges.flatten_all()?.to_vec1()?;
+        let nv: Vec<f32> = nodes.flatten_all()?.to_vec1()?;
+        let mut pre = vec![0f32; b * e * h1];
+        split.edge.forward_parallel(isa, &ev, b * e, &mut pre);
+        let mut ends = vec![0f32; b * n * 2 * h1];
+        split.ends.forward_parallel(isa, &nv, b * n, &mut ends);
+        let relu = split.tail.is_some();
+        for bi in 0..b {
+            for (k, &(r, snd)) in topology.edges.iter().enumerate() {
+                let row = &mut pre[(bi * e + k) * h1..(bi * e + k + 1) * h1];
+                let hr = &ends[(bi * n + r) * 2 * h1..(bi * n + r) * 2 * h1 + h1];
+                let hs = &ends[(bi * n + snd) * 2 * h1 + h1..(bi * n + snd + 1) * 2 * h1];
+                for ((v, a), c) in row.iter_mut().zip(hr).zip(hs) {
+                    let sum = *v + a + c;
+                    *v = if relu { sum.max(0.0) } else { sum };
+                }
+            }
+        }
+        let out = match &split.tail {
+            Some(tail) => {
+                let mut out = vec![0f32; b * e * tail.outputs()];
+                tail.forward_parallel(isa, &pre, b * e, &mut out);
+                out
+            }
+            None => pre,
+        };
+        let width = out.len() / (b * e).max(1);
+        Tensor::from_vec(out, (b, e, width), edges.device())
+    }
+
+    /// [`EdgeSplit`] of these weights for `fe` edge features and node rows of `fnode`.
+    fn split_first_layer(&self, fe: usize, fnode: usize) -> Result<EdgeSplit> {
+        let first = &self.layers[0];
+        let (h1, inputs) = first.weight().dims2()?;
+        if inputs != fe + 2 * fnode {
+            candle_core::bail!(
+                "an MLP of {inputs} inputs cannot take edge rows of {fe} + 2 x {fnode} features"
+            );
+        }
+        let w = first.weight();
+        let bias: Vec<f32> = match first.bias() {
+            Some(b) => b.to_vec1()?,
+            None => vec![0.0; h1],
+        };
+        let values = |t: Tensor| -> Result<Vec<f32>> { t.contiguous()?.flatten_all()?.to_vec1() };
+        let we = values(w.narrow(1, 0, fe)?)?;
+        let ends = values(Tensor::cat(
+            &[w.narrow(1, fe, fnode)?, w.narrow(1, fe + fnode, fnode)?],
+            0,
+        )?)?;
+        let no_bias = vec![0f32; 2 * h1];
+        let kernel = |layers: &[(&[f32], &[f32], usize, usize)]| {
+            vcdn_kernels::FusedMlp::new(layers).map_err(candle_core::Error::msg)
+        };
+        let tail = if self.layers.len() > 1 {
+            let rest = Mlp {
+                layers: self.layers[1..].to_vec(),
+                kernels: Box::default(),
+            };
+            Some(rest.fused()?)
+        } else {
+            None
+        };
+        Ok(EdgeSplit {
+            edge: kernel(&[(&we, &bias, h1, fe)])?,
+            ends: kernel(&[(&ends, &no_bias, 2 * h1, fnode)])?,
+            tail,
+        })
+    }
+
+    /// The fused kernel of these weights, built on first use.
+    fn fused_kernel(&self) -> Result<&vcdn_kernels::FusedMlp> {
+        Ok(match self.kernels.mlp.get() {
+            Some(f) => f,
+            None => {
+                let built = self.fused()?;
+                self.kernels.mlp.get_or_init(|| built)
+            }
+        })
+    }
+
     /// Applies the MLP to the last dimension of `x` (any leading dimensions): the fused
     /// kernel when no gradient can flow (see [`Mlp::fused`]), candle ops otherwise.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let lead: usize = dims[..dims.len() - 1].iter().product();
         if self.is_constant_on_cpu(x) {
-            let fused = match self.fused.get() {
-                Some(f) => f,
-                None => {
-                    let built = self.fused()?;
-                    self.fused.get_or_init(|| built)
-                }
-            };
+            let fused = self.fused_kernel()?;
             if fused.inputs() != dims[dims.len() - 1] {
                 candle_core::bail!(
                     "an MLP of {} inputs was given rows of {}",
@@ -271,14 +441,16 @@ impl GraphBlock {
         let mut h = self.object_encoder.forward(nodes)?;
         let mut messages = None;
         for _ in 0..self.config.steps.max(1) {
-            let (hr, hs) = topology.ends(&h)?;
-            let input = Tensor::cat(&[edges, &hr, &hs], D::Minus1)?;
             let m = match types {
-                EdgeTypes::Single => self.relation_encoders[0].forward(&input)?,
+                EdgeTypes::Single => {
+                    self.relation_encoders[0].forward_edges(topology, edges, &h)?
+                }
                 EdgeTypes::Weighted {
                     weights,
                     silent_first,
                 } => {
+                    let (hr, hs) = topology.ends(&h)?;
+                    let input = Tensor::cat(&[edges, &hr, &hs], D::Minus1)?;
                     let first = usize::from(*silent_first);
                     let mut sum: Option<Tensor> = None;
                     for k in first..self.relation_encoders.len() {
@@ -393,6 +565,26 @@ mod tests {
         // An input of the wrong width is an error, not a panic.
         let bad = Tensor::zeros((4, 6), DType::F32, &dev).unwrap();
         assert!(loaded.forward(&bad).is_err());
+        // Windows of frames, read in place, are the concatenated windows.
+        let seq = Tensor::randn(0f32, 1.0, (3, 11, 7), &dev).unwrap();
+        let window_mlp = |vb: VarBuilder| Mlp::new(&[21, 16, 5], vb).unwrap();
+        let varmap = VarMap::new();
+        let trained = window_mlp(VarBuilder::from_varmap(&varmap, DType::F32, &dev));
+        seeded_linear_init(&varmap, 4).unwrap();
+        let constants: std::collections::HashMap<String, Tensor> = varmap
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+            .collect();
+        let loaded = window_mlp(VarBuilder::from_tensors(constants, DType::F32, &dev));
+        let want = trained.forward_windows(&seq, 3).unwrap();
+        let got = loaded.forward_windows(&seq, 3).unwrap();
+        assert_eq!(got.dims(), &[3, 9, 5]);
+        let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(diff.to_scalar::<f32>().unwrap() < 1e-5);
+        assert!(loaded.forward_windows(&seq, 12).is_err());
     }
 
     #[test]

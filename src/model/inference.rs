@@ -212,13 +212,7 @@ impl InferenceModule {
             .permute((0, 2, 1, 3))?
             .reshape((b * e, tf, h))?;
         for layer in &self.temporal {
-            let len = x.dim(1)? + 1 - self.config.kernel;
-            // Each window copied out first: candle concatenates contiguous tensors along the
-            // last dimension with row copies, but strided ones element by element.
-            let windows: Vec<Tensor> = (0..self.config.kernel)
-                .map(|i| x.narrow(1, i, len)?.contiguous())
-                .collect::<Result<_>>()?;
-            x = layer.forward(&Tensor::cat(&windows, D::Minus1)?)?.relu()?;
+            x = layer.forward_windows(&x, self.config.kernel)?.relu()?;
         }
         let edge_summary = x.max(1)?.reshape((b, e, h))?;
         let node_summary = node_h.reshape((b, tf, n, h))?.mean(1)?;
@@ -298,6 +292,47 @@ mod tests {
             assert_eq!(post.param.dims(), &[2, 6, 1]);
             let short = kp.narrow(1, 0, t - 1).unwrap();
             assert!(m.forward(&topo, &short, &short).is_err());
+        }
+    }
+
+    /// A module of constant weights (a loaded checkpoint: fused kernels, the relation
+    /// encoders' first layers split by node) gives the posterior of the same module as
+    /// variables (candle's differentiable ops).
+    #[test]
+    fn constant_weights_give_the_posterior_of_the_variables() {
+        let dev = Device::Cpu;
+        let cfg = crate::model::discovery::CausalConfig::ball().inference;
+        let varmap = VarMap::new();
+        let trained =
+            InferenceModule::new(cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
+        crate::model::graph::seeded_linear_init(&varmap, 9).unwrap();
+        let constants: std::collections::HashMap<String, Tensor> = varmap
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+            .collect();
+        let loaded =
+            InferenceModule::new(cfg, VarBuilder::from_tensors(constants, DType::F32, &dev))
+                .unwrap();
+        let topo = Topology::new(5, &dev).unwrap();
+        let kp = Tensor::randn(0f32, 0.4, (2, 40, 5, 2), &dev).unwrap();
+        let act = (Tensor::randn(0f32, 300.0, (2, 40, 5, 2), &dev).unwrap()).clone();
+        let want = trained.forward(&topo, &kp, &act).unwrap();
+        let got = loaded.forward(&topo, &kp, &act).unwrap();
+        assert!(want.logits.track_op() && !got.logits.track_op());
+        for (a, b) in [(&got.logits, &want.logits), (&got.param, &want.param)] {
+            let scale = b
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+            let diff = diff.to_scalar::<f32>().unwrap();
+            assert!(diff <= 1e-4 * (1.0 + scale), "{diff} of {scale}");
         }
     }
 }

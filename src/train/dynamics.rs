@@ -294,7 +294,6 @@ impl DynamicsRun {
             &self.adam.state(),
             HashMap::from([("step".to_string(), step.to_string())]),
         )?;
-        crate::io::write_atomic(&self.out.join(optimizer_file(variant)), &opt)?;
         let weights: HashMap<String, Tensor> = self
             .varmap
             .data()
@@ -303,9 +302,11 @@ impl DynamicsRun {
             .iter()
             .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
             .collect();
-        crate::io::write_atomic(
+        super::resume::save_pair(
             &self.out.join(variant.file()),
             &safetensors_bytes(&weights, meta)?,
+            &self.out.join(optimizer_file(variant)),
+            &opt,
         )?;
         if let Some(old) =
             CausalSection::read(&cfg, variant, &Checkpoint::Folder(self.out.clone()))?

@@ -488,11 +488,12 @@ impl PerceptionRun {
             &self.adam.state(),
             HashMap::from([("step".to_string(), step.to_string())]),
         )?;
-        crate::io::write_atomic(&self.out.join(OPTIMIZER_FILE), &opt_bytes)?;
         let weights = perception_tensors(&self.varmap, &self.model, step)?;
-        crate::io::write_atomic(
+        super::resume::save_pair(
             &self.out.join(PERCEPTION_FILE),
             &safetensors_bytes(&weights, meta)?,
+            &self.out.join(OPTIMIZER_FILE),
+            &opt_bytes,
         )?;
         // Metrics recorded by `vcdn eval --record-as` stay.
         if let Some(metrics) = cfg

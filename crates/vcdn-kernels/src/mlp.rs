@@ -132,6 +132,46 @@ impl FusedMlp {
     /// When the slices do not hold `rows` rows of the MLP's widths (a caller's bug, not data).
     pub fn forward(&self, isa: Isa, x: &[f32], rows: usize, out: &mut [f32]) {
         assert_eq!(x.len(), rows * self.inputs(), "MLP input rows");
+        self.forward_rows(isa, x, rows, &|r| r * self.inputs(), out);
+    }
+
+    /// `out[r] = mlp(x[offsets[r]..offsets[r] + inputs])`: rows read where they lie, which may
+    /// overlap (the windows of consecutive frames of a sequence, for a temporal convolution,
+    /// need no copy into columns first), split over the rayon threads like
+    /// [`FusedMlp::forward_parallel`].
+    ///
+    /// # Panics
+    /// When a row reaches past `x` or `out` does not hold `offsets.len()` rows.
+    pub fn forward_gather(&self, isa: Isa, x: &[f32], offsets: &[usize], out: &mut [f32]) {
+        use rayon::prelude::*;
+        let (i, o) = (self.inputs(), self.outputs());
+        assert!(
+            offsets.iter().all(|&s| s + i <= x.len()),
+            "MLP rows inside the input"
+        );
+        let rows = offsets.len();
+        let threads = rayon::current_num_threads();
+        if threads < 2 || rows < 2 * PARALLEL_ROWS {
+            return self.forward_rows(isa, x, rows, &|r| offsets[r], out);
+        }
+        let per_task = rows.div_ceil(threads).max(PARALLEL_ROWS).div_ceil(ROWS) * ROWS;
+        offsets
+            .par_chunks(per_task)
+            .zip(out.par_chunks_mut(per_task * o))
+            .for_each(|(offsets, out)| {
+                self.forward_rows(isa, x, offsets.len(), &|r| offsets[r], out)
+            });
+    }
+
+    /// The stack on `rows` rows, row `r` of the input starting at `x[start(r)]`.
+    fn forward_rows(
+        &self,
+        isa: Isa,
+        x: &[f32],
+        rows: usize,
+        start: &dyn Fn(usize) -> usize,
+        out: &mut [f32],
+    ) {
         assert_eq!(out.len(), rows * self.outputs(), "MLP output rows");
         let last = self.layers.len() - 1;
         // Layer l > 0 reads buffer (l - 1) % 2 and writes buffer l % 2 (the last: `out`).
@@ -139,11 +179,18 @@ impl FusedMlp {
             vec![0f32; ROWS * self.widest],
             vec![0f32; ROWS * self.widest],
         ];
-        for start in (0..rows).step_by(ROWS) {
-            let r = ROWS.min(rows - start);
-            let x = &x[start * self.inputs()..(start + r) * self.inputs()];
+        // The block's input rows, copied together (they stay in L1 for the first layer).
+        let inputs = self.inputs();
+        let mut staged = vec![0f32; ROWS * inputs];
+        for first in (0..rows).step_by(ROWS) {
+            let r = ROWS.min(rows - first);
+            for k in 0..r {
+                let s = start(first + k);
+                staged[k * inputs..(k + 1) * inputs].copy_from_slice(&x[s..s + inputs]);
+            }
+            let x = &staged[..r * inputs];
             let o = self.outputs();
-            let out = &mut out[start * o..(start + r) * o];
+            let out = &mut out[first * o..(first + r) * o];
             for (l, layer) in self.layers.iter().enumerate() {
                 let relu = l < last;
                 let [even, odd] = &mut buffers;
@@ -602,6 +649,23 @@ mod tests {
             .unwrap();
         pool.install(|| mlp.forward_parallel(crate::isa(), &x, rows, &mut a));
         mlp.forward(crate::isa(), &x, rows, &mut b);
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn gathered_rows_are_the_rows_copied_out() {
+        let (w, b) = (values(12 * 6, 1), values(6, 2));
+        let mlp = FusedMlp::new(&[(&w, &b, 6, 12)]).unwrap();
+        // Overlapping windows: row r is x[3 r .. 3 r + 12].
+        let x = values(3 * 700 + 12, 3);
+        let offsets: Vec<usize> = (0..700).map(|r| 3 * r).collect();
+        let copied: Vec<f32> = offsets
+            .iter()
+            .flat_map(|&s| x[s..s + 12].to_vec())
+            .collect();
+        let (mut a, mut b) = (vec![0f32; 700 * 6], vec![0f32; 700 * 6]);
+        mlp.forward_gather(crate::isa(), &x, &offsets, &mut a);
+        mlp.forward(crate::isa(), &copied, 700, &mut b);
         assert_eq!(a, b);
     }
 

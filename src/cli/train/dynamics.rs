@@ -23,8 +23,9 @@ use crate::viz::{self, paths, recording::Recording};
 
 /// Arguments of `vcdn train dynamics`. Options left out take their default on a new run and
 /// the run's recorded value on `--resume`; given with `--resume`, `--steps` (a new total beyond
-/// the current step) and `--lr` change the run (and are recorded), `--targets-from-truth` and
-/// `--freeze-dynamics` switch on, any other option must agree with the record.
+/// the current step), `--lr` and `--keypoints` change the run (and are recorded),
+/// `--targets-from-truth` and `--freeze-dynamics` switch on, any other option must agree with
+/// the record.
 #[derive(Debug, Args)]
 pub struct TrainDynamicsArgs {
     /// Dataset folder with ground truth and frames.
@@ -418,7 +419,10 @@ fn resume(
         .with_context(|| format!("cannot resume from {}", args.out.display()))?;
     let o = run.options.clone();
     let (inf, dynm) = (o.architecture.inference, o.architecture.dynamics);
-    let from = agree("--keypoints", args.keypoints, recorded_keypoints(&run))?;
+    // A new keypoint source starts a fine-tuning stage (say, on detected keypoints after
+    // training on true positions); the change is recorded like one of the step count.
+    let recorded = recorded_keypoints(&run);
+    let from = args.keypoints.unwrap_or(recorded);
     agree("--batch", args.batch, o.batch)?;
     agree("--seed", args.seed, o.seed)?;
     agree("--hidden", args.hidden, dynm.hidden)?;
@@ -472,6 +476,12 @@ fn resume(
     if let Some(lr) = args.lr.filter(|lr| *lr != o.lr) {
         run.set_lr(lr);
         changed.insert("lr".into(), serde_json::json!([o.lr, lr]));
+    }
+    if from != recorded {
+        changed.insert(
+            "keypoints".into(),
+            serde_json::json!([format!("{recorded:?}"), format!("{from:?}")]),
+        );
     }
     if args.targets_from_truth && !o.targets_from_truth {
         run.options.targets_from_truth = true;
