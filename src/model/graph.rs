@@ -122,7 +122,7 @@ impl Mlp {
     /// The MLP on the rows `[edges[b, k], nodes[b, receiver k], nodes[b, sender k]]` of every
     /// directed edge `k` of `topology` (`edges` `[B, E, Fe]`, `nodes` `[B, N, Fn]`):
     /// `[B, E, out]`. Fused, the first layer's node parts run once per node (see
-    /// [`EdgeSplit`]); otherwise the rows are gathered and concatenated.
+    /// `EdgeSplit`); otherwise the rows are gathered and concatenated.
     pub fn forward_edges(
         &self,
         topology: &Topology,
