@@ -294,13 +294,7 @@ pub fn discovery_bench(repeats: usize) -> Result<Vec<PerceptionBench>> {
     )?;
     seeded_linear_init(&varmap, 0)?;
     // Constant weights, as a loaded checkpoint gives (variables would keep the training path).
-    let constants: std::collections::HashMap<String, Tensor> = varmap
-        .data()
-        .lock()
-        .expect("var map lock")
-        .iter()
-        .map(|(name, var)| (name.clone(), var.as_tensor().detach()))
-        .collect();
+    let constants = crate::model::graph::constant_weights(&varmap);
     let model = CausalModel::new(
         CausalConfig::ball(),
         Variant::Full,

@@ -16,7 +16,7 @@ use candle_core::{IndexOp, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::dynamics_fused::{FusedCentral, Inputs};
+use super::dynamics_fused::{FusedCentral, FusedRollout, Inputs};
 use super::features::{edge_features, lengths, ACCELERATION_SCALE, ACTION_SCALE, VELOCITY_SCALE};
 use super::graph::{EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
 
@@ -304,7 +304,11 @@ impl DynamicsModule {
         graph: &EdgeGraph,
         steps: usize,
     ) -> Result<Vec<Prediction>> {
-        self.rollout_with(topology, history, actions, graph, steps, true)
+        // Inference on the CPU: the fused path (same arithmetic, no gradients).
+        if let Some(fused) = self.fused(history)? {
+            return fused_rollout(&fused, topology, history, actions, graph, steps);
+        }
+        self.candle_rollout(topology, history, actions, graph, steps, true)
     }
 
     /// [`DynamicsModule::rollout`] without the bounds, for training: every prediction gets
@@ -317,25 +321,7 @@ impl DynamicsModule {
         graph: &EdgeGraph,
         steps: usize,
     ) -> Result<Vec<Prediction>> {
-        self.rollout_with(topology, history, actions, graph, steps, false)
-    }
-
-    fn rollout_with(
-        &self,
-        topology: &Topology,
-        history: &Tensor,
-        actions: &Tensor,
-        graph: &EdgeGraph,
-        steps: usize,
-        bound: bool,
-    ) -> Result<Vec<Prediction>> {
-        // Inference on the CPU: the fused path (same arithmetic, no gradients).
-        if bound {
-            if let Some(fused) = self.fused(history)? {
-                return fused_rollout(&fused, topology, history, actions, graph, steps);
-            }
-        }
-        self.candle_rollout(topology, history, actions, graph, steps, bound)
+        self.candle_rollout(topology, history, actions, graph, steps, false)
     }
 
     /// The negative log-likelihood of `future` `[B, steps, N, 2]` under the bounded rollout
@@ -351,14 +337,14 @@ impl DynamicsModule {
     ) -> Result<Vec<f32>> {
         let (batch, steps, n, _) = future.dims4()?;
         if let Some(fused) = self.fused(history)? {
-            let preds = fused_rollout(&fused, topology, history, actions, graph, steps)?;
+            let preds = fused_arrays(&fused, topology, history, actions, graph, steps)?;
             let truth: Vec<f32> = future.flatten_all()?.to_vec1()?;
             // Summed in f64: a window's total is thousands of terms.
             let mut total = vec![0f64; batch];
             let acc = ACCELERATION_SCALE as f32;
-            for (s, p) in preds.iter().enumerate() {
-                let mean: Vec<f32> = p.mean.flatten_all()?.to_vec1()?;
-                let chol: Vec<f32> = p.cholesky.flatten_all()?.to_vec1()?;
+            for s in 0..steps {
+                let mean = &preds.means[s * batch * n * 2..(s + 1) * batch * n * 2];
+                let chol = &preds.cholesky[s * batch * n * 3..(s + 1) * batch * n * 3];
                 for (b, total) in total.iter_mut().enumerate() {
                     for k in 0..n {
                         let (m, c) = (&mean[(b * n + k) * 2..], &chol[(b * n + k) * 3..]);
@@ -539,6 +525,31 @@ pub(crate) fn fused_rollout(
     steps: usize,
 ) -> Result<Vec<Prediction>> {
     let (batch, _, n, _) = history.dims4()?;
+    let out = fused_arrays(fused, topology, history, actions, graph, steps)?;
+    let device = history.device();
+    (0..steps)
+        .map(|s| {
+            let m = &out.means[s * batch * n * 2..(s + 1) * batch * n * 2];
+            let c = &out.cholesky[s * batch * n * 3..(s + 1) * batch * n * 3];
+            Ok(Prediction {
+                mean: Tensor::from_slice(m, (batch, n, 2), device)?,
+                cholesky: Tensor::from_slice(c, (batch, n, 3), device)?,
+            })
+        })
+        .collect()
+}
+
+/// The fused rollout's inputs checked and copied out of their tensors, and its predictions
+/// as arrays.
+fn fused_arrays(
+    fused: &FusedCentral,
+    topology: &Topology,
+    history: &Tensor,
+    actions: &Tensor,
+    graph: &EdgeGraph,
+    steps: usize,
+) -> Result<FusedRollout> {
+    let (batch, _, n, _) = history.dims4()?;
     let (ab, action_frames, an, _) = actions.dims4()?;
     let pairs = topology.num_pairs();
     let k = fused.edge_types;
@@ -560,7 +571,7 @@ pub(crate) fn fused_rollout(
     let values = |t: &Tensor| -> Result<Vec<f32>> { t.flatten_all()?.to_vec1::<f32>() };
     let (history_v, actions_v) = (values(history)?, values(actions)?);
     let (weights_v, param_v) = (values(&graph.weights)?, values(&graph.param)?);
-    let out = fused.rollout(
+    Ok(fused.rollout(
         Inputs {
             batch,
             nodes: n,
@@ -571,19 +582,7 @@ pub(crate) fn fused_rollout(
             param: &param_v,
         },
         steps,
-        true,
-    );
-    let device = history.device();
-    (0..steps)
-        .map(|s| {
-            let m = &out.means[s * batch * n * 2..(s + 1) * batch * n * 2];
-            let c = &out.cholesky[s * batch * n * 3..(s + 1) * batch * n * 3];
-            Ok(Prediction {
-                mean: Tensor::from_slice(m, (batch, n, 2), device)?,
-                cholesky: Tensor::from_slice(c, (batch, n, 3), device)?,
-            })
-        })
-        .collect()
+    ))
 }
 
 /// Edge features of the central form from positions and per-frame velocities `[B, N, 2]` and

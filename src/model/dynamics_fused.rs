@@ -85,6 +85,7 @@ struct Scratch {
     rows: Vec<usize>,
     gathered: Vec<f32>,
     encoded: Vec<f32>,
+    force: Vec<[f32; 2]>,
 }
 
 impl FusedCentral {
@@ -97,7 +98,7 @@ impl FusedCentral {
     }
 
     /// One step of `b` batch elements from `window [b, H, N, 2]` with the actions of its
-    /// frames `act(b, h, k)`: the means (bounded or not) into `mean [b, N, 2]` and the Cholesky
+    /// frames `act(b, h, k)`: the means, held in the rollout's bounds, into `mean [b, N, 2]` and the Cholesky
     /// factors into `chol [b, N, 3]`.
     #[allow(clippy::too_many_arguments)]
     fn step(
@@ -108,7 +109,6 @@ impl FusedCentral {
         act: &dyn Fn(usize, usize, usize) -> [f32; 2],
         weights: &[f32],
         param: &[f32],
-        bound: bool,
         mean: &mut [f32],
         chol: &mut [f32],
         s: &mut Scratch,
@@ -220,7 +220,9 @@ impl FusedCentral {
         let half = (hi - lo) / 2.0;
         let acc = ACCELERATION_SCALE as f32;
         for bi in 0..b {
-            let mut force = vec![[0f32; 2]; n];
+            let force = &mut s.force;
+            force.clear();
+            force.resize(n, [0.0; 2]);
             for i in 1..n {
                 for j in 0..i {
                     let r = bi * pairs + i * (i - 1) / 2 + j;
@@ -239,12 +241,8 @@ impl FusedCentral {
                 for d in 0..2 {
                     let accel = (own[d] + force[d]) / acc;
                     let m = (last[d] + v[d]) + accel;
-                    mean[o + d] = if bound {
-                        let step = (m - last[d]).clamp(-self.max_step, self.max_step);
-                        (last[d] + step).clamp(-self.position_limit, self.position_limit)
-                    } else {
-                        m
-                    };
+                    let step = (m - last[d]).clamp(-self.max_step, self.max_step);
+                    mean[o + d] = (last[d] + step).clamp(-self.position_limit, self.position_limit);
                 }
                 let c = (bi * n + k) * 3;
                 chol[c] = (own[2] / half).tanh() * half + (lo + half);
@@ -256,7 +254,7 @@ impl FusedCentral {
 
     /// A rollout of `steps` steps (see `DynamicsModule::rollout`), the batch split over the
     /// rayon threads.
-    pub fn rollout(&self, inputs: Inputs, steps: usize, bound: bool) -> FusedRollout {
+    pub fn rollout(&self, inputs: Inputs, steps: usize) -> FusedRollout {
         let Inputs {
             batch, nodes: n, ..
         } = inputs;
@@ -269,7 +267,7 @@ impl FusedCentral {
             .into_par_iter()
             .map(|start| {
                 let b = chunk.min(batch - start);
-                (start, self.rollout_part(inputs, start, b, steps, bound))
+                (start, self.rollout_part(inputs, start, b, steps))
             })
             .collect();
         let mut out = FusedRollout {
@@ -290,14 +288,7 @@ impl FusedCentral {
     }
 
     /// [`FusedCentral::rollout`] of batch elements `start..start + b`, in this thread.
-    fn rollout_part(
-        &self,
-        inputs: Inputs,
-        start: usize,
-        b: usize,
-        steps: usize,
-        bound: bool,
-    ) -> FusedRollout {
+    fn rollout_part(&self, inputs: Inputs, start: usize, b: usize, steps: usize) -> FusedRollout {
         let (n, h, k) = (inputs.nodes, self.history, self.edge_types);
         let pairs = n * (n - 1) / 2;
         let frame = n * 2;
@@ -325,7 +316,6 @@ impl FusedCentral {
                 &act,
                 weights,
                 param,
-                bound,
                 means,
                 chol,
                 &mut scratch,

@@ -480,6 +480,15 @@ impl GraphBlock {
     }
 }
 
+/// The current values of `varmap`'s variables as constants, as a loaded checkpoint holds
+/// them: a model built on these runs the fused inference kernels (see [`Mlp::forward`]).
+pub fn constant_weights(varmap: &candle_nn::VarMap) -> std::collections::HashMap<String, Tensor> {
+    let data = varmap.data().lock().expect("var map lock");
+    data.iter()
+        .map(|(name, var)| (name.clone(), var.as_tensor().detach()))
+        .collect()
+}
+
 /// Seeds every linear layer of a var map like PyTorch's default (`U(-1/sqrt(fan_in),
 /// 1/sqrt(fan_in))` for weight and bias), from the run seed and each parameter's name, so
 /// that a run is reproducible (candle's initialisers draw from an unseeded generator).
@@ -537,13 +546,7 @@ mod tests {
         let dims = [7, 64, 33, 3];
         let trained = Mlp::new(&dims, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
         seeded_linear_init(&varmap, 3).unwrap();
-        let constants: std::collections::HashMap<String, Tensor> = varmap
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-            .collect();
+        let constants = constant_weights(&varmap);
         let loaded =
             Mlp::new(&dims, VarBuilder::from_tensors(constants, DType::F32, &dev)).unwrap();
         let x = Tensor::randn(0f32, 1.0, (2, 9, 7), &dev).unwrap();
@@ -571,13 +574,7 @@ mod tests {
         let varmap = VarMap::new();
         let trained = window_mlp(VarBuilder::from_varmap(&varmap, DType::F32, &dev));
         seeded_linear_init(&varmap, 4).unwrap();
-        let constants: std::collections::HashMap<String, Tensor> = varmap
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-            .collect();
+        let constants = constant_weights(&varmap);
         let loaded = window_mlp(VarBuilder::from_tensors(constants, DType::F32, &dev));
         let want = trained.forward_windows(&seq, 3).unwrap();
         let got = loaded.forward_windows(&seq, 3).unwrap();

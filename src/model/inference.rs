@@ -306,13 +306,7 @@ mod tests {
         let trained =
             InferenceModule::new(cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
         crate::model::graph::seeded_linear_init(&varmap, 9).unwrap();
-        let constants: std::collections::HashMap<String, Tensor> = varmap
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-            .collect();
+        let constants = crate::model::graph::constant_weights(&varmap);
         let loaded =
             InferenceModule::new(cfg, VarBuilder::from_tensors(constants, DType::F32, &dev))
                 .unwrap();
