@@ -70,7 +70,7 @@ use rayon::prelude::*;
 
 use std::mem::MaybeUninit;
 
-use crate::direct::{filled, tap_conv, tap_corr, Epilogue, Planes, Tap};
+use crate::direct::{filled, tap_conv, CorrAcc, Epilogue, Planes, Tap};
 use crate::simd::Isa;
 
 /// Number of output pixels per im2col tile (keeps `col` around L2-cache size).
@@ -158,18 +158,22 @@ pub fn conv_leaky_inference(
         };
         let geom = Geom::conv_transpose(x.dims(), w.dims(), stride, padding, op.out_pad)?;
         check_bias(&b, geom.cz)?;
-        x.apply_op3_no_bwd(&w, &b, &LeakyAfter(op, slope))
+        x.apply_op3_no_bwd(&w, &b, &LeakyAfter::Transposed(op, slope))
     } else {
         let geom = Geom::conv(x.dims(), w.dims(), stride, padding)?;
         check_bias(&b, geom.co)?;
-        x.apply_op3_no_bwd(&w, &b, &LeakyAfter(Conv { stride, padding }, slope))
+        x.apply_op3_no_bwd(&w, &b, &LeakyAfter::Conv(Conv { stride, padding }, slope))
     }
 }
 
-/// A forward op followed by an in-place LeakyReLU of slope `.1`; no backward.
-struct LeakyAfter<O>(O, f32);
+/// A forward op with a LeakyReLU of the given slope applied as its outputs are stored (in the
+/// microkernels' epilogue: no second pass over the output); no backward.
+enum LeakyAfter {
+    Conv(Conv, f32),
+    Transposed(ConvT, f32),
+}
 
-impl<O: CustomOp3> CustomOp3 for LeakyAfter<O> {
+impl CustomOp3 for LeakyAfter {
     fn name(&self) -> &'static str {
         "fast-conv-leaky-inference"
     }
@@ -183,19 +187,23 @@ impl<O: CustomOp3> CustomOp3 for LeakyAfter<O> {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (mut storage, shape) = self.0.cpu_fwd(s1, l1, s2, l2, s3, l3)?;
-        if let CpuStorage::F32(y) = &mut storage {
-            let slope = self.1;
-            y.par_chunks_mut(16 * 1024).for_each(|c| {
-                for v in c {
-                    if *v < 0.0 {
-                        *v *= slope;
-                    }
-                }
-            });
+        match self {
+            LeakyAfter::Conv(op, slope) => op.fwd((s1, l1), (s2, l2), Some((s3, l3)), Some(*slope)),
+            LeakyAfter::Transposed(op, slope) => {
+                op.fwd((s1, l1), (s2, l2), Some((s3, l3)), Some(*slope))
+            }
         }
-        Ok((storage, shape))
     }
+}
+
+/// LeakyReLU in place, for the paths whose kernels have no epilogue (im2col + GEMM).
+fn leaky_in_place(y: &mut [f32], slope: Option<f32>) {
+    let Some(slope) = slope else { return };
+    y.par_chunks_mut(16 * 1024).for_each(|c| {
+        for v in c {
+            *v = if *v < 0.0 { *v * slope } else { *v };
+        }
+    });
 }
 
 fn check_tensor(t: &Tensor, what: &str) -> Result<()> {
@@ -406,12 +414,13 @@ impl Conv {
         (xs, xl): (&CpuStorage, &Layout),
         (ws, wl): (&CpuStorage, &Layout),
         b: Option<(&CpuStorage, &Layout)>,
+        leaky: Option<f32>,
     ) -> Result<(CpuStorage, Shape)> {
         let g = Geom::conv(xl.dims(), wl.dims(), self.stride, self.padding)?;
         let x = f32_data(xs, xl, "x")?;
         let w = f32_data(ws, wl, "w")?;
         let bias = b.map(|(s, l)| bias_data(s, l, g.co)).transpose()?;
-        let y = forward(&g, x, w, bias);
+        let y = forward(&g, x, w, bias, leaky);
         Ok((CpuStorage::F32(y), Shape::from((g.b, g.co, g.ho, g.wo))))
     }
 
@@ -470,7 +479,7 @@ impl CustomOp2 for Conv {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        self.fwd((s1, l1), (s2, l2), None)
+        self.fwd((s1, l1), (s2, l2), None, None)
     }
 
     fn bwd(
@@ -499,7 +508,7 @@ impl CustomOp3 for Conv {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        self.fwd((s1, l1), (s2, l2), Some((s3, l3)))
+        self.fwd((s1, l1), (s2, l2), Some((s3, l3)), None)
     }
 
     fn bwd(
@@ -530,6 +539,7 @@ impl ConvT {
         (xs, xl): (&CpuStorage, &Layout),
         (ws, wl): (&CpuStorage, &Layout),
         b: Option<(&CpuStorage, &Layout)>,
+        leaky: Option<f32>,
     ) -> Result<(CpuStorage, Shape)> {
         let g = Geom::conv_transpose(
             xl.dims(),
@@ -541,7 +551,7 @@ impl ConvT {
         let x = f32_data(xs, xl, "x")?;
         let w = f32_data(ws, wl, "w")?;
         let bias = b.map(|(s, l)| bias_data(s, l, g.cz)).transpose()?;
-        let y = input_grad(&g, x, w, bias);
+        let y = input_grad(&g, x, w, bias, leaky);
         Ok((CpuStorage::F32(y), Shape::from((g.b, g.cz, g.hz, g.wz))))
     }
 
@@ -596,7 +606,7 @@ impl CustomOp2 for ConvT {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        self.fwd((s1, l1), (s2, l2), None)
+        self.fwd((s1, l1), (s2, l2), None, None)
     }
 
     fn bwd(
@@ -625,7 +635,7 @@ impl CustomOp3 for ConvT {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        self.fwd((s1, l1), (s2, l2), Some((s3, l3)))
+        self.fwd((s1, l1), (s2, l2), Some((s3, l3)), None)
     }
 
     fn bwd(
@@ -729,34 +739,44 @@ fn tiles(npix: usize, tile: usize) -> impl Iterator<Item = (usize, usize)> {
 /// stride 1 with at least twice as many input as output channels, the GEMM + col2im
 /// formulation of the flipped convolution (see [`Geom::flipped`]) touches far fewer im2col
 /// rows (`Co·KH·KW` instead of `Cz·KH·KW`).
-fn forward(g: &Geom, z: &[f32], w: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+fn forward(g: &Geom, z: &[f32], w: &[f32], bias: Option<&[f32]>, leaky: Option<f32>) -> Vec<f32> {
     if let Some(plan) = DirectPlan::new(g) {
-        return plan.forward(z, w, bias);
+        return plan.forward(z, w, bias, leaky);
     }
-    match g.flipped() {
+    let mut y = match g.flipped() {
         Some(f) if g.cz >= 2 * g.co => {
             let wf = flip_weight(w, [g.co, g.cz, g.kh, g.kw]);
             conv_backward_input(&f, z, &wf, bias, TILE)
         }
         _ => conv_forward(g, z, w, bias, TILE),
-    }
+    };
+    leaky_in_place(&mut y, leaky);
+    y
 }
 
 /// Input gradient `dz` of the convolution `g` (= transposed convolution of `dy`) plus `bias`
 /// (`Cz` entries): the direct engine where it applies, otherwise GEMM + col2im. At stride 1
 /// with fewer than twice as many output as input channels, a forward convolution of `dy` with
 /// the flipped weight is cheaper than GEMM + col2im.
-fn input_grad(g: &Geom, dy: &[f32], w: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+fn input_grad(
+    g: &Geom,
+    dy: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    leaky: Option<f32>,
+) -> Vec<f32> {
     if let Some(plan) = DirectPlan::new(g) {
-        return plan.input_grad(dy, w, bias);
+        return plan.input_grad(dy, w, bias, leaky);
     }
-    match g.flipped() {
+    let mut dz = match g.flipped() {
         Some(f) if g.co < 2 * g.cz => {
             let wf = flip_weight(w, [g.co, g.cz, g.kh, g.kw]);
             conv_forward(&f, dy, &wf, bias, TILE)
         }
         _ => conv_backward_input(g, dy, w, bias, TILE),
-    }
+    };
+    leaky_in_place(&mut dz, leaky);
+    dz
 }
 
 /// Weight gradient `[Co, Cz, KH, KW]` of the convolution `g`: the direct engine where it
@@ -870,7 +890,7 @@ impl DirectPlan {
         std::borrow::Cow::Owned(out)
     }
 
-    fn forward(&self, z: &[f32], w: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    fn forward(&self, z: &[f32], w: &[f32], bias: Option<&[f32]>, leaky: Option<f32>) -> Vec<f32> {
         let g = &self.g;
         let few = self.few_items();
         let item = |(yb, zb): (&mut [MaybeUninit<f32>], &[f32])| {
@@ -880,7 +900,7 @@ impl DirectPlan {
                 h: self.ph,
                 w: self.pw,
             };
-            let ep = Epilogue { bias, leaky: None };
+            let ep = Epilogue { bias, leaky };
             tap_conv(
                 self.isa,
                 input,
@@ -949,7 +969,13 @@ impl DirectPlan {
         out
     }
 
-    fn input_grad(&self, dy: &[f32], w: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    fn input_grad(
+        &self,
+        dy: &[f32],
+        w: &[f32],
+        bias: Option<&[f32]>,
+        leaky: Option<f32>,
+    ) -> Vec<f32> {
         let g = &self.g;
         let phases = self.input_grad_phases(w);
         let few = self.few_items();
@@ -960,7 +986,7 @@ impl DirectPlan {
                 h: g.ho,
                 w: g.wo,
             };
-            let ep = Epilogue { bias, leaky: None };
+            let ep = Epilogue { bias, leaky };
             if g.s == 1 {
                 let (_, _, taps, wt) = &phases[0];
                 tap_conv(self.isa, input, taps, wt, g.cz, (g.hz, g.wz), ep, zb, few);
@@ -1010,37 +1036,35 @@ impl DirectPlan {
 
     fn weight_grad(&self, z: &[f32], dy: &[f32]) -> Vec<f32> {
         let g = &self.g;
-        let wlen = g.co * g.k();
-        z.par_chunks(g.z_item())
-            .zip(dy.par_chunks(g.y_item()))
-            .fold(
-                || vec![0f32; wlen],
-                |mut acc, (zb, dyb)| {
-                    let planes = self.phases(zb);
-                    let input = Planes {
-                        data: &planes,
-                        h: self.ph,
-                        w: self.pw,
-                    };
-                    tap_corr(
-                        self.isa,
-                        input,
-                        &self.taps,
-                        dyb,
-                        g.co,
-                        (g.ho, g.wo),
-                        &mut acc,
-                    );
-                    acc
-                },
-            )
-            .reduce(
-                || vec![0f32; wlen],
-                |mut a, b| {
-                    a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
-                    a
-                },
-            )
+        // Items in groups, one or two per thread: each group sums its items' lanes before
+        // reducing them (see `CorrAcc::add`).
+        let group = g.b.div_ceil(rayon::current_num_threads()).clamp(1, 8);
+        let sums = z
+            .par_chunks(g.z_item() * group)
+            .zip(dy.par_chunks(g.y_item() * group))
+            .map(|(zs, dys)| {
+                let planes: Vec<_> = zs.chunks(g.z_item()).map(|zb| self.phases(zb)).collect();
+                let items: Vec<(Planes, &[f32])> = planes
+                    .iter()
+                    .zip(dys.chunks(g.y_item()))
+                    .map(|(p, dyb)| {
+                        let input = Planes {
+                            data: p,
+                            h: self.ph,
+                            w: self.pw,
+                        };
+                        (input, dyb)
+                    })
+                    .collect();
+                let mut acc = CorrAcc::new(self.isa, g.co, g.k());
+                acc.add(&items, &self.taps, (g.ho, g.wo));
+                acc
+            })
+            .reduce_with(|a, b| a.merge(&b));
+        match sums {
+            Some(sums) => sums.finish(),
+            None => vec![0f32; g.co * g.k()],
+        }
     }
 }
 
@@ -1617,6 +1641,12 @@ mod tests {
                 let y_ref = conv_forward(&g, &z, &w, Some(&bias[..co]), TILE);
                 let dz_ref = conv_backward_input(&g, &dy, &w, Some(&bias[..cz]), TILE);
                 let dw_ref = conv_backward_weight(&g, &z, &dy, TILE);
+                let leaky = |v: &[f32]| -> Vec<f32> {
+                    v.iter()
+                        .map(|&x| if x < 0.0 { 0.2 * x } else { x })
+                        .collect()
+                };
+                let (y_leaky, dz_leaky) = (leaky(&y_ref), leaky(&dz_ref));
                 for isa in [Isa::Avx512, Isa::Avx2, Isa::Scalar] {
                     if !isa.supported() {
                         continue;
@@ -1624,12 +1654,12 @@ mod tests {
                     let plan = DirectPlan::with_isa(&g, isa).unwrap();
                     let what = format!("{isa:?} b {b} layer {cz}->{co} k{k} s{s} at {side}");
                     close(
-                        &plan.forward(&z, &w, Some(&bias[..co])),
+                        &plan.forward(&z, &w, Some(&bias[..co]), None),
                         &y_ref,
                         &format!("{what} forward"),
                     );
                     close(
-                        &plan.input_grad(&dy, &w, Some(&bias[..cz])),
+                        &plan.input_grad(&dy, &w, Some(&bias[..cz]), None),
                         &dz_ref,
                         &format!("{what} input grad"),
                     );
@@ -1637,6 +1667,17 @@ mod tests {
                         &plan.weight_grad(&z, &dy),
                         &dw_ref,
                         &format!("{what} weight grad"),
+                    );
+                    // The LeakyReLU applied in the store of each output (inference).
+                    close(
+                        &plan.forward(&z, &w, Some(&bias[..co]), Some(0.2)),
+                        &y_leaky,
+                        &format!("{what} forward + leaky"),
+                    );
+                    close(
+                        &plan.input_grad(&dy, &w, Some(&bias[..cz]), Some(0.2)),
+                        &dz_leaky,
+                        &format!("{what} transposed + leaky"),
                     );
                 }
             }

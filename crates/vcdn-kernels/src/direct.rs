@@ -315,88 +315,156 @@ pub(crate) fn tap_conv(
     }
 }
 
-/// Rows of chunks per band of `tap_corr`: the band's gradient rows of `MR` outputs stay in L1
-/// while the kernel walks all taps over them.
-const BAND_ROWS: usize = 8;
+/// Pixels per band of [`CorrAcc::add`]: the band's gradient rows of `MR` outputs (16 KiB with
+/// AVX-512) stay in L1 while the kernel walks all taps over them. A band is whole rows, so a
+/// 64-wide plane takes 16 rows and a 16x16 plane is one band: each kernel call then streams
+/// as many chunks as it can between loading and storing its accumulators.
+const BAND_PIXELS: usize = 1024;
 
-/// `dw[o, t] += Σ_{y,x} g[o, y, x] · in_t[y, x]` (module doc), `g: n_out planes of oh x ow`,
-/// `dw: [n_out][taps.len()]`.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn tap_corr(
+/// The sums `dw[o, t] = Σ g[o, y, x] · in_t[y, x]` (module doc) over any number of items
+/// ([`CorrAcc::add`] adds one, [`CorrAcc::merge`] joins two). Inside an item the kernels
+/// accumulate vectors of lanes for one block of `MR` outputs at a time (`[tap block][mr][nt]
+/// [lanes]`, a few hundred KiB at most, so it stays in L2); each block's lanes are then summed
+/// by halving trees (independent vector adds, not one long chain of scalar adds per weight).
+pub(crate) struct CorrAcc {
     isa: Isa,
-    input: Planes,
-    taps: &[Tap],
-    g: &[f32],
     n_out: usize,
-    (oh, ow): (usize, usize),
-    dw: &mut [f32],
-) {
-    debug_assert_eq!(g.len(), n_out * oh * ow);
-    debug_assert_eq!(dw.len(), n_out * taps.len());
-    let (lanes, mr, nt) = shape(isa);
-    let padded = Padded::new(input, taps, (oh, ow), lanes);
-    let all = chunks(oh, ow, lanes);
-    let per_row = ow.div_ceil(lanes);
-    let plane = oh * ow;
-    let n_taps = taps.len();
-    let tap_blocks = n_taps.div_ceil(nt);
-    // Whole blocks of taps: the missing ones read offset 0 (inside the buffer) and are dropped.
-    let mut offsets = padded.offsets.clone();
-    offsets.resize(tap_blocks * nt, 0);
-    // Rows of a missing output (past `n_out` in the last block) read zeros.
-    let zeros = vec![0f32; plane];
-    // Vector accumulators `[tap block][mr][nt][lanes]` of one block of outputs, summed over
-    // bands and reduced to `dw` at the end.
-    let mut acc = vec![0f32; tap_blocks * mr * nt * lanes];
-    for o0 in (0..n_out).step_by(mr) {
-        let mo = mr.min(n_out - o0);
-        let rows: [*const f32; 4] = std::array::from_fn(|m| {
-            if m < mo {
-                g[(o0 + m) * plane..].as_ptr()
-            } else {
-                zeros.as_ptr()
-            }
-        });
-        acc.iter_mut().for_each(|a| *a = 0.0);
-        for band in all.chunks(BAND_ROWS * per_row) {
-            for tb in 0..tap_blocks {
-                let offs = &offsets[tb * nt..][..nt];
-                let a = &mut acc[tb * mr * nt * lanes..][..mr * nt * lanes];
-                // SAFETY: `rows` point at `plane` floats each, which the chunks index; every
-                // read of the padded input lies inside it (Padded), the padding taps' too.
-                unsafe {
-                    match isa {
-                        #[cfg(target_arch = "x86_64")]
-                        Isa::Avx512 => x86::corr_avx512(
-                            &padded,
-                            offs.try_into().expect("5 taps"),
-                            &rows,
-                            band,
-                            ow,
-                            a,
-                        ),
-                        #[cfg(target_arch = "x86_64")]
-                        Isa::Avx2 => x86::corr_avx2(
-                            &padded,
-                            offs.try_into().expect("6 taps"),
-                            &rows,
-                            band,
-                            ow,
-                            a,
-                        ),
-                        _ => corr_scalar(&padded, offs, &rows[..mr], band, ow, a, lanes),
+    n_taps: usize,
+    /// `[n_out][n_taps]`.
+    dw: Vec<f32>,
+    /// One block of outputs' vector accumulators.
+    lanes: Vec<f32>,
+}
+
+impl CorrAcc {
+    /// Zero sums of `n_out x n_taps` weights on the path `isa`.
+    pub(crate) fn new(isa: Isa, n_out: usize, n_taps: usize) -> Self {
+        let (lanes, mr, nt) = shape(isa);
+        CorrAcc {
+            isa,
+            n_out,
+            n_taps,
+            dw: vec![0f32; n_out * n_taps],
+            lanes: vec![0f32; n_taps.div_ceil(nt) * mr * nt * lanes],
+        }
+    }
+
+    /// Adds items: `dw[o, t] += Σ_{y,x} g[o, y, x] · in_t[y, x]` for each `(input, g)`, `g`:
+    /// `n_out` planes of `oh x ow`, over the `n_taps` taps of `input`. A block of outputs
+    /// takes all the items before its lanes are summed, so that small planes (16x16: one
+    /// vector of FMAs per weight and item) do not pay a reduction per item.
+    pub(crate) fn add(
+        &mut self,
+        items: &[(Planes, &[f32])],
+        taps: &[Tap],
+        (oh, ow): (usize, usize),
+    ) {
+        let (isa, n_out, n_taps) = (self.isa, self.n_out, self.n_taps);
+        debug_assert_eq!(taps.len(), n_taps);
+        let (lanes, mr, nt) = shape(isa);
+        let padded: Vec<Padded> = items
+            .iter()
+            .map(|(input, g)| {
+                debug_assert_eq!(g.len(), n_out * oh * ow);
+                Padded::new(*input, taps, (oh, ow), lanes)
+            })
+            .collect();
+        let Some(first) = padded.first() else { return };
+        let all = chunks(oh, ow, lanes);
+        let per_row = ow.div_ceil(lanes);
+        let band_rows = (BAND_PIXELS / ow).max(1);
+        let plane = oh * ow;
+        let tap_blocks = n_taps.div_ceil(nt);
+        // Whole blocks of taps: the missing ones read offset 0 (inside the buffer); their sums
+        // are never read. Every item's padded planes have the same layout, so the same offsets.
+        let mut offsets = first.offsets.clone();
+        offsets.resize(tap_blocks * nt, 0);
+        // Rows of a missing output (past `n_out` in the last block) read zeros.
+        let zeros = vec![0f32; plane];
+        for o0 in (0..n_out).step_by(mr) {
+            let mo = mr.min(n_out - o0);
+            self.lanes.iter_mut().for_each(|a| *a = 0.0);
+            for ((_, g), padded) in items.iter().zip(&padded) {
+                let rows: [*const f32; 4] = std::array::from_fn(|m| {
+                    if m < mo {
+                        g[(o0 + m) * plane..].as_ptr()
+                    } else {
+                        zeros.as_ptr()
+                    }
+                });
+                for band in all.chunks(band_rows * per_row) {
+                    for tb in 0..tap_blocks {
+                        let offs = &offsets[tb * nt..][..nt];
+                        let a = &mut self.lanes[tb * mr * nt * lanes..][..mr * nt * lanes];
+                        // SAFETY: `rows` point at `plane` floats each, which the chunks index;
+                        // every read of the padded input lies inside it (Padded), the padding
+                        // taps' too.
+                        unsafe {
+                            match isa {
+                                #[cfg(target_arch = "x86_64")]
+                                Isa::Avx512 => x86::corr_avx512(
+                                    padded,
+                                    offs.try_into().expect("5 taps"),
+                                    &rows,
+                                    band,
+                                    ow,
+                                    a,
+                                ),
+                                #[cfg(target_arch = "x86_64")]
+                                Isa::Avx2 => x86::corr_avx2(
+                                    padded,
+                                    offs.try_into().expect("6 taps"),
+                                    &rows,
+                                    band,
+                                    ow,
+                                    a,
+                                ),
+                                _ => corr_scalar(padded, offs, &rows[..mr], band, ow, a, lanes),
+                            }
+                        }
                     }
                 }
             }
-        }
-        for m in 0..mo {
-            for t in 0..n_taps {
-                let (tb, k) = (t / nt, t % nt);
-                let v = &acc[((tb * mr + m) * nt + k) * lanes..][..lanes];
-                dw[(o0 + m) * n_taps + t] += v.iter().sum::<f32>();
+            for m in 0..mo {
+                let dw = &mut self.dw[(o0 + m) * n_taps..][..n_taps];
+                for (t, d) in dw.iter_mut().enumerate() {
+                    let (tb, k) = (t / nt, t % nt);
+                    let v = &self.lanes[((tb * mr + m) * nt + k) * lanes..][..lanes];
+                    *d += match lanes {
+                        16 => lane_sum::<16>(v),
+                        _ => lane_sum::<8>(v),
+                    };
+                }
             }
         }
     }
+
+    /// Adds another accumulator's sums (of other items) to these.
+    pub(crate) fn merge(mut self, other: &CorrAcc) -> Self {
+        debug_assert_eq!(self.dw.len(), other.dw.len());
+        self.dw.iter_mut().zip(&other.dw).for_each(|(a, b)| *a += b);
+        self
+    }
+
+    /// `dw: [n_out][n_taps]`.
+    pub(crate) fn finish(self) -> Vec<f32> {
+        self.dw
+    }
+}
+
+/// The sum of `N` lanes by a halving tree: `log2 N` steps of independent adds, which the
+/// compiler turns into a few vector adds and shuffles.
+#[inline(always)]
+fn lane_sum<const N: usize>(v: &[f32]) -> f32 {
+    let mut a: [f32; N] = v[..N].try_into().expect("N lanes");
+    let mut n = N;
+    while n > 1 {
+        n /= 2;
+        for i in 0..n {
+            a[i] += a[i + n];
+        }
+    }
+    a[0]
 }
 
 /// A raw output pointer that may cross threads: the callers guarantee disjoint writes.
@@ -788,8 +856,9 @@ mod tests {
                 }
                 // tap_corr against the same definition: dw[o,t] = Σ g[o] · in_t.
                 let g = data(n_out * oh * ow, 4);
-                let mut dw = vec![0f32; n_out * taps.len()];
-                tap_corr(isa, input, &taps, &g, n_out, (oh, ow), &mut dw);
+                let mut sums = CorrAcc::new(isa, n_out, taps.len());
+                sums.add(&[(input, &g)], &taps, (oh, ow));
+                let dw = sums.finish();
                 for o in 0..n_out {
                     for (t, tap) in taps.iter().enumerate() {
                         let mut unit = vec![0f32; taps.len()];
