@@ -862,44 +862,22 @@ impl DirectPlan {
         self.g.b < rayon::current_num_threads()
     }
 
-    /// One item of `z` as the phase planes the taps read (`z` itself at stride 1).
-    fn phases<'a>(&self, zb: &'a [f32]) -> std::borrow::Cow<'a, [f32]> {
-        let g = &self.g;
-        if g.s == 1 {
-            return std::borrow::Cow::Borrowed(zb);
+    /// One item of `z` as the phase planes the taps read (`z` itself at stride 1), read in
+    /// place by the padding copy.
+    fn input<'a>(&self, zb: &'a [f32]) -> Planes<'a> {
+        Planes {
+            data: zb,
+            h: self.ph,
+            w: self.pw,
+            phases: self.g.s,
         }
-        let s = g.s;
-        let plane = self.ph * self.pw;
-        // Every element is written once (the phases partition the pixels).
-        let out = filled(zb.len(), |out| {
-            for c in 0..g.cz {
-                for a in 0..s {
-                    for b in 0..s {
-                        let dst = &mut out[((c * s + a) * s + b) * plane..][..plane];
-                        for u in 0..self.ph {
-                            let src = &zb[(c * g.hz + u * s + a) * g.wz..][..g.wz];
-                            let row = &mut dst[u * self.pw..][..self.pw];
-                            for v in 0..self.pw {
-                                row[v].write(src[v * s + b]);
-                            }
-                        }
-                    }
-                }
-            }
-        });
-        std::borrow::Cow::Owned(out)
     }
 
     fn forward(&self, z: &[f32], w: &[f32], bias: Option<&[f32]>, leaky: Option<f32>) -> Vec<f32> {
         let g = &self.g;
         let few = self.few_items();
         let item = |(yb, zb): (&mut [MaybeUninit<f32>], &[f32])| {
-            let planes = self.phases(zb);
-            let input = Planes {
-                data: &planes,
-                h: self.ph,
-                w: self.pw,
-            };
+            let input = self.input(zb);
             let ep = Epilogue { bias, leaky };
             tap_conv(
                 self.isa,
@@ -985,6 +963,7 @@ impl DirectPlan {
                 data: dyb,
                 h: g.ho,
                 w: g.wo,
+                phases: 1,
             };
             let ep = Epilogue { bias, leaky };
             if g.s == 1 {
@@ -1043,18 +1022,10 @@ impl DirectPlan {
             .par_chunks(g.z_item() * group)
             .zip(dy.par_chunks(g.y_item() * group))
             .map(|(zs, dys)| {
-                let planes: Vec<_> = zs.chunks(g.z_item()).map(|zb| self.phases(zb)).collect();
-                let items: Vec<(Planes, &[f32])> = planes
-                    .iter()
+                let items: Vec<(Planes, &[f32])> = zs
+                    .chunks(g.z_item())
+                    .map(|zb| self.input(zb))
                     .zip(dys.chunks(g.y_item()))
-                    .map(|(p, dyb)| {
-                        let input = Planes {
-                            data: p,
-                            h: self.ph,
-                            w: self.pw,
-                        };
-                        (input, dyb)
-                    })
                     .collect();
                 let mut acc = CorrAcc::new(self.isa, g.co, g.k());
                 acc.add(&items, &self.taps, (g.ho, g.wo));

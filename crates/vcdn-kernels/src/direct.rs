@@ -70,12 +70,16 @@ pub(crate) struct Tap {
     pub dx: isize,
 }
 
-/// `n` input planes of `h x w`, contiguous.
+/// `n` input planes of `h x w`. With `phases == 1` they are `data` itself (contiguous);
+/// with `phases == s > 1` they are the `s x s` phase planes of `data`'s channels of
+/// `s·h x s·w` (module doc: plane `(c·s + a)·s + b` holds `data[c, s·u + a, s·v + b]`), read
+/// in place, so a strided layer copies its input once (into [`Padded`]), not twice.
 #[derive(Clone, Copy)]
 pub(crate) struct Planes<'a> {
     pub data: &'a [f32],
     pub h: usize,
     pub w: usize,
+    pub phases: usize,
 }
 
 /// Vector width of an instruction set and the register blocking of `tap_corr` (`MR` outputs
@@ -135,11 +139,19 @@ impl Padded {
         // values and right zeros, then zero rows below.
         let mut data = Vec::with_capacity(n_planes * plane);
         let (top, left, right) = (top as usize, left as usize, right as usize);
+        let s = input.phases;
+        let (sh, sw) = (input.h * s, input.w * s);
         for p in 0..n_planes {
+            let (c, a, b) = (p / (s * s), (p / s) % s, p % s);
             data.resize(data.len() + top * stride, 0.0);
             for y in 0..input.h {
                 data.resize(data.len() + left, 0.0);
-                data.extend_from_slice(&input.data[(p * input.h + y) * input.w..][..input.w]);
+                let src = &input.data[(c * sh + y * s + a) * sw..][..sw];
+                match s {
+                    1 => data.extend_from_slice(src),
+                    2 => strided_row::<2>(&mut data, src, b, input.w),
+                    _ => data.extend(src[b..].iter().step_by(s)),
+                }
                 data.resize(data.len() + right, 0.0);
             }
             data.resize((p + 1) * plane, 0.0);
@@ -155,6 +167,18 @@ impl Padded {
             stride,
             offsets,
         }
+    }
+}
+
+/// Appends `src[S·v + b]` for `v < w`: a constant stride, so that the compiler vectorises the
+/// gather as interleaved loads and shuffles.
+#[inline(always)]
+fn strided_row<const S: usize>(data: &mut Vec<f32>, src: &[f32], b: usize, w: usize) {
+    let start = data.len();
+    data.resize(start + w, 0.0);
+    let src = &src[..S * w];
+    for (v, d) in data[start..].iter_mut().enumerate() {
+        *d = src[S * v + b];
     }
 }
 
@@ -815,6 +839,7 @@ mod tests {
             data: &input_data,
             h,
             w,
+            phases: 1,
         };
         let taps: Vec<Tap> = (0..planes)
             .flat_map(|p| {
@@ -887,6 +912,7 @@ mod tests {
             data: &input_data,
             h: 4,
             w: 4,
+            phases: 1,
         };
         let taps = [Tap {
             plane: 0,
