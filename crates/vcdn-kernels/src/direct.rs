@@ -119,7 +119,8 @@ struct Padded {
 }
 
 impl Padded {
-    fn new(input: Planes, taps: &[Tap], (oh, ow): (usize, usize), lanes: usize) -> Padded {
+    fn new(isa: Isa, input: Planes, taps: &[Tap], (oh, ow): (usize, usize)) -> Padded {
+        let (lanes, _, _) = shape(isa);
         let n_planes = taps.iter().map(|t| t.plane + 1).max().unwrap_or(0);
         let dy_min = taps.iter().map(|t| t.dy).min().unwrap_or(0);
         let dy_max = taps.iter().map(|t| t.dy).max().unwrap_or(0);
@@ -149,7 +150,11 @@ impl Padded {
                 let src = &input.data[(c * sh + y * s + a) * sw..][..sw];
                 match s {
                     1 => data.extend_from_slice(src),
-                    2 => strided_row::<2>(&mut data, src, b, input.w),
+                    2 => {
+                        let start = data.len();
+                        data.resize(start + input.w, 0.0);
+                        phase_row2(isa, &mut data[start..], src, b);
+                    }
                     _ => data.extend(src[b..].iter().step_by(s)),
                 }
                 data.resize(data.len() + right, 0.0);
@@ -170,15 +175,17 @@ impl Padded {
     }
 }
 
-/// Appends `src[S·v + b]` for `v < w`: a constant stride, so that the compiler vectorises the
-/// gather as interleaved loads and shuffles.
-#[inline(always)]
-fn strided_row<const S: usize>(data: &mut Vec<f32>, src: &[f32], b: usize, w: usize) {
-    let start = data.len();
-    data.resize(start + w, 0.0);
-    let src = &src[..S * w];
-    for (v, d) in data[start..].iter_mut().enumerate() {
-        *d = src[S * v + b];
+crate::simd::multiversion! {
+    /// `dst[v] = src[2v + b]` (`b` 0 or 1): one row of a stride-2 phase plane, pairs of
+    /// floats taken apart, which the compiler vectorises as interleaved loads and shuffles
+    /// at each level's width.
+    fn phase_row2(dst: &mut [f32], src: &[f32], b: usize) {
+        let pairs = src[..2 * dst.len()].chunks_exact(2);
+        if b == 0 {
+            dst.iter_mut().zip(pairs).for_each(|(d, p)| *d = p[0]);
+        } else {
+            dst.iter_mut().zip(pairs).for_each(|(d, p)| *d = p[1]);
+        }
     }
 }
 
@@ -256,7 +263,7 @@ pub(crate) fn tap_conv(
     debug_assert_eq!(w.len(), n_out * taps.len());
     let (lanes, _, _) = shape(isa);
     let (mr, v) = conv_blocking(isa, n_out);
-    let padded = Padded::new(input, taps, (oh, ow), lanes);
+    let padded = Padded::new(isa, input, taps, (oh, ow));
     let packed = pack_weights(w, n_out, taps.len(), mr);
     let tiles: Vec<Tile> = chunks(oh, ow, lanes)
         .chunks(v)
@@ -390,7 +397,7 @@ impl CorrAcc {
             .iter()
             .map(|(input, g)| {
                 debug_assert_eq!(g.len(), n_out * oh * ow);
-                Padded::new(*input, taps, (oh, ow), lanes)
+                Padded::new(isa, *input, taps, (oh, ow))
             })
             .collect();
         let Some(first) = padded.first() else { return };
