@@ -3,9 +3,11 @@ tables: each figure side by side, vcdn's speed against PyTorch's (PyTorch ms / v
 above 1.0x is faster), and, where the convolutions' operations are counted, the GFLOP/s each
 side reaches against the machine's measured single-precision GEMM peak.
 
-Usage: compare.py DIR. Standard library only.
+Usage: compare.py DIR. DIR holds run.sh's rounds (round1/, round2/, ...): each figure is
+the median of its rounds on each side. Standard library only.
 """
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -48,10 +50,38 @@ def table(title, vcdn, torch, gflop, peak):
     return ratios
 
 
+def rounds_median(dirs, name):
+    """The results of file `name` in the first round, each figure's ms the median of its
+    rounds (JSON objects with "results", or JSON lines)."""
+    def load(d):
+        text = (d / name).read_text()
+        return json.loads(text) if name.endswith(".json") else lines(d / name)
+
+    def results(doc):
+        return doc["results"] if isinstance(doc, dict) else doc
+
+    docs = [load(d) for d in dirs]
+    times = {}
+    for doc in docs:
+        for r in results(doc):
+            times.setdefault(key(r), []).append(r["ms"])
+    for r in results(docs[0]):
+        r["ms"] = statistics.median(times[key(r)])
+    return docs[0]
+
+
 def main():
     d = Path(sys.argv[1])
-    perception = json.loads((d / "vcdn_perception.json").read_text())
-    discovery = json.loads((d / "vcdn_discovery.json").read_text())
+    rounds = sorted((p for p in d.glob("round*") if p.is_dir()), key=lambda p: int(p.name[5:]))
+    if not rounds:
+        sys.exit(f"compare.py: no round folders in {d}")
+    print(f"each figure: the median of {len(rounds)} alternating rounds")
+    perception = rounds_median(rounds, "vcdn_perception.json")
+    discovery = rounds_median(rounds, "vcdn_discovery.json")
+    e2e = rounds_median(rounds, "vcdn_keypoints.jsonl")
+    torch_perception = rounds_median(rounds, "torch_perception.jsonl")
+    torch_keypoints = rounds_median(rounds, "torch_keypoints.jsonl")
+    torch_discovery = rounds_median(rounds, "torch_discovery.jsonl")
     env = json.loads((d / "torch_env.json").read_text())
     m = perception["machine"]
     peak = env["gemm_gflops"]
@@ -61,15 +91,13 @@ def main():
           f"{peak:.0f} GFLOP/s")
     per_frame = next(r["gflop"] / r["batch"] for r in perception["results"]
                      if r["what"] == "keypoint detection" and r.get("gflop"))
-    e2e = lines(d / "vcdn_keypoints.jsonl")
     frames = int(e2e[0]["frames"])
     ratios = table("Perception (the Ball Transporter)",
-                   perception["results"] + e2e, lines(d / "torch_perception.jsonl")
-                   + lines(d / "torch_keypoints.jsonl"),
+                   perception["results"] + e2e, torch_perception + torch_keypoints,
                    lambda r: r.get("gflop") or (per_frame * frames if "end to end" in r["what"]
                                                 else None), peak)
     ratios += table("Causal discovery (inference + dynamics at the shipped sizes)",
-                    discovery["results"], lines(d / "torch_discovery.jsonl"),
+                    discovery["results"], torch_discovery,
                     lambda r: None, peak)
     if ratios:
         print(f"\nslowest figure: {min(ratios):.2f}x PyTorch; fastest: {max(ratios):.2f}x")
