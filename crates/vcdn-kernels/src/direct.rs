@@ -32,9 +32,12 @@
 //! *chunks* of one SIMD vector of consecutive pixels inside one row; a microkernel holds `MR`
 //! output channels by `V` chunks of accumulators in registers and streams over the taps: per
 //! tap, `V` loads, `MR` broadcasts of the weights and `MR·V` fused multiply-adds. AVX-512: 16
-//! lanes, `MR = 8`, `V = 3` (24 of the 32 registers); AVX2: 8 lanes, `MR = 4`, `V = 3` (12 of
-//! 16); layers with fewer outputs trade rows for chunks (`conv_blocking`). Only the last
-//! chunk of a row is stored under a mask. `tap_corr` holds `MR` outputs by `NT` taps of
+//! lanes, `MR = 8`, `V = 3` (24 of the 32 registers; the weights are broadcast from memory
+//! inside the FMAs); AVX2: 8 lanes, `MR = 4`, `V = 2` (8 of 16: AVX2 has no broadcast
+//! operand, so the weight and the loaded vectors need registers too; at 4 x 3 the compiler
+//! spilled accumulators and the kernel ran a third slower); layers with fewer outputs trade
+//! rows for chunks (`conv_blocking`). Only the last chunk of a row is stored under a mask.
+//! `CorrAcc` holds `MR` outputs by `NT` taps of
 //! vector accumulators and streams over the chunks of a band of rows (AVX-512 4 x 5, AVX2
 //! 2 x 6), keeping the band's gradient rows in L1 while it walks the taps. A scalar path
 //! computes the same sums for other CPUs and for comparison. Outputs are written without a
@@ -101,9 +104,9 @@ fn conv_blocking(isa: Isa, n_out: usize) -> (usize, usize) {
         (Isa::Avx512, 3) => (3, 6),
         (Isa::Avx512, 4) => (4, 5),
         (Isa::Avx512, _) => (8, 3),
-        (_, 1..=2) => (2, 5),
-        (_, 3) => (3, 4),
-        _ => (4, 3),
+        (_, 1..=2) => (2, 4),
+        (_, 3) => (3, 3),
+        _ => (4, 2),
     }
 }
 
@@ -317,15 +320,15 @@ pub(crate) fn tap_conv(
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx2, 4) => {
-                    x86::conv_avx2::<4, 3>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx2::<4, 2>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx2, 3) => {
-                    x86::conv_avx2::<3, 4>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx2::<3, 3>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx2, _) => {
-                    x86::conv_avx2::<2, 5>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx2::<2, 4>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
                 }
                 _ => conv_scalar(&padded, wb, mr, tile, valid, &bias, leaky, dst, plane),
             }
