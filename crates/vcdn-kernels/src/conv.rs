@@ -70,7 +70,7 @@ use rayon::prelude::*;
 
 use std::mem::MaybeUninit;
 
-use crate::direct::{filled, tap_conv, CorrAcc, Epilogue, Planes, Tap};
+use crate::direct::{filled, tap_conv, CorrAcc, Epilogue, Planes, SharedInput, Tap};
 use crate::simd::Isa;
 
 /// Number of output pixels per im2col tile (keeps `col` around L2-cache size).
@@ -971,21 +971,14 @@ impl DirectPlan {
                 tap_conv(self.isa, input, taps, wt, g.cz, (g.hz, g.wz), ep, zb, few);
                 return;
             }
-            // The s² phases partition the pixels of `dz`: each is written exactly once.
+            // The s² phases partition the pixels of `dz`: each is written exactly once. They
+            // read the same planes of `dy` with different taps, padded once for all.
+            let lists: Vec<&[Tap]> = phases.iter().map(|(_, _, taps, _)| &taps[..]).collect();
+            let mut shared = SharedInput::new(self.isa, input, &lists, (self.ph, self.pw));
             let mut buf = Vec::with_capacity(g.cz * plane);
             for (a, b, taps, wt) in &phases {
                 let phase = &mut buf.spare_capacity_mut()[..g.cz * plane];
-                tap_conv(
-                    self.isa,
-                    input,
-                    taps,
-                    wt,
-                    g.cz,
-                    (self.ph, self.pw),
-                    ep,
-                    phase,
-                    few,
-                );
+                shared.tap_conv(taps, wt, g.cz, (self.ph, self.pw), ep, phase, few);
                 // SAFETY: tap_conv wrote all `cz * plane` elements.
                 let phase: &[f32] =
                     unsafe { std::slice::from_raw_parts(phase.as_ptr().cast(), phase.len()) };
@@ -993,8 +986,12 @@ impl DirectPlan {
                     for u in 0..self.ph {
                         let dst = &mut zb[(c * g.hz + u * g.s + a) * g.wz..][..g.wz];
                         let src = &phase[c * plane + u * self.pw..][..self.pw];
-                        for (v, val) in src.iter().enumerate() {
-                            dst[v * g.s + b].write(*val);
+                        if g.s == 2 {
+                            interleave_row2(self.isa, dst, src, *b);
+                        } else {
+                            for (v, val) in src.iter().enumerate() {
+                                dst[v * g.s + b].write(*val);
+                            }
                         }
                     }
                 }
@@ -1035,6 +1032,24 @@ impl DirectPlan {
         match sums {
             Some(sums) => sums.finish(),
             None => vec![0f32; g.co * g.k()],
+        }
+    }
+}
+
+crate::simd::multiversion! {
+    /// `dst[2v + b] = src[v]` (`b` 0 or 1): one row of a stride-2 output phase put in place,
+    /// over pairs so that the compiler vectorises it. The other half of each pair is left for
+    /// the other phase.
+    fn interleave_row2(dst: &mut [MaybeUninit<f32>], src: &[f32], b: usize) {
+        let pairs = dst[..2 * src.len()].chunks_exact_mut(2);
+        if b == 0 {
+            pairs.zip(src).for_each(|(p, v)| {
+                p[0].write(*v);
+            });
+        } else {
+            pairs.zip(src).for_each(|(p, v)| {
+                p[1].write(*v);
+            });
         }
     }
 }

@@ -119,6 +119,10 @@ struct Padded {
     data: Vec<f32>,
     stride: usize,
     offsets: Vec<usize>,
+    /// Zero rows above and columns left of each plane, and a plane's length.
+    top: usize,
+    left: usize,
+    plane: usize,
 }
 
 impl Padded {
@@ -164,17 +168,33 @@ impl Padded {
             }
             data.resize((p + 1) * plane, 0.0);
         }
-        let (top, left) = (top as isize, left as isize);
-        let offsets = taps
-            .iter()
-            .map(|t| (t.plane * plane) as isize + (top + t.dy) * stride as isize + left + t.dx)
-            .map(|o| o as usize)
-            .collect();
-        Padded {
+        let mut padded = Padded {
             data,
             stride,
-            offsets,
-        }
+            offsets: Vec::new(),
+            top,
+            left,
+            plane,
+        };
+        padded.retarget(taps);
+        padded
+    }
+
+    /// Points the offsets at other taps over the same planes, which must lie inside the
+    /// margins this buffer was padded for.
+    fn retarget(&mut self, taps: &[Tap]) {
+        let (top, left, stride) = (self.top as isize, self.left as isize, self.stride as isize);
+        self.offsets = taps
+            .iter()
+            .map(|t| {
+                debug_assert!(
+                    top + t.dy >= 0 && left + t.dx >= 0,
+                    "tap outside the margins"
+                );
+                (t.plane * self.plane) as isize + (top + t.dy) * stride + left + t.dx
+            })
+            .map(|o| o as usize)
+            .collect();
     }
 }
 
@@ -262,12 +282,72 @@ pub(crate) fn tap_conv(
     out: &mut [MaybeUninit<f32>],
     parallel: bool,
 ) {
+    let padded = Padded::new(isa, input, taps, (oh, ow));
+    tap_conv_padded(isa, &padded, w, n_out, (oh, ow), epilogue, out, parallel);
+}
+
+/// One input under several tap lists (the output phases of a strided layer's input
+/// gradient, or of a transposed convolution): padded once, for all the lists, instead of
+/// once per list.
+pub(crate) struct SharedInput {
+    isa: Isa,
+    padded: Padded,
+}
+
+impl SharedInput {
+    /// `input` padded for every tap of `lists`, whose outputs are `oh x ow` planes.
+    pub(crate) fn new(isa: Isa, input: Planes, lists: &[&[Tap]], (oh, ow): (usize, usize)) -> Self {
+        let all: Vec<Tap> = lists.iter().flat_map(|l| l.iter().copied()).collect();
+        SharedInput {
+            isa,
+            padded: Padded::new(isa, input, &all, (oh, ow)),
+        }
+    }
+
+    /// [`tap_conv`] of the shared input with `taps` (one of the lists it was made for).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn tap_conv(
+        &mut self,
+        taps: &[Tap],
+        w: &[f32],
+        n_out: usize,
+        (oh, ow): (usize, usize),
+        epilogue: Epilogue,
+        out: &mut [MaybeUninit<f32>],
+        parallel: bool,
+    ) {
+        self.padded.retarget(taps);
+        tap_conv_padded(
+            self.isa,
+            &self.padded,
+            w,
+            n_out,
+            (oh, ow),
+            epilogue,
+            out,
+            parallel,
+        );
+    }
+}
+
+/// [`tap_conv`] over an input already padded for its taps (`padded.offsets`).
+#[allow(clippy::too_many_arguments)]
+fn tap_conv_padded(
+    isa: Isa,
+    padded: &Padded,
+    w: &[f32],
+    n_out: usize,
+    (oh, ow): (usize, usize),
+    epilogue: Epilogue,
+    out: &mut [MaybeUninit<f32>],
+    parallel: bool,
+) {
+    let n_taps = padded.offsets.len();
     debug_assert_eq!(out.len(), n_out * oh * ow);
-    debug_assert_eq!(w.len(), n_out * taps.len());
+    debug_assert_eq!(w.len(), n_out * n_taps);
     let (lanes, _, _) = shape(isa);
     let (mr, v) = conv_blocking(isa, n_out);
-    let padded = Padded::new(isa, input, taps, (oh, ow));
-    let packed = pack_weights(w, n_out, taps.len(), mr);
+    let packed = pack_weights(w, n_out, n_taps, mr);
     let tiles: Vec<Tile> = chunks(oh, ow, lanes)
         .chunks(v)
         .map(|cs| Tile {
@@ -285,7 +365,7 @@ pub(crate) fn tap_conv(
     let blocks = n_out.div_ceil(mr);
     let plane = oh * ow;
     let run = |b: usize, tile: &Tile, out: OutPtr| {
-        let wb = &packed[b * taps.len() * mr..][..taps.len() * mr];
+        let wb = &packed[b * n_taps * mr..][..n_taps * mr];
         let o0 = b * mr;
         let valid = mr.min(n_out - o0);
         let bias: [f32; 8] = std::array::from_fn(|m| {
@@ -304,33 +384,33 @@ pub(crate) fn tap_conv(
             match (isa, mr) {
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx512, 8) => {
-                    x86::conv_avx512::<8, 3>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx512::<8, 3>(padded, wb, tile, valid, &bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx512, 4) => {
-                    x86::conv_avx512::<4, 5>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx512::<4, 5>(padded, wb, tile, valid, &bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx512, 3) => {
-                    x86::conv_avx512::<3, 6>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx512::<3, 6>(padded, wb, tile, valid, &bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx512, _) => {
-                    x86::conv_avx512::<2, 8>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx512::<2, 8>(padded, wb, tile, valid, &bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx2, 4) => {
-                    x86::conv_avx2::<4, 2>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx2::<4, 2>(padded, wb, tile, valid, &bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx2, 3) => {
-                    x86::conv_avx2::<3, 3>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx2::<3, 3>(padded, wb, tile, valid, &bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx2, _) => {
-                    x86::conv_avx2::<2, 4>(&padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx2::<2, 4>(padded, wb, tile, valid, &bias, leaky, dst, plane)
                 }
-                _ => conv_scalar(&padded, wb, mr, tile, valid, &bias, leaky, dst, plane),
+                _ => conv_scalar(padded, wb, mr, tile, valid, &bias, leaky, dst, plane),
             }
         }
     };
