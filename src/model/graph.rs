@@ -344,9 +344,24 @@ impl Topology {
     }
 
     /// Sum of edge values `[B, E, F]` at their receivers: `[B, N, F]`.
+    ///
+    /// Where no gradient can flow (inference) the sum runs on a plain copy of the values:
+    /// candle's reduction over a middle axis walks the tensor element by element, and took
+    /// a seventh of the inference module's time on 100 frames.
     pub fn sum_at_receivers(&self, edges: &Tensor) -> Result<Tensor> {
         let (b, _, f) = edges.dims3()?;
-        edges.reshape((b, self.nodes, self.nodes - 1, f))?.sum(2)
+        let k = self.nodes - 1;
+        if edges.track_op() || !edges.device().is_cpu() || edges.dtype() != DType::F32 {
+            return edges.reshape((b, self.nodes, k, f))?.sum(2);
+        }
+        let values = edges.flatten_all()?.to_vec1::<f32>()?;
+        let mut out = vec![0f32; b * self.nodes * f];
+        for (node, incoming) in out.chunks_exact_mut(f).zip(values.chunks_exact(k * f)) {
+            for edge in incoming.chunks_exact(f) {
+                node.iter_mut().zip(edge).for_each(|(o, v)| *o += v);
+            }
+        }
+        Tensor::from_vec(out, (b, self.nodes, f), edges.device())
     }
 
     /// The mean of each edge's value and its reverse edge's: symmetric in the two directions.
@@ -638,6 +653,19 @@ mod tests {
         for (n, &got) in sums.iter().enumerate() {
             let want: usize = (0..4).filter(|&s| s != n).map(|s| 10 * n + s).sum();
             assert_eq!(got, want as f32);
+        }
+        // The same sums through candle's differentiable ops when the edges track a variable
+        // (training), on several frames and features, non-contiguous input included.
+        let wide = Tensor::randn(0f32, 1.0, (3, 12, 7), &dev).unwrap();
+        let x = wide.narrow(2, 1, 5).unwrap().contiguous().unwrap();
+        let var = candle_core::Var::from_tensor(&x).unwrap();
+        let plain = t.sum_at_receivers(&x).unwrap();
+        let tracked = t.sum_at_receivers(var.as_tensor()).unwrap();
+        let strided = t.sum_at_receivers(&wide.narrow(2, 1, 5).unwrap()).unwrap();
+        assert!(tracked.track_op() && !plain.track_op());
+        for other in [&tracked, &strided] {
+            let diff = (&plain - other).unwrap().abs().unwrap().max_all().unwrap();
+            assert!(diff.to_scalar::<f32>().unwrap() < 1e-6);
         }
     }
 
