@@ -693,30 +693,59 @@ mod tests {
         _vm: VarMap,
     }
 
+    /// Seeded normal samples (splitmix64 and Box-Muller): the same data in every run, so
+    /// that no run can draw an element onto the LeakyReLU's kink, where the two sides'
+    /// rounding may pick different slopes.
+    fn seeded(shape: impl Into<candle_core::Shape>, seed: u64, mean: f32, std: f32) -> Tensor {
+        let shape = shape.into();
+        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03;
+        let mut uniform = move || {
+            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let values: Vec<f32> = (0..shape.elem_count())
+            .map(|_| {
+                let (u, v) = (uniform().max(1e-300), uniform());
+                let n = (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos();
+                mean + std * n as f32
+            })
+            .collect();
+        Tensor::from_vec(values, shape, &Device::Cpu).unwrap()
+    }
+
     fn setup(shape: (usize, usize, usize, usize)) -> Setup {
         let dev = Device::Cpu;
         let c = shape.1;
+        let seed = (shape.0 * 1_000_003 + shape.1 * 1009 + shape.2 * 31 + shape.3) as u64;
         let mut vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
         let bn = batch_norm(c, CFG, vb.pp("bn")).unwrap();
-        let rand = |mean: f32, std: f32| Tensor::randn(mean, std, c, &dev).unwrap();
-        vm.set_one("bn.weight", rand(1.0, 0.5)).unwrap();
-        vm.set_one("bn.bias", rand(0.0, 0.5)).unwrap();
-        vm.set_one("bn.running_mean", rand(0.0, 1.0)).unwrap();
-        let rv = Tensor::rand(0.5f32, 1.5, c, &dev).unwrap();
+        vm.set_one("bn.weight", seeded(c, seed, 1.0, 0.5)).unwrap();
+        vm.set_one("bn.bias", seeded(c, seed + 1, 0.0, 0.5))
+            .unwrap();
+        vm.set_one("bn.running_mean", seeded(c, seed + 2, 0.0, 1.0))
+            .unwrap();
+        let rv = seeded(c, seed + 3, 0.0, 1.0)
+            .abs()
+            .unwrap()
+            .affine(0.5, 0.5)
+            .unwrap();
         vm.set_one("bn.running_var", rv).unwrap();
         let var = |name: &str| vm.data().lock().unwrap().get(name).unwrap().clone();
         let (gamma, beta) = (var("bn.weight"), var("bn.bias"));
         // Per-channel offsets and scales so that the statistics are non-trivial.
-        let off = Tensor::randn(0f32, 2., (1, c, 1, 1), &dev).unwrap();
-        let x = Tensor::randn(0f32, 1., shape, &dev)
-            .unwrap()
-            .broadcast_mul(&Tensor::rand(0.5f32, 3., (1, c, 1, 1), &dev).unwrap())
+        let off = seeded((1, c, 1, 1), seed + 4, 0.0, 2.0);
+        let scale = (seeded((1, c, 1, 1), seed + 5, 0.0, 1.0).abs().unwrap() + 0.5).unwrap();
+        let x = seeded(shape, seed + 6, 0.0, 1.0)
+            .broadcast_mul(&scale)
             .unwrap()
             .broadcast_add(&off)
             .unwrap();
         let x = Var::from_tensor(&x).unwrap();
-        let r = Tensor::randn(0f32, 1., shape, &dev).unwrap();
+        let r = seeded(shape, seed + 7, 0.0, 1.0);
         Setup {
             x,
             gamma,
@@ -815,17 +844,13 @@ mod tests {
             c: 5,
             hw: 37 * 11,
         };
-        let x: Vec<f32> = Tensor::randn(0f32, 2., d.b * d.c * d.hw, &Device::Cpu)
-            .unwrap()
+        let x: Vec<f32> = seeded(d.b * d.c * d.hw, 11, 0.0, 2.0)
             .to_vec1::<f32>()
             .unwrap()
             .into_iter()
             .map(|v| v + 300.0)
             .collect();
-        let dy = Tensor::randn(0f32, 1., x.len(), &Device::Cpu)
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
+        let dy = seeded(x.len(), 12, 0.0, 1.0).to_vec1::<f32>().unwrap();
         let stats = channel_stats(Isa::Scalar, &d, &x);
         let invstd: Vec<f64> = stats[d.c..]
             .iter()
@@ -917,7 +942,7 @@ mod tests {
     fn statistics_with_large_offset() {
         let dev = Device::Cpu;
         let (b, c, hw) = (3, 4, 50);
-        let x = (Tensor::randn(0f32, 0.01, (b, c, 5, 10), &dev).unwrap() + 1000.0).unwrap();
+        let x = (seeded((b, c, 5, 10), 13, 0.0, 0.01) + 1000.0).unwrap();
         let ones = Tensor::ones(c, DType::F32, &dev).unwrap();
         let zeros = Tensor::zeros(c, DType::F32, &dev).unwrap();
         let (y, mean, var) = batch_norm_leaky_train(&x, &ones, &zeros, 0.0, 1.0).unwrap();
@@ -989,7 +1014,7 @@ mod tests {
         let (y, _, _) = batch_norm_leaky_train(&xc, &s.gamma, &s.beta, EPS, 0.2).unwrap();
         let y_ref = leaky_ref(&s.bn.forward_t(&xc, true).unwrap(), 0.2);
         assert_close(&y, &y_ref, "forward (x without grad)");
-        let r = Tensor::randn(0f32, 1., y.dims(), &Device::Cpu).unwrap();
+        let r = seeded(y.dims(), 14, 0.0, 1.0);
         let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
         let g_ref = (&y_ref * &r)
             .unwrap()
@@ -1006,7 +1031,7 @@ mod tests {
         let (y, _, _) = batch_norm_leaky_train(&xt, &s.gamma, &s.beta, EPS, 0.2).unwrap();
         let y_ref = leaky_ref(&s.bn.forward_t(&xt, true).unwrap(), 0.2);
         assert_close(&y, &y_ref, "strided forward");
-        let r = Tensor::randn(0f32, 1., y.dims(), &Device::Cpu).unwrap();
+        let r = seeded(y.dims(), 14, 0.0, 1.0);
         let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
         let g_ref = (&y_ref * &r)
             .unwrap()
