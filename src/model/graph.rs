@@ -77,9 +77,7 @@ impl Mlp {
     /// and an input that depends on no variable, f32 on the CPU. The fused kernel runs then.
     fn is_constant_on_cpu(&self, x: &Tensor) -> bool {
         let constant = |t: &Tensor| !t.track_op();
-        x.device().is_cpu()
-            && x.dtype() == candle_core::DType::F32
-            && constant(x)
+        is_plain_cpu_f32(x)
             && self
                 .layers
                 .iter()
@@ -351,7 +349,7 @@ impl Topology {
     pub fn sum_at_receivers(&self, edges: &Tensor) -> Result<Tensor> {
         let (b, _, f) = edges.dims3()?;
         let k = self.nodes - 1;
-        if edges.track_op() || !edges.device().is_cpu() || edges.dtype() != DType::F32 {
+        if !is_plain_cpu_f32(edges) {
             return edges.reshape((b, self.nodes, k, f))?.sum(2);
         }
         let values = edges.flatten_all()?.to_vec1::<f32>()?;
@@ -493,6 +491,12 @@ impl GraphBlock {
         }
         Ok((h, messages.expect("at least one step")))
     }
+}
+
+/// Whether `t` is an f32 CPU tensor that depends on no variable: no gradient can flow
+/// through it, so inference paths may compute on plain copies of its values.
+fn is_plain_cpu_f32(t: &Tensor) -> bool {
+    t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op()
 }
 
 /// The current values of `varmap`'s variables as constants, as a loaded checkpoint holds
