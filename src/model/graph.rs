@@ -31,13 +31,13 @@ struct FusedKernels {
 /// with its first layer `W = [W_e | W_r | W_s]` split by those parts: `W_e e + W_r h_r +
 /// W_s h_s`, where `W_r h` and `W_s h` are computed once per node instead of once per edge.
 #[derive(Debug, Clone)]
-struct EdgeSplit {
+pub(crate) struct EdgeSplit {
     /// `e -> W_e e + b`.
-    edge: vcdn_kernels::FusedMlp,
+    pub(crate) edge: vcdn_kernels::FusedMlp,
     /// `h -> [W_r h, W_s h]` (no bias).
-    ends: vcdn_kernels::FusedMlp,
+    pub(crate) ends: vcdn_kernels::FusedMlp,
     /// The layers after the first (None: the MLP has one layer).
-    tail: Option<vcdn_kernels::FusedMlp>,
+    pub(crate) tail: Option<vcdn_kernels::FusedMlp>,
 }
 
 impl Mlp {
@@ -76,12 +76,16 @@ impl Mlp {
     /// Whether nothing can take a gradient through `self` applied to `x`: constant weights
     /// and an input that depends on no variable, f32 on the CPU. The fused kernel runs then.
     fn is_constant_on_cpu(&self, x: &Tensor) -> bool {
-        let constant = |t: &Tensor| !t.track_op();
-        is_plain_cpu_f32(x)
-            && self
-                .layers
-                .iter()
-                .all(|l| constant(l.weight()) && l.bias().is_none_or(constant))
+        is_plain_cpu_f32(x) && self.has_constant_weights()
+    }
+
+    /// Whether every weight and bias is an f32 CPU constant (a loaded checkpoint's, not a
+    /// training run's variable).
+    pub(crate) fn has_constant_weights(&self) -> bool {
+        let constant = |t: &Tensor| is_plain_cpu_f32(t);
+        self.layers
+            .iter()
+            .all(|l| constant(l.weight()) && l.bias().is_none_or(constant))
     }
 
     /// The MLP on every window of `k` consecutive frames of `x` `[S, T, F]`, the window's
@@ -188,7 +192,7 @@ impl Mlp {
     }
 
     /// [`EdgeSplit`] of these weights for `fe` edge features and node rows of `fnode`.
-    fn split_first_layer(&self, fe: usize, fnode: usize) -> Result<EdgeSplit> {
+    pub(crate) fn split_first_layer(&self, fe: usize, fnode: usize) -> Result<EdgeSplit> {
         let first = &self.layers[0];
         let (h1, inputs) = first.weight().dims2()?;
         if inputs != fe + 2 * fnode {
@@ -493,9 +497,21 @@ impl GraphBlock {
     }
 }
 
+impl GraphBlock {
+    /// The object encoder, the relation encoders and the node update (for the inference
+    /// module's forward pass on plain arrays).
+    pub(crate) fn networks(&self) -> (&Mlp, &[Mlp], &Mlp) {
+        (
+            &self.object_encoder,
+            &self.relation_encoders,
+            &self.node_update,
+        )
+    }
+}
+
 /// Whether `t` is an f32 CPU tensor that depends on no variable: no gradient can flow
 /// through it, so inference paths may compute on plain copies of its values.
-fn is_plain_cpu_f32(t: &Tensor) -> bool {
+pub(crate) fn is_plain_cpu_f32(t: &Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op()
 }
 

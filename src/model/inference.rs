@@ -15,7 +15,8 @@ use serde::{Deserialize, Serialize};
 use super::features::{
     edge_features, lengths, moving_average, ACCELERATION_SCALE, ACTION_SCALE, VELOCITY_SCALE,
 };
-use super::graph::{EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
+use super::graph::{is_plain_cpu_f32, EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
+use super::inference_fused::{FusedInference, Networks, Tracks};
 
 /// The default bound of the edge parameter's offset from the pair's mean distance (keypoint
 /// units, 24 world units): it covers how far the Ball world's springs sit from their rest
@@ -118,6 +119,9 @@ pub struct InferenceModule {
     type_head: Mlp,
     param_graph: GraphBlock,
     param_head: Mlp,
+    /// The forward pass on plain arrays, built on first use when the weights are constants
+    /// (None inside: they are variables, and the candle graph runs).
+    fused: Box<std::sync::OnceLock<Option<FusedInference>>>,
 }
 
 impl InferenceModule {
@@ -146,7 +150,27 @@ impl InferenceModule {
             type_head: Mlp::new(&[h, h, config.edge_types], vb.pp("type_head"))?,
             param_graph: GraphBlock::new(block(h, h), vb.pp("param_graph"))?,
             param_head: Mlp::new(&[h, h, 1], vb.pp("param_head"))?,
+            fused: Box::default(),
         })
+    }
+
+    /// The fused forward pass of these weights (None when they are variables).
+    fn fused(&self) -> Result<Option<&FusedInference>> {
+        if let Some(built) = self.fused.get() {
+            return Ok(built.as_ref());
+        }
+        let built = FusedInference::new(
+            self.config,
+            Networks {
+                frame_graph: &self.frame_graph,
+                temporal: &self.temporal,
+                type_graph: &self.type_graph,
+                type_head: &self.type_head,
+                param_graph: &self.param_graph,
+                param_head: &self.param_head,
+            },
+        )?;
+        Ok(self.fused.get_or_init(|| built).as_ref())
     }
 
     /// Keypoints `[B, T, N, 2]` and actions `[B, T, N, 2]` (raw forces; zeros when the data has
@@ -157,13 +181,67 @@ impl InferenceModule {
         keypoints: &Tensor,
         actions: &Tensor,
     ) -> Result<EdgePosterior> {
-        let (b, t, n, _) = keypoints.dims4()?;
+        let (_, t, n, _) = keypoints.dims4()?;
         if t < self.config.min_frames() {
             candle_core::bail!(
                 "the inference module needs at least {} observed frames, got {t}",
                 self.config.min_frames()
             );
         }
+        if n != topology.nodes {
+            candle_core::bail!(
+                "keypoints of {n} nodes given a graph of {} nodes",
+                topology.nodes
+            );
+        }
+        if is_plain_cpu_f32(keypoints)
+            && is_plain_cpu_f32(actions)
+            && actions.dims() == keypoints.dims()
+        {
+            if let Some(fused) = self.fused()? {
+                return self.forward_fused(fused, topology, keypoints, actions);
+            }
+        }
+        self.forward_candle(topology, keypoints, actions)
+    }
+
+    /// [`InferenceModule::forward`] through the fused arrays (same arithmetic, no gradient).
+    fn forward_fused(
+        &self,
+        fused: &FusedInference,
+        topology: &Topology,
+        keypoints: &Tensor,
+        actions: &Tensor,
+    ) -> Result<EdgePosterior> {
+        let (b, t, n, _) = keypoints.dims4()?;
+        let kp: Vec<f32> = keypoints.flatten_all()?.to_vec1()?;
+        let act: Vec<f32> = actions.flatten_all()?.to_vec1()?;
+        let out = fused.forward(
+            &topology.edges,
+            Tracks {
+                batch: b,
+                frames: t,
+                nodes: n,
+                keypoints: &kp,
+                actions: &act,
+            },
+        );
+        let (p, device) = (topology.num_pairs(), keypoints.device());
+        Ok(EdgePosterior {
+            logits: Tensor::from_vec(out.logits, (b, p, self.config.edge_types), device)?,
+            param: Tensor::from_vec(out.param, (b, p, 1), device)?,
+        })
+    }
+
+    /// [`InferenceModule::forward`] as candle ops: differentiable, and what the fused path is
+    /// tested against.
+    fn forward_candle(
+        &self,
+        topology: &Topology,
+        keypoints: &Tensor,
+        actions: &Tensor,
+    ) -> Result<EdgePosterior> {
+        let (b, t, n, _) = keypoints.dims4()?;
         let e = topology.num_edges();
         let h = self.config.hidden;
         let smoothed = moving_average(keypoints, self.config.smoothing)?;
@@ -295,38 +373,75 @@ mod tests {
         }
     }
 
-    /// A module of constant weights (a loaded checkpoint: fused kernels, the relation
-    /// encoders' first layers split by node) gives the posterior of the same module as
-    /// variables (candle's differentiable ops).
+    /// A module of constant weights (a loaded checkpoint: the forward pass on plain arrays)
+    /// gives the posterior of the same module as variables (candle's differentiable ops), on
+    /// every instruction set the CPU has, with and without accelerations, smoothing and a
+    /// bounded parameter, on inputs small enough for one thread and large enough to split.
     #[test]
     fn constant_weights_give_the_posterior_of_the_variables() {
         let dev = Device::Cpu;
-        let cfg = crate::model::discovery::CausalConfig::ball().inference;
-        let varmap = VarMap::new();
-        let trained =
-            InferenceModule::new(cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
-        crate::model::graph::seeded_linear_init(&varmap, 9).unwrap();
-        let constants = crate::model::graph::constant_weights(&varmap);
-        let loaded =
-            InferenceModule::new(cfg, VarBuilder::from_tensors(constants, DType::F32, &dev))
-                .unwrap();
-        let topo = Topology::new(5, &dev).unwrap();
-        let kp = Tensor::randn(0f32, 0.4, (2, 40, 5, 2), &dev).unwrap();
-        let act = (Tensor::randn(0f32, 300.0, (2, 40, 5, 2), &dev).unwrap()).clone();
-        let want = trained.forward(&topo, &kp, &act).unwrap();
-        let got = loaded.forward(&topo, &kp, &act).unwrap();
-        assert!(want.logits.track_op() && !got.logits.track_op());
-        for (a, b) in [(&got.logits, &want.logits), (&got.param, &want.param)] {
-            let scale = b
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
-            let diff = diff.to_scalar::<f32>().unwrap();
-            assert!(diff <= 1e-4 * (1.0 + scale), "{diff} of {scale}");
+        let ball = crate::model::discovery::CausalConfig::ball().inference;
+        let older = InferenceConfig {
+            accelerations: false,
+            smoothing: 2,
+            param_offset: None,
+            steps: 1,
+            ..ball
+        };
+        let smoothed = InferenceConfig {
+            smoothing: 1,
+            ..ball
+        };
+        let isas = [
+            vcdn_kernels::Isa::Avx512,
+            vcdn_kernels::Isa::Avx2,
+            vcdn_kernels::Isa::Scalar,
+        ];
+        for (c, cfg) in [ball, older, smoothed].into_iter().enumerate() {
+            let varmap = VarMap::new();
+            let trained =
+                InferenceModule::new(cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))
+                    .unwrap();
+            crate::model::graph::seeded_linear_init(&varmap, 9 + c as u64).unwrap();
+            let constants = crate::model::graph::constant_weights(&varmap);
+            let loaded =
+                InferenceModule::new(cfg, VarBuilder::from_tensors(constants, DType::F32, &dev))
+                    .unwrap();
+            assert!(trained.fused().unwrap().is_none());
+            let mut fused = loaded.fused().unwrap().expect("constant weights").clone();
+            for (b, t, n) in [(2, 40, 5), (1, cfg.min_frames(), 4), (3, 30, 3)] {
+                let topo = Topology::new(n, &dev).unwrap();
+                let kp = Tensor::randn(0f32, 0.4, (b, t, n, 2), &dev).unwrap();
+                let act = Tensor::randn(0f32, 300.0, (b, t, n, 2), &dev).unwrap();
+                let want = trained.forward(&topo, &kp, &act).unwrap();
+                assert!(want.logits.track_op());
+                let default = loaded.forward(&topo, &kp, &act).unwrap();
+                assert!(!default.logits.track_op());
+                let mut runs = vec![default];
+                for isa in isas.into_iter().filter(|i| i.supported()) {
+                    fused.isa = isa;
+                    runs.push(loaded.forward_fused(&fused, &topo, &kp, &act).unwrap());
+                }
+                for got in &runs {
+                    assert_eq!(got.logits.dims(), want.logits.dims());
+                    assert_eq!(got.param.dims(), want.param.dims());
+                    for (a, b) in [(&got.logits, &want.logits), (&got.param, &want.param)] {
+                        let scale = b
+                            .abs()
+                            .unwrap()
+                            .max_all()
+                            .unwrap()
+                            .to_scalar::<f32>()
+                            .unwrap();
+                        let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+                        let diff = diff.to_scalar::<f32>().unwrap();
+                        assert!(
+                            diff <= 1e-4 * (1.0 + scale),
+                            "config {c}: {diff} of {scale}"
+                        );
+                    }
+                }
+            }
         }
     }
 }

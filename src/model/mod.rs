@@ -5,6 +5,7 @@
 //! - [`checkpoint`]: strict loading and atomic saving of weights plus `config.json`.
 //! - [`graph`]: the interaction-network block both graph modules are built from.
 //! - [`inference`]: keypoint tracks to a posterior over edge types and edge parameters.
+//! - `inference_fused`: its forward pass for inference on plain arrays.
 //! - [`features`]: the unit scales and per-edge geometry both graph modules see.
 //! - [`dynamics`]: history + graph to the next keypoints (Gaussian), rollouts.
 //! - [`dynamics_fused`]: the central-force step for inference on plain arrays (one kernel
@@ -20,6 +21,7 @@ pub mod dynamics_fused;
 pub mod features;
 pub mod graph;
 pub mod inference;
+mod inference_fused;
 pub mod perception;
 pub mod refine;
 pub mod tracks;

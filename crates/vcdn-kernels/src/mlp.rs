@@ -152,7 +152,7 @@ impl FusedMlp {
         let rows = offsets.len();
         let threads = rayon::current_num_threads();
         if threads < 2 || rows < 2 * PARALLEL_ROWS {
-            return self.forward_rows(isa, x, rows, &|r| offsets[r], out);
+            return self.forward_offsets(isa, x, offsets, out);
         }
         let per_task = rows.div_ceil(threads).max(PARALLEL_ROWS).div_ceil(ROWS) * ROWS;
         offsets
@@ -161,6 +161,20 @@ impl FusedMlp {
             .for_each(|(offsets, out)| {
                 self.forward_rows(isa, x, offsets.len(), &|r| offsets[r], out)
             });
+    }
+
+    /// [`FusedMlp::forward_gather`] in the calling thread (for callers that split the work
+    /// over threads themselves).
+    ///
+    /// # Panics
+    /// When a row reaches past `x` or `out` does not hold `offsets.len()` rows.
+    pub fn forward_offsets(&self, isa: Isa, x: &[f32], offsets: &[usize], out: &mut [f32]) {
+        let i = self.inputs();
+        assert!(
+            offsets.iter().all(|&s| s + i <= x.len()),
+            "MLP rows inside the input"
+        );
+        self.forward_rows(isa, x, offsets.len(), &|r| offsets[r], out);
     }
 
     /// The stack on `rows` rows, row `r` of the input starting at `x[start(r)]`.
