@@ -686,11 +686,20 @@ impl Transporter {
 /// Turns frames into model input `[B, 3, S, S]`: antialiased bilinear resize to `size`
 /// (a triangle filter whose support widens with the downscale factor, like PIL's bilinear),
 /// then `(v / 255 - 0.5) / 0.5`.
+///
+/// Frames are resized in parallel (a serial resize took a tenth of `vcdn keypoints` on 500
+/// frames while the other core waited).
 pub fn preprocess(frames: &[image::RgbImage], size: usize, device: &Device) -> Result<Tensor> {
-    let mut data = Vec::with_capacity(frames.len() * 3 * size * size);
-    for frame in frames {
-        data.extend(model_bytes(frame, size).into_iter().map(normalise_byte));
-    }
+    use rayon::prelude::*;
+    let item = 3 * size * size;
+    let mut data = vec![0f32; frames.len() * item];
+    data.par_chunks_mut(item.max(1))
+        .zip(frames.par_iter())
+        .for_each(|(out, frame)| {
+            for (o, v) in out.iter_mut().zip(model_bytes(frame, size)) {
+                *o = normalise_byte(v);
+            }
+        });
     Tensor::from_vec(data, (frames.len(), 3, size, size), device)
 }
 
