@@ -16,7 +16,7 @@ use super::features::{
     edge_features, lengths, moving_average, ACCELERATION_SCALE, ACTION_SCALE, VELOCITY_SCALE,
 };
 use super::graph::{is_plain_cpu_f32, EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
-use super::inference_fused::{FusedInference, Networks, Tracks};
+use super::inference_fused::{FusedInference, Networks, Settings, Tracks};
 
 /// The default bound of the edge parameter's offset from the pair's mean distance (keypoint
 /// units, 24 world units): it covers how far the Ball world's springs sit from their rest
@@ -159,8 +159,14 @@ impl InferenceModule {
         if let Some(built) = self.fused.get() {
             return Ok(built.as_ref());
         }
+        let c = self.config;
         let built = FusedInference::new(
-            self.config,
+            Settings {
+                accelerations: c.accelerations,
+                smoothing: c.smoothing,
+                kernel: c.kernel,
+                param_offset: c.param_offset,
+            },
             Networks {
                 frame_graph: &self.frame_graph,
                 temporal: &self.temporal,

@@ -17,7 +17,6 @@ use vcdn_kernels::{FusedMlp, Isa};
 
 use super::features::{ACCELERATION_SCALE, ACTION_SCALE, VELOCITY_SCALE};
 use super::graph::{GraphBlock, Mlp};
-use super::inference::InferenceConfig;
 
 /// One interaction network with a single relation encoder (`EdgeTypes::Single`), as fused
 /// kernels: the relation encoder's first layer split into its edge part (`W_e e + b`, the
@@ -180,10 +179,24 @@ impl FusedBlock {
     }
 }
 
-/// The inference module's networks as fused kernels, with its sizes.
+/// What the forward pass needs of `InferenceConfig` besides the networks' sizes.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Settings {
+    /// Whether frames carry accelerations (and the first two frames are consumed).
+    pub(crate) accelerations: bool,
+    /// Half-width of the moving average over the keypoints (0: none).
+    pub(crate) smoothing: usize,
+    /// Window of each temporal convolution layer (frames).
+    pub(crate) kernel: usize,
+    /// The bound of the edge parameter's offset from the pair's mean distance (None: the
+    /// parameter is the head's output).
+    pub(crate) param_offset: Option<f64>,
+}
+
+/// The inference module's networks as fused kernels, with its settings.
 #[derive(Debug, Clone)]
 pub(crate) struct FusedInference {
-    config: InferenceConfig,
+    config: Settings,
     frame: FusedBlock,
     temporal: Vec<FusedMlp>,
     type_graph: FusedBlock,
@@ -229,7 +242,7 @@ pub(crate) struct FusedPosterior {
 impl FusedInference {
     /// The fused form of `networks` (None when a weight is a variable: training keeps the
     /// candle graph).
-    pub(crate) fn new(config: InferenceConfig, networks: Networks) -> Result<Option<Self>> {
+    pub(crate) fn new(config: Settings, networks: Networks) -> Result<Option<Self>> {
         let heads = [networks.type_head, networks.param_head];
         if !networks
             .temporal
@@ -264,8 +277,8 @@ impl FusedInference {
     }
 
     /// The posterior over the graph of the fully connected `edges_of` (receiver, sender)
-    /// edges, receiver-major, from `tracks` of at least `config.min_frames()` frames (the
-    /// caller checks the sizes).
+    /// edges, receiver-major, from `tracks` of at least the module's minimum number of frames
+    /// (the caller checks the sizes).
     pub(crate) fn forward(&self, edges_of: &[(usize, usize)], tracks: Tracks) -> FusedPosterior {
         let Tracks {
             batch: b,
