@@ -699,12 +699,12 @@ impl CustomOp1 for ChannelSum {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let [b, c, h, w] = dims4(l.dims(), "dy")?;
         let t = f32_data(s, l, "dy")?;
-        let hw = h * w;
+        let (hw, isa) = (h * w, crate::simd::isa());
         let sums: Vec<f32> = (0..c)
             .into_par_iter()
             .map(|ci| {
                 (0..b)
-                    .map(|bi| t[(bi * c + ci) * hw..][..hw].iter().sum::<f32>())
+                    .map(|bi| lane_parallel_sum(isa, &t[(bi * c + ci) * hw..][..hw]))
                     .sum()
             })
             .collect();
@@ -715,6 +715,28 @@ impl CustomOp1 for ChannelSum {
 // ---------------------------------------------------------------------------------------------
 // Kernels on contiguous slices
 // ---------------------------------------------------------------------------------------------
+
+crate::simd::multiversion! {
+    /// The sum of `v` in 32 independent lanes, summed by a halving tree at the end: a vector
+    /// add per 8 or 16 floats, where `iter().sum()` is one dependent scalar add per float
+    /// (the bias gradient summed so took 3% of a training step).
+    fn lane_parallel_sum(v: &[f32]) -> f32 {
+        const L: usize = 32;
+        let mut acc = [0f32; L];
+        let chunks = v.chunks_exact(L);
+        let rest = chunks.remainder();
+        for c in chunks {
+            acc.iter_mut().zip(c).for_each(|(a, v)| *a += v);
+        }
+        let mut n = L;
+        while n > 1 {
+            n /= 2;
+            let (low, high) = acc.split_at_mut(n);
+            low.iter_mut().zip(&high[..n]).for_each(|(a, v)| *a += v);
+        }
+        acc[0] + rest.iter().sum::<f32>()
+    }
+}
 
 /// GEMM threading: batch items are already spread over the rayon pool, so the GEMM only
 /// threads itself when there are fewer items than threads.
@@ -1455,6 +1477,28 @@ fn gemm_f32(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The lane-parallel sum is the sum (to float rounding) on every path, at lengths around
+    /// its 32 lanes and long ones.
+    #[test]
+    fn the_lane_parallel_sum_is_the_sum() {
+        for isa in [Isa::Avx512, Isa::Avx2, Isa::Scalar] {
+            if !isa.supported() {
+                continue;
+            }
+            for n in [0, 1, 7, 31, 32, 33, 64, 1000, 4099] {
+                let v: Vec<f32> = (0..n)
+                    .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.1)
+                    .collect();
+                let want: f64 = v.iter().map(|&x| x as f64).sum();
+                let got = lane_parallel_sum(isa, &v) as f64;
+                assert!(
+                    (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                    "{isa:?} {n}: {got} vs {want}"
+                );
+            }
+        }
+    }
     use candle_core::{Device, Var};
 
     /// One layer configuration: `transpose` selects `conv_transpose2d`.

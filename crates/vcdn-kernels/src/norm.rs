@@ -58,11 +58,14 @@
 //!
 //! Double backward is not supported (the gradient ops are applied without backprop tracking).
 
+use std::mem::MaybeUninit;
+
 use candle_core::{
     bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
 };
 use rayon::prelude::*;
 
+use crate::direct::filled;
 use crate::simd::{isa, Isa};
 
 /// Independent partial sums per reduction (lets LLVM vectorise the f64 accumulation).
@@ -562,16 +565,17 @@ fn channel_stats(isa: Isa, d: &Dims, x: &[f32]) -> Vec<f64> {
 
 /// `y = leaky((x - mean) · scale + shift)` (see [`Affine`] for `x - mean`).
 fn forward(isa: Isa, d: &Dims, aff: &Affine, x: &[f32]) -> Vec<f32> {
-    let mut y = vec![0f32; x.len()];
-    y.par_chunks_mut(d.hw)
-        .zip(x.par_chunks(d.hw))
-        .enumerate()
-        .for_each(|(i, (yp, xp))| {
-            // Plain locals (not closure captures) so that LLVM keeps them in registers and
-            // vectorises the loop.
-            forward_plane(isa, yp, xp, aff.at(i % d.c), aff.slope);
-        });
-    y
+    // Every element is written by its plane (no zero fill first).
+    filled(x.len(), |y| {
+        y.par_chunks_mut(d.hw)
+            .zip(x.par_chunks(d.hw))
+            .enumerate()
+            .for_each(|(i, (yp, xp))| {
+                // Plain locals (not closure captures) so that LLVM keeps them in registers and
+                // vectorises the loop.
+                forward_plane(isa, yp, xp, aff.at(i % d.c), aff.slope);
+            });
+    })
 }
 
 crate::simd::multiversion! {
@@ -586,11 +590,11 @@ crate::simd::multiversion! {
 
 crate::simd::multiversion! {
     /// One plane of [`forward`].
-    fn forward_plane(yp: &mut [f32], xp: &[f32], channel: (f32, f32, f32, f32), slope: f32) {
+    fn forward_plane(yp: &mut [MaybeUninit<f32>], xp: &[f32], channel: (f32, f32, f32, f32), slope: f32) {
         // Plain locals (not captures) so that LLVM keeps them in registers and vectorises.
         let (m, ml, s, t) = channel;
         for (yv, &xv) in yp.iter_mut().zip(xp) {
-            *yv = leaky(((xv - m) - ml) * s + t, slope);
+            yv.write(leaky(((xv - m) - ml) * s + t, slope));
         }
     }
 }
@@ -609,12 +613,12 @@ crate::simd::multiversion! {
 
 crate::simd::multiversion! {
     /// One plane of [`input_grad`]: `dx = scale · dp + kx · (x - mean) + k0`.
-    fn input_grad_plane(dxp: &mut [f32], xp: &[f32], gp: &[f32], channel: (f32, f32, f32, f32), k: (f32, f32), slope: f32) {
+    fn input_grad_plane(dxp: &mut [MaybeUninit<f32>], xp: &[f32], gp: &[f32], channel: (f32, f32, f32, f32), k: (f32, f32), slope: f32) {
         let (m, ml, s, t) = channel;
         let (k0, kx) = k;
         for ((o, &xv), &g) in dxp.iter_mut().zip(xp).zip(gp) {
             let xm = (xv - m) - ml;
-            *o = s * leaky_grad(xm * s + t, g, slope) + kx * xm + k0;
+            o.write(s * leaky_grad(xm * s + t, g, slope) + kx * xm + k0);
         }
     }
 }
@@ -644,23 +648,24 @@ fn grad_sums(isa: Isa, d: &Dims, aff: &Affine, x: &[f32], dy: &[f32]) -> Vec<f64
 
 /// `dx = scale · dp + kx · (x - mean) + k0`.
 fn input_grad(isa: Isa, d: &Dims, op: &InputGrad<'_>, x: &[f32], dy: &[f32]) -> Vec<f32> {
-    let mut dx = vec![0f32; x.len()];
-    dx.par_chunks_mut(d.hw)
-        .zip(x.par_chunks(d.hw).zip(dy.par_chunks(d.hw)))
-        .enumerate()
-        .for_each(|(i, (dxp, (xp, gp)))| {
-            let c = i % d.c;
-            input_grad_plane(
-                isa,
-                dxp,
-                xp,
-                gp,
-                op.aff.at(c),
-                (op.k0[c], op.kx[c]),
-                op.aff.slope,
-            );
-        });
-    dx
+    // Every element is written by its plane (no zero fill first).
+    filled(x.len(), |dx| {
+        dx.par_chunks_mut(d.hw)
+            .zip(x.par_chunks(d.hw).zip(dy.par_chunks(d.hw)))
+            .enumerate()
+            .for_each(|(i, (dxp, (xp, gp)))| {
+                let c = i % d.c;
+                input_grad_plane(
+                    isa,
+                    dxp,
+                    xp,
+                    gp,
+                    op.aff.at(c),
+                    (op.k0[c], op.kx[c]),
+                    op.aff.slope,
+                );
+            });
+    })
 }
 
 // ---------------------------------------------------------------------------------------------
