@@ -304,7 +304,6 @@ impl Topology {
         let edges: Vec<(usize, usize)> = (0..n)
             .flat_map(|r| (0..n).filter(move |&s| s != r).map(move |s| (r, s)))
             .collect();
-        let index = |r: usize, s: usize| r * (n - 1) + if s < r { s } else { s - 1 };
         let pair = |a: usize, b: usize| {
             let (i, j) = if a > b { (a, b) } else { (b, a) };
             i * (i - 1) / 2 + j
@@ -319,11 +318,17 @@ impl Topology {
             nodes: n,
             receivers: t(edges.iter().map(|e| e.0).collect())?,
             senders: t(edges.iter().map(|e| e.1).collect())?,
-            reverse: t(edges.iter().map(|&(r, s)| index(s, r)).collect())?,
+            reverse: t(edges.iter().map(|&(r, s)| edge_index(n, s, r)).collect())?,
             pair_of_edge: t(edges.iter().map(|&(r, s)| pair(r, s)).collect())?,
-            edge_of_pair: t(pairs.iter().map(|&(i, j)| index(i, j)).collect())?,
+            edge_of_pair: t(pairs.iter().map(|&(i, j)| edge_index(n, i, j)).collect())?,
             edges,
         })
+    }
+
+    /// The index of the directed edge `r <- s` (receiver `r`, sender `s != r`) in
+    /// [`Topology::edges`].
+    pub fn edge_index(&self, r: usize, s: usize) -> usize {
+        edge_index(self.nodes, r, s)
     }
 
     /// Number of directed edges, `N (N - 1)`.
@@ -380,6 +385,11 @@ impl Topology {
     pub fn from_pairs(&self, pairs: &Tensor) -> Result<Tensor> {
         pairs.contiguous()?.index_select(&self.pair_of_edge, 1)
     }
+}
+
+/// The index of edge `r <- s` among the receiver-major edges of `n` nodes.
+fn edge_index(n: usize, r: usize, s: usize) -> usize {
+    r * (n - 1) + if s < r { s } else { s - 1 }
 }
 
 /// Sizes of one [`GraphBlock`].

@@ -223,7 +223,7 @@ impl InferenceModule {
         let kp: Vec<f32> = keypoints.flatten_all()?.to_vec1()?;
         let act: Vec<f32> = actions.flatten_all()?.to_vec1()?;
         let out = fused.forward(
-            &topology.edges,
+            topology,
             Tracks {
                 batch: b,
                 frames: t,

@@ -16,7 +16,7 @@ use vcdn_kernels::mlp::PARALLEL_ROWS;
 use vcdn_kernels::{FusedMlp, Isa};
 
 use super::features::{ACCELERATION_SCALE, ACTION_SCALE, VELOCITY_SCALE};
-use super::graph::{GraphBlock, Mlp};
+use super::graph::{GraphBlock, Mlp, Topology};
 
 /// One interaction network with a single relation encoder (`EdgeTypes::Single`), as fused
 /// kernels: the relation encoder's first layer split into its edge part (`W_e e + b`, the
@@ -31,16 +31,6 @@ struct FusedBlock {
     tail: Option<FusedMlp>,
     update: FusedMlp,
     steps: usize,
-}
-
-/// Scratch buffers of one block forward, reused across its steps.
-#[derive(Default)]
-struct BlockScratch {
-    pre: Vec<f32>,
-    ends: Vec<f32>,
-    relation: Vec<f32>,
-    joined: Vec<f32>,
-    update: Vec<f32>,
 }
 
 impl FusedBlock {
@@ -91,53 +81,52 @@ impl FusedBlock {
     ) {
         let (e, hd, h1) = (edges_of.len(), self.hidden(), self.edge.outputs());
         let g = nodes.len() / (n * self.object.inputs());
-        let mut s = BlockScratch::default();
         self.object.forward(isa, nodes, g * n, h);
-        s.pre.resize(g * e * h1, 0.0);
-        self.edge.forward(isa, edges, g * e, &mut s.pre);
-        s.ends.resize(g * n * 2 * h1, 0.0);
-        s.relation.resize(g * e * h1, 0.0);
-        s.joined.resize(g * n * 2 * hd, 0.0);
-        s.update.resize(g * n * hd, 0.0);
+        let mut pre = vec![0f32; g * e * h1];
+        self.edge.forward(isa, edges, g * e, &mut pre);
+        // Buffers of the steps, reused from one step to the next.
+        let mut ends = vec![0f32; g * n * 2 * h1];
+        let mut relation = vec![0f32; g * e * h1];
+        let mut joined = vec![0f32; g * n * 2 * hd];
+        let mut update = vec![0f32; g * n * hd];
         let relu = self.tail.is_some();
         let mw = self.message_width();
         for _ in 0..self.steps {
-            self.ends.forward(isa, h, g * n, &mut s.ends);
+            self.ends.forward(isa, h, g * n, &mut ends);
             for gi in 0..g {
-                let ends = &s.ends[gi * n * 2 * h1..(gi + 1) * n * 2 * h1];
+                let ends = &ends[gi * n * 2 * h1..(gi + 1) * n * 2 * h1];
                 for (k, &(r, snd)) in edges_of.iter().enumerate() {
                     let at = (gi * e + k) * h1;
                     let hr = &ends[r * 2 * h1..r * 2 * h1 + h1];
                     let hs = &ends[snd * 2 * h1 + h1..(snd + 1) * 2 * h1];
-                    let row = &mut s.relation[at..at + h1];
-                    for (((v, p), a), c) in row.iter_mut().zip(&s.pre[at..at + h1]).zip(hr).zip(hs)
-                    {
+                    let row = &mut relation[at..at + h1];
+                    for (((v, p), a), c) in row.iter_mut().zip(&pre[at..at + h1]).zip(hr).zip(hs) {
                         let sum = *p + a + c;
                         *v = if relu { sum.max(0.0) } else { sum };
                     }
                 }
             }
             match &self.tail {
-                Some(tail) => tail.forward(isa, &s.relation, g * e, m),
-                None => m.copy_from_slice(&s.relation),
+                Some(tail) => tail.forward(isa, &relation, g * e, m),
+                None => m.copy_from_slice(&relation),
             }
             // Each node's row joined with the sum of the messages it receives.
-            s.joined.fill(0.0);
+            joined.fill(0.0);
             for gi in 0..g {
                 for node in 0..n {
                     let at = (gi * n + node) * 2 * hd;
-                    s.joined[at..at + hd].copy_from_slice(&h[(gi * n + node) * hd..][..hd]);
+                    joined[at..at + hd].copy_from_slice(&h[(gi * n + node) * hd..][..hd]);
                 }
                 for (k, &(r, _)) in edges_of.iter().enumerate() {
                     let at = (gi * n + r) * 2 * hd + hd;
                     let message = &m[(gi * e + k) * mw..(gi * e + k + 1) * mw];
-                    for (o, v) in s.joined[at..at + hd].iter_mut().zip(message) {
+                    for (o, v) in joined[at..at + hd].iter_mut().zip(message) {
                         *o += v;
                     }
                 }
             }
-            self.update.forward(isa, &s.joined, g * n, &mut s.update);
-            for (o, u) in h.iter_mut().zip(&s.update) {
+            self.update.forward(isa, &joined, g * n, &mut update);
+            for (o, u) in h.iter_mut().zip(&update) {
                 *o += u;
             }
         }
@@ -276,10 +265,9 @@ impl FusedInference {
         }))
     }
 
-    /// The posterior over the graph of the fully connected `edges_of` (receiver, sender)
-    /// edges, receiver-major, from `tracks` of at least the module's minimum number of frames
-    /// (the caller checks the sizes).
-    pub(crate) fn forward(&self, edges_of: &[(usize, usize)], tracks: Tracks) -> FusedPosterior {
+    /// The posterior over the graph of `topology` from `tracks` of at least the module's
+    /// minimum number of frames (the caller checks the sizes).
+    pub(crate) fn forward(&self, topology: &Topology, tracks: Tracks) -> FusedPosterior {
         let Tracks {
             batch: b,
             frames: t,
@@ -287,11 +275,13 @@ impl FusedInference {
             ..
         } = tracks;
         let c = &self.config;
+        let edges_of = &topology.edges;
         let (e, hd, isa) = (edges_of.len(), self.frame.hidden(), self.isa);
         let kp = moving_average(tracks.keypoints, b, t, n, c.smoothing);
         let skip = if c.accelerations { 2 } else { 1 };
         let tf = t - skip;
-        let (nodes, edges) = frame_features(c.accelerations, edges_of, &kp, &tracks, skip);
+        let widths = (self.frame.object.inputs(), self.frame.edge.inputs());
+        let (nodes, edges) = frame_features(c.accelerations, widths, edges_of, &kp, &tracks, skip);
         let g = b * tf;
         let mut node_h = vec![0f32; g * n * hd];
         let mut messages = vec![0f32; g * e * self.frame.message_width()];
@@ -308,7 +298,11 @@ impl FusedInference {
             }
             out.iter_mut().for_each(|o| *o /= tf as f32);
         }
-        let pairs = pairs_of(edges_of, n);
+        // For each unordered pair (i, j), i > j, in the reference order: edges i <- j, j <- i.
+        let pairs: Vec<(usize, usize)> = (1..n)
+            .flat_map(|i| (0..i).map(move |j| (i, j)))
+            .map(|(i, j)| (topology.edge_index(i, j), topology.edge_index(j, i)))
+            .collect();
         let head = |block: &FusedBlock, head: &FusedMlp| -> Vec<f32> {
             let mut h = vec![0f32; b * n * block.hidden()];
             let mw = block.message_width();
@@ -381,7 +375,7 @@ impl FusedInference {
         let mut summary = vec![0f32; b * e * width];
         let run = |seqs: &[f32], summary: &mut [f32]| {
             let count = seqs.len() / (tf * mw);
-            let (mut x, mut len, mut f) = (seqs.to_vec(), tf, mw);
+            let (mut x, mut len, mut f) = (std::borrow::Cow::Borrowed(seqs), tf, mw);
             for layer in &self.temporal {
                 let out_len = len + 1 - k;
                 let offsets: Vec<usize> = (0..count)
@@ -390,7 +384,7 @@ impl FusedInference {
                 let mut y = vec![0f32; count * out_len * layer.outputs()];
                 layer.forward_offsets(self.isa, &x, &offsets, &mut y);
                 y.iter_mut().for_each(|v| *v = v.max(0.0));
-                (x, len, f) = (y, out_len, layer.outputs());
+                (x, len, f) = (std::borrow::Cow::Owned(y), out_len, layer.outputs());
             }
             for (q, out) in summary.chunks_exact_mut(f).enumerate() {
                 out.copy_from_slice(&x[q * len * f..][..f]);
@@ -412,21 +406,6 @@ impl FusedInference {
         }
         summary
     }
-}
-
-/// For each unordered pair `(i, j)`, `i > j`, in the reference order: the index of the
-/// directed edge `i <- j` and of `j <- i` in `edges_of`.
-fn pairs_of(edges_of: &[(usize, usize)], n: usize) -> Vec<(usize, usize)> {
-    let index = |r: usize, s: usize| {
-        edges_of
-            .iter()
-            .position(|&edge| edge == (r, s))
-            .expect("a fully connected graph")
-    };
-    (1..n)
-        .flat_map(|i| (0..i).map(move |j| (i, j)))
-        .map(|(i, j)| (index(i, j), index(j, i)))
-        .collect()
 }
 
 /// The moving average over `2 w + 1` frames of keypoints `[B, T, N, 2]`, the first and last
@@ -461,6 +440,7 @@ fn moving_average(kp: &[f32], b: usize, t: usize, n: usize, w: usize) -> Vec<f32
 /// frame after the first `skip`, as the candle path builds them.
 fn frame_features(
     accelerations: bool,
+    (node_in, edge_in): (usize, usize),
     edges_of: &[(usize, usize)],
     kp: &[f32],
     tracks: &Tracks,
@@ -473,7 +453,6 @@ fn frame_features(
         ACCELERATION_SCALE as f32,
         ACTION_SCALE as f32,
     );
-    let (node_in, edge_in) = if accelerations { (8, 8) } else { (6, 5) };
     let mut nodes = Vec::with_capacity(b * tf * n * node_in);
     let mut edges = Vec::with_capacity(b * tf * edges_of.len() * edge_in);
     let mut pos = vec![[0f32; 2]; n];

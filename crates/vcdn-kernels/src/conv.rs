@@ -728,13 +728,7 @@ crate::simd::multiversion! {
         for c in chunks {
             acc.iter_mut().zip(c).for_each(|(a, v)| *a += v);
         }
-        let mut n = L;
-        while n > 1 {
-            n /= 2;
-            let (low, high) = acc.split_at_mut(n);
-            low.iter_mut().zip(&high[..n]).for_each(|(a, v)| *a += v);
-        }
-        acc[0] + rest.iter().sum::<f32>()
+        crate::direct::lane_sum::<L>(&acc) + rest.iter().sum::<f32>()
     }
 }
 

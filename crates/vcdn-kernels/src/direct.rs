@@ -569,7 +569,7 @@ impl CorrAcc {
 /// The sum of `N` lanes by a halving tree: `log2 N` steps of independent adds, which the
 /// compiler turns into a few vector adds and shuffles.
 #[inline(always)]
-fn lane_sum<const N: usize>(v: &[f32]) -> f32 {
+pub(crate) fn lane_sum<const N: usize>(v: &[f32]) -> f32 {
     let mut a: [f32; N] = v[..N].try_into().expect("N lanes");
     let mut n = N;
     while n > 1 {

@@ -152,7 +152,7 @@ impl FusedMlp {
         let rows = offsets.len();
         let threads = rayon::current_num_threads();
         if threads < 2 || rows < 2 * PARALLEL_ROWS {
-            return self.forward_offsets(isa, x, offsets, out);
+            return self.forward_rows(isa, x, rows, &|r| offsets[r], out);
         }
         let per_task = rows.div_ceil(threads).max(PARALLEL_ROWS).div_ceil(ROWS) * ROWS;
         offsets
