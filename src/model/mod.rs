@@ -12,6 +12,7 @@
 //!   call per network).
 //! - [`discovery`]: inference + dynamics (and the no-inference baseline) as one checkpoint.
 //! - [`refine`]: the inferred graph settled pair by pair by the dynamics' likelihood.
+//! - [`resample`]: frames resized to the perception's input (its exact triangle filter).
 //! - [`tracks`]: keypoint tracks from ground truth or a perception checkpoint (cached).
 
 pub mod checkpoint;
@@ -24,4 +25,5 @@ pub mod inference;
 mod inference_fused;
 pub mod perception;
 pub mod refine;
+pub mod resample;
 pub mod tracks;

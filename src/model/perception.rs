@@ -706,26 +706,7 @@ pub fn preprocess(frames: &[image::RgbImage], size: usize, device: &Device) -> R
 /// A frame resized to the model input (antialiased bilinear) as channel-major bytes
 /// `[3, size, size]`: the first half of [`preprocess`], for callers that keep frames as bytes.
 pub fn model_bytes(frame: &image::RgbImage, size: usize) -> Vec<u8> {
-    let resized;
-    let img = if frame.dimensions() == (size as u32, size as u32) {
-        frame
-    } else {
-        resized = image::imageops::resize(
-            frame,
-            size as u32,
-            size as u32,
-            image::imageops::FilterType::Triangle,
-        );
-        &resized
-    };
-    let plane = size * size;
-    let mut out = vec![0u8; 3 * plane];
-    for (k, px) in img.pixels().enumerate() {
-        for (c, v) in px.0.iter().enumerate() {
-            out[c * plane + k] = *v;
-        }
-    }
-    out
+    super::resample::resize_planar(frame, size)
 }
 
 /// The reference's input scaling, `(v / 255 - 0.5) / 0.5`.
