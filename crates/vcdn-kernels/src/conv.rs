@@ -70,7 +70,7 @@ use rayon::prelude::*;
 
 use std::mem::MaybeUninit;
 
-use crate::direct::{filled, tap_conv, CorrAcc, Epilogue, Planes, SharedInput, Tap};
+use crate::direct::{filled, tap_conv, ConvWeights, CorrAcc, Epilogue, Planes, SharedInput, Tap};
 use crate::simd::Isa;
 
 /// Number of output pixels per im2col tile (keeps `col` around L2-cache size).
@@ -892,20 +892,11 @@ impl DirectPlan {
     fn forward(&self, z: &[f32], w: &[f32], bias: Option<&[f32]>, leaky: Option<f32>) -> Vec<f32> {
         let g = &self.g;
         let few = self.few_items();
+        let w = ConvWeights::new(self.isa, w, g.co, self.taps.len());
         let item = |(yb, zb): (&mut [MaybeUninit<f32>], &[f32])| {
             let input = self.input(zb);
             let ep = Epilogue { bias, leaky };
-            tap_conv(
-                self.isa,
-                input,
-                &self.taps,
-                w,
-                g.co,
-                (g.ho, g.wo),
-                ep,
-                yb,
-                few,
-            );
+            tap_conv(self.isa, input, &self.taps, &w, (g.ho, g.wo), ep, yb, few);
         };
         // tap_conv writes every output element (see `filled`).
         filled(g.b * g.y_item(), |y| {
@@ -922,8 +913,8 @@ impl DirectPlan {
     }
 
     /// The output phases of the input gradient: for phase `(a, b)` of `dz`, the taps over the
-    /// planes of `dy` and their weights `[cz][taps]` (module doc of `direct`).
-    fn input_grad_phases(&self, w: &[f32]) -> Vec<(usize, usize, Vec<Tap>, Vec<f32>)> {
+    /// planes of `dy` and their weights `[cz][taps]` (module doc of `direct`), packed.
+    fn input_grad_phases(&self, w: &[f32]) -> Vec<(usize, usize, Vec<Tap>, ConvWeights)> {
         let g = &self.g;
         let (s, p) = (g.s as isize, g.p as isize);
         let mut out = Vec::with_capacity(g.s * g.s);
@@ -957,6 +948,7 @@ impl DirectPlan {
                         wt[c * taps.len() + t] = w[((o * g.cz + c) * g.kh + i) * g.kw + j];
                     }
                 }
+                let wt = ConvWeights::new(self.isa, &wt, g.cz, taps.len());
                 out.push((a, b, taps, wt));
             }
         }
@@ -984,7 +976,7 @@ impl DirectPlan {
             let ep = Epilogue { bias, leaky };
             if g.s == 1 {
                 let (_, _, taps, wt) = &phases[0];
-                tap_conv(self.isa, input, taps, wt, g.cz, (g.hz, g.wz), ep, zb, few);
+                tap_conv(self.isa, input, taps, wt, (g.hz, g.wz), ep, zb, few);
                 return;
             }
             // The s² phases partition the pixels of `dz`: each is written exactly once. They
@@ -994,7 +986,7 @@ impl DirectPlan {
             let mut buf = Vec::with_capacity(g.cz * plane);
             for (a, b, taps, wt) in &phases {
                 let phase = &mut buf.spare_capacity_mut()[..g.cz * plane];
-                shared.tap_conv(taps, wt, g.cz, (self.ph, self.pw), ep, phase, few);
+                shared.tap_conv(taps, wt, (self.ph, self.pw), ep, phase, few);
                 // SAFETY: tap_conv wrote all `cz * plane` elements.
                 let phase: &[f32] =
                     unsafe { std::slice::from_raw_parts(phase.as_ptr().cast(), phase.len()) };

@@ -235,18 +235,40 @@ fn chunks(oh: usize, ow: usize, lanes: usize) -> Vec<Chunk> {
     out
 }
 
-/// Weights `[n_out][n_taps]` regrouped per block of `mr` outputs as `[tap][mr]` (zero rows past
-/// `n_out`), so that a microkernel reads one tap's `mr` weights from consecutive floats.
-fn pack_weights(w: &[f32], n_out: usize, n_taps: usize, mr: usize) -> Vec<f32> {
-    let blocks = n_out.div_ceil(mr);
-    let mut out = vec![0f32; blocks * n_taps * mr];
-    for o in 0..n_out {
-        let (b, m) = (o / mr, o % mr);
-        for t in 0..n_taps {
-            out[(b * n_taps + t) * mr + m] = w[o * n_taps + t];
+/// The weights `[n_out][n_taps]` of a [`tap_conv`], regrouped for the microkernels: per block
+/// of `mr` outputs as `[tap][mr]` (zero rows past `n_out`), so that a microkernel reads one
+/// tap's `mr` weights from consecutive floats. Packed once per layer call and shared by all
+/// its items (repacking them for every item took 3% of a detection batch).
+pub(crate) struct ConvWeights {
+    packed: Vec<f32>,
+    n_out: usize,
+    n_taps: usize,
+    /// `conv_blocking` of the path and `n_out`.
+    mr: usize,
+    v: usize,
+}
+
+impl ConvWeights {
+    pub(crate) fn new(isa: Isa, w: &[f32], n_out: usize, n_taps: usize) -> Self {
+        debug_assert_eq!(w.len(), n_out * n_taps);
+        let (mr, v) = conv_blocking(isa, n_out);
+        let blocks = n_out.div_ceil(mr);
+        let mut packed = vec![0f32; blocks * n_taps * mr];
+        for (o, row) in w.chunks_exact(n_taps.max(1)).enumerate().take(n_out) {
+            let (b, m) = (o / mr, o % mr);
+            let block = &mut packed[b * n_taps * mr..][..n_taps * mr];
+            for (dst, &x) in block.iter_mut().skip(m).step_by(mr).zip(row) {
+                *dst = x;
+            }
+        }
+        ConvWeights {
+            packed,
+            n_out,
+            n_taps,
+            mr,
+            v,
         }
     }
-    out
 }
 
 /// What a `tap_conv` does to each output after the sums.
@@ -267,23 +289,21 @@ struct Tile {
     len: [usize; VMAX],
 }
 
-/// `out[o, y, x] = bias[o] + Σ_t w[o, t] · in_t[y, x]` (module doc) for `n_out` planes of
-/// `oh x ow` into `out`, with `w: [n_out][taps.len()]`. Runs in parallel over blocks of
-/// outputs and tiles of chunks when `parallel`.
-#[allow(clippy::too_many_arguments)]
+/// `out[o, y, x] = bias[o] + Σ_t w[o, t] · in_t[y, x]` (module doc) for `w.n_out` planes of
+/// `oh x ow` into `out`, with `w` packed from `[n_out][taps.len()]` on the same path. Runs in
+/// parallel over blocks of outputs and tiles of chunks when `parallel`.
 pub(crate) fn tap_conv(
     isa: Isa,
     input: Planes,
     taps: &[Tap],
-    w: &[f32],
-    n_out: usize,
+    w: &ConvWeights,
     (oh, ow): (usize, usize),
     epilogue: Epilogue,
     out: &mut [MaybeUninit<f32>],
     parallel: bool,
 ) {
     let padded = Padded::new(isa, input, taps, (oh, ow));
-    tap_conv_padded(isa, &padded, w, n_out, (oh, ow), epilogue, out, parallel);
+    tap_conv_padded(isa, &padded, w, (oh, ow), epilogue, out, parallel);
 }
 
 /// One input under several tap lists (the output phases of a strided layer's input
@@ -305,49 +325,40 @@ impl SharedInput {
     }
 
     /// [`tap_conv`] of the shared input with `taps` (one of the lists it was made for).
-    #[allow(clippy::too_many_arguments)]
     pub(crate) fn tap_conv(
         &mut self,
         taps: &[Tap],
-        w: &[f32],
-        n_out: usize,
+        w: &ConvWeights,
         (oh, ow): (usize, usize),
         epilogue: Epilogue,
         out: &mut [MaybeUninit<f32>],
         parallel: bool,
     ) {
         self.padded.retarget(taps);
-        tap_conv_padded(
-            self.isa,
-            &self.padded,
-            w,
-            n_out,
-            (oh, ow),
-            epilogue,
-            out,
-            parallel,
-        );
+        tap_conv_padded(self.isa, &self.padded, w, (oh, ow), epilogue, out, parallel);
     }
 }
 
 /// [`tap_conv`] over an input already padded for its taps (`padded.offsets`).
-#[allow(clippy::too_many_arguments)]
 fn tap_conv_padded(
     isa: Isa,
     padded: &Padded,
-    w: &[f32],
-    n_out: usize,
+    w: &ConvWeights,
     (oh, ow): (usize, usize),
     epilogue: Epilogue,
     out: &mut [MaybeUninit<f32>],
     parallel: bool,
 ) {
-    let n_taps = padded.offsets.len();
+    let (n_out, n_taps, mr, v) = (w.n_out, w.n_taps, w.mr, w.v);
+    assert_eq!(padded.offsets.len(), n_taps, "weights for other taps");
     debug_assert_eq!(out.len(), n_out * oh * ow);
-    debug_assert_eq!(w.len(), n_out * n_taps);
+    debug_assert_eq!(
+        (mr, v),
+        conv_blocking(isa, n_out),
+        "weights packed for another path"
+    );
     let (lanes, _, _) = shape(isa);
-    let (mr, v) = conv_blocking(isa, n_out);
-    let packed = pack_weights(w, n_out, n_taps, mr);
+    let packed = &w.packed;
     let tiles: Vec<Tile> = chunks(oh, ow, lanes)
         .chunks(v)
         .map(|cs| Tile {
@@ -955,8 +966,7 @@ mod tests {
                         isa,
                         input,
                         &taps,
-                        &wts,
-                        n_out,
+                        &ConvWeights::new(isa, &wts, n_out, taps.len()),
                         (oh, ow),
                         ep,
                         as_uninit(&mut out),
@@ -1022,8 +1032,7 @@ mod tests {
                 isa,
                 input,
                 &taps,
-                &[2.0, -3.0],
-                2,
+                &ConvWeights::new(isa, &[2.0, -3.0], 2, 1),
                 (4, 4),
                 ep,
                 as_uninit(&mut out),
