@@ -540,7 +540,7 @@ impl CorrAcc {
                                     padded,
                                     offs.try_into().expect("6 taps"),
                                     &rows,
-                                    band,
+                                    band_rows_of(band),
                                     ow,
                                     a,
                                 ),
@@ -574,6 +574,15 @@ impl CorrAcc {
     /// `dw: [n_out][n_taps]`.
     pub(crate) fn finish(self) -> Vec<f32> {
         self.dw
+    }
+}
+
+/// The rows `y0..y1` a band of whole rows' chunks covers.
+#[cfg(target_arch = "x86_64")]
+fn band_rows_of(band: &[Chunk]) -> (usize, usize) {
+    match (band.first(), band.last()) {
+        (Some(first), Some(last)) => (first.y, last.y + 1),
+        _ => (0, 0),
     }
 }
 
@@ -832,14 +841,14 @@ mod x86 {
     }
 
     /// # Safety
-    /// AVX2 and FMA must be available; as [`corr_avx512`] with the first 2 of `rows`, 6 taps
-    /// and `acc` of `2 * 6 * 8` floats.
+    /// AVX2 and FMA must be available; as [`corr_avx512`] over the rows `y0..y1` (a band's),
+    /// with the first 2 of `rows`, 6 taps and `acc` of `2 * 6 * 8` floats.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn corr_avx2(
         input: &Padded,
         offs: &[usize; 6],
         rows: &[*const f32; 4],
-        band: &[Chunk],
+        (y0, y1): (usize, usize),
         ow: usize,
         acc: &mut [f32],
     ) {
@@ -854,25 +863,35 @@ mod x86 {
             }
         }
         let base = input.data.as_ptr();
-        for &c in band {
-            let at = c.y * ow + c.x0;
-            let (g0, g1) = if c.len == L {
-                (
-                    _mm256_loadu_ps(rows[0].add(at)),
-                    _mm256_loadu_ps(rows[1].add(at)),
-                )
-            } else {
-                let mask = lanes256(c.len);
-                (
-                    _mm256_maskload_ps(rows[0].add(at), mask),
-                    _mm256_maskload_ps(rows[1].add(at), mask),
-                )
-            };
-            let src = base.add(c.y * input.stride + c.x0);
-            for t in 0..NT {
-                let xv = _mm256_loadu_ps(src.add(offs[t]));
-                a[0][t] = _mm256_fmadd_ps(g0, xv, a[0][t]);
-                a[1][t] = _mm256_fmadd_ps(g1, xv, a[1][t]);
+        // One chunk's 12 FMAs (a macro, not a closure, so that it is compiled with this
+        // function's target features).
+        macro_rules! step {
+            ($src:expr, $g0:expr, $g1:expr) => {{
+                let (src, g0, g1) = ($src, $g0, $g1);
+                for t in 0..NT {
+                    let xv = _mm256_loadu_ps(src.add(offs[t]));
+                    a[0][t] = _mm256_fmadd_ps(g0, xv, a[0][t]);
+                    a[1][t] = _mm256_fmadd_ps(g1, xv, a[1][t]);
+                }
+            }};
+        }
+        // Running pointers along each row (no per-chunk index arithmetic, which took a tenth
+        // of the loop); only a row's last, short chunk is loaded under a mask.
+        let (full, tail) = (ow / L, ow % L);
+        for y in y0..y1 {
+            let (mut g0p, mut g1p) = (rows[0].add(y * ow), rows[1].add(y * ow));
+            let mut src = base.add(y * input.stride);
+            for _ in 0..full {
+                step!(src, _mm256_loadu_ps(g0p), _mm256_loadu_ps(g1p));
+                g0p = g0p.add(L);
+                g1p = g1p.add(L);
+                src = src.add(L);
+            }
+            if tail > 0 {
+                let mask = lanes256(tail);
+                let g0 = _mm256_maskload_ps(g0p, mask);
+                let g1 = _mm256_maskload_ps(g1p, mask);
+                step!(src, g0, g1);
             }
         }
         for m in 0..MR {
