@@ -292,6 +292,7 @@ struct Tile {
 /// `out[o, y, x] = bias[o] + Σ_t w[o, t] · in_t[y, x]` (module doc) for `w.n_out` planes of
 /// `oh x ow` into `out`, with `w` packed from `[n_out][taps.len()]` on the same path. Runs in
 /// parallel over blocks of outputs and tiles of chunks when `parallel`.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn tap_conv(
     isa: Isa,
     input: Planes,
