@@ -20,13 +20,13 @@ struct AxisTaps {
 /// resampled to `dst` pixels (triangle filter of support 1, widened by the downscale factor).
 fn axis_taps(src: u32, dst: u32) -> Vec<AxisTaps> {
     let ratio = src as f32 / dst as f32;
+    // The support (1) widened by the downscale factor.
     let sratio = if ratio < 1.0 { 1.0 } else { ratio };
-    let support = sratio;
     (0..dst)
         .map(|out| {
             let centre = (out as f32 + 0.5) * ratio;
-            let left = ((centre - support).floor() as i64).clamp(0, src as i64 - 1);
-            let right = ((centre + support).ceil() as i64).clamp(left + 1, src as i64);
+            let left = ((centre - sratio).floor() as i64).clamp(0, src as i64 - 1);
+            let right = ((centre + sratio).ceil() as i64).clamp(left + 1, src as i64);
             let centre = centre - 0.5;
             let mut weights: Vec<f32> = (left..right)
                 .map(|i| {

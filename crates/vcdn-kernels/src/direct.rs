@@ -518,7 +518,9 @@ impl CorrAcc {
                         zeros.as_ptr()
                     }
                 });
-                for band in all.chunks(band_rows * per_row) {
+                for y0 in (0..oh).step_by(band_rows) {
+                    let y1 = (y0 + band_rows).min(oh);
+                    let band = &all[y0 * per_row..y1 * per_row];
                     for tb in 0..tap_blocks {
                         let offs = &offsets[tb * nt..][..nt];
                         let a = &mut self.lanes[tb * mr * nt * lanes..][..mr * nt * lanes];
@@ -541,7 +543,7 @@ impl CorrAcc {
                                     padded,
                                     offs.try_into().expect("6 taps"),
                                     &rows,
-                                    band_rows_of(band),
+                                    (y0, y1),
                                     ow,
                                     a,
                                 ),
@@ -575,15 +577,6 @@ impl CorrAcc {
     /// `dw: [n_out][n_taps]`.
     pub(crate) fn finish(self) -> Vec<f32> {
         self.dw
-    }
-}
-
-/// The rows `y0..y1` a band of whole rows' chunks covers.
-#[cfg(target_arch = "x86_64")]
-fn band_rows_of(band: &[Chunk]) -> (usize, usize) {
-    match (band.first(), band.last()) {
-        (Some(first), Some(last)) => (first.y, last.y + 1),
-        _ => (0, 0),
     }
 }
 
