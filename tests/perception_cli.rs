@@ -177,6 +177,83 @@ fn training_refuses_bad_starts() {
 }
 
 #[test]
+fn a_run_with_more_keypoints_starts_from_a_trained_one_on_pooled_datasets() {
+    let dir = tempfile::tempdir().unwrap();
+    tiny_data(dir.path());
+    let three = run_in(
+        dir.path(),
+        &[
+            "simulate",
+            "--episodes",
+            "3",
+            "--frames",
+            "8",
+            "--size",
+            "32",
+            "--balls",
+            "3",
+            "--seed",
+            "5",
+            "--out",
+            "data3",
+        ],
+    );
+    assert!(three.status.success());
+    assert!(train(dir.path(), "ck", "2", &[]).status.success());
+    let wider = |out: &str, from: &str, nf: &str| {
+        run_in(
+            dir.path(),
+            &[
+                "train",
+                "perception",
+                "--data",
+                "data",
+                "--data",
+                "data3",
+                "--out",
+                out,
+                "--init-from",
+                from,
+                "--keypoints",
+                "5",
+                "--nf",
+                nf,
+                "--image-size",
+                "16",
+                "--steps",
+                "2",
+                "--batch",
+                "2",
+                "--valid-pairs",
+                "2",
+                "--revive-dead",
+            ],
+        )
+    };
+    let out = wider("ck5", "ck", "2");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("ck5/config.json")).unwrap())
+            .unwrap();
+    let record = &config["perception"];
+    assert_eq!(record["architecture"]["num_keypoints"], 5);
+    assert_eq!(record["init_from"]["keypoints"], 3);
+    assert_eq!(record["data"]["datasets"].as_array().map(Vec::len), Some(2));
+    let w = weights(&dir.path().join("ck5/perception.safetensors"));
+    assert_eq!(w["keypoint_predictor.model.15.bias"].len(), 5);
+    // Another width does not fit, nor does a start for a resumed run; nothing is written.
+    assert_clean_failure(&wider("bad", "ck", "4"), "has shape");
+    assert!(!dir.path().join("bad").exists());
+    assert_clean_failure(&wider("bad", "missing", "2"), "missing");
+    let resumed = train(dir.path(), "ck", "4", &["--resume", "--init-from", "ck"]);
+    assert_clean_failure(&resumed, "--init-from");
+}
+
+#[test]
 fn keypoints_are_written_as_json_and_recorded() {
     let dir = tempfile::tempdir().unwrap();
     tiny_data(dir.path());

@@ -22,12 +22,17 @@ use super::adam::{Adam, AdamConfig};
 use super::frames::FrameBank;
 use crate::error::{Error, Result};
 use crate::model::checkpoint::{
-    safetensors_bytes, CheckpointConfig, PerceptionSection, PERCEPTION_FILE,
+    read_safetensors, safetensors_bytes, CheckpointConfig, PerceptionSection, PERCEPTION_FILE,
 };
 use crate::model::perception::{with_batch_norm_momentum, PerceptionConfig, Transporter};
 
 /// File name of the optimizer state inside a checkpoint folder.
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+
+/// The keypoint head's weights `[K, 4 nf, 1, 1]` and bias `[K]`: one heatmap per keypoint.
+pub const HEAD_WEIGHT: &str = "keypoint_predictor.model.15.weight";
+/// See [`HEAD_WEIGHT`].
+pub const HEAD_BIAS: &str = "keypoint_predictor.model.15.bias";
 
 /// Everything a perception training run needs.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -469,6 +474,50 @@ impl PerceptionRun {
         Ok(())
     }
 
+    /// Starts this (fresh) run from the weights of a trained perception in `source` (a
+    /// `.safetensors` file in the reference layout), a fine-tune: every tensor is copied by
+    /// name and must have this run's shape, except the keypoint head, which may have fewer
+    /// keypoints than this run. Its rows are copied and the rows beyond stay zero: a keypoint
+    /// whose head row is zero has a flat heatmap, sits still at the centre and is restarted
+    /// by `revive_dead` on the object the model reconstructs worst, i.e. one the source's
+    /// keypoints do not cover. Returns the source's keypoint count.
+    pub fn init_from(&mut self, source: &Path) -> Result<usize> {
+        let (tensors, _) = read_safetensors(source)?;
+        let head = |n: &str| n == HEAD_WEIGHT || n == HEAD_BIAS;
+        let mut source_keypoints = self.options.architecture.num_keypoints;
+        let data = self.varmap.data().lock().expect("var map lock");
+        for (name, var) in data.iter() {
+            let t = tensors
+                .get(name)
+                .ok_or_else(|| Error::format(source, format!("no tensor {name} to start from")))?;
+            let (have, want) = (t.dims(), var.dims());
+            let t = if have == want {
+                t.clone()
+            } else if head(name)
+                && have.len() == want.len()
+                && have[1..] == want[1..]
+                && have[0] < want[0]
+            {
+                source_keypoints = have[0];
+                let extra = var
+                    .zeros_like()
+                    .map_err(Error::from)?
+                    .narrow(0, 0, want[0] - have[0]);
+                Tensor::cat(&[t, &extra.map_err(Error::from)?], 0).map_err(Error::from)?
+            } else {
+                return Err(Error::format(
+                    source,
+                    format!(
+                        "tensor {name} has shape {have:?}, this run needs {want:?} (only the keypoint head may be smaller)"
+                    ),
+                ));
+            };
+            var.set(&t.to_device(var.device()).map_err(Error::from)?)
+                .map_err(|e| Error::format(source, crate::error::candle_message(&e)))?;
+        }
+        Ok(source_keypoints)
+    }
+
     /// Sets the learning rate from the next step on.
     pub fn set_lr(&mut self, lr: f64) {
         self.options.lr = lr;
@@ -547,8 +596,8 @@ impl PerceptionRun {
     /// Restarts every dead keypoint (spread under [`DEAD_SPREAD`] over 64 probe pairs of the
     /// validation frames) and every duplicate (a keypoint that stays within [`DUPLICATE_DISTANCE`]
     /// of a lower-numbered one) on the object the model reconstructs worst: its row of the 1x1
-    /// heatmap head becomes a detector of the detector features found at each probe target's
-    /// worst-reconstructed cell. One keypoint per call. Returns a line per restart and keeps
+    /// heatmap head becomes a detector of the detector features found at the worst-reconstructed
+    /// cell of the probe targets that miss an object most clearly. One keypoint per call. Returns a line per restart and keeps
     /// them in the run's record.
     ///
     /// Why: a dead keypoint's Gaussian covers no object, so the reconstruction gives it no
@@ -579,6 +628,7 @@ impl PerceptionRun {
         let detector = &self.model.keypoint_predictor;
         let mut keypoints = Vec::new();
         let mut seeds: Vec<Vec<f32>> = Vec::new();
+        let mut seed_errors: Vec<f32> = Vec::new();
         let mut means: Vec<Vec<f32>> = Vec::new();
         // Chunks hold whole (frame, next frame) pairs: `ids` comes in pairs, 32 is even.
         for chunk in ids.chunks(32) {
@@ -614,6 +664,7 @@ impl PerceptionRun {
             .reshape((n, h * w))
             .map_err(e)?;
             let worst: Vec<u32> = error.argmax(1).map_err(e)?.to_vec1().map_err(e)?;
+            seed_errors.extend(error.max(1).map_err(e)?.to_vec1::<f32>().map_err(e)?);
             let features: Vec<Vec<Vec<f32>>> = features
                 .reshape((n, f, h * w))
                 .map_err(e)?
@@ -644,14 +695,43 @@ impl PerceptionRun {
                 .map(|j| rows.iter().map(|r| r[j]).sum::<f32>() / rows.len() as f32)
                 .collect()
         };
-        let (seed, mean) = (average(&seeds), average(&means));
+        // The seed is the features at the worst cell of all probes, averaged over those that
+        // miss the same object as the worst probe does: the ones whose worst cell is at least
+        // half as bad and whose features point the same way (cosine at least 0.9). Frames
+        // where every object is covered have their worst cell on some object's fringe, and
+        // frames that miss objects of different colours (a world with more balls than the
+        // keypoints cover) would blend them into a detector of none of them.
+        let worst_probe = (0..seeds.len())
+            .max_by(|&a, &b| seed_errors[a].total_cmp(&seed_errors[b]))
+            .unwrap_or(0);
+        // Each probe's worst features against its own frame's mean: what sets the missed object
+        // apart (the raw features of any two cells point much the same way).
+        let apart: Vec<Vec<f32>> = seeds
+            .iter()
+            .zip(&means)
+            .map(|(s, m)| s.iter().zip(m).map(|(a, b)| a - b).collect())
+            .collect();
+        let top = &apart[worst_probe];
+        let cosine = |a: &[f32], b: &[f32]| {
+            let dot = a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
+            let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+            dot / (norm(a) * norm(b))
+        };
+        let missing: Vec<Vec<f32>> = seeds
+            .iter()
+            .zip(&apart)
+            .zip(&seed_errors)
+            .filter(|((_, a), &err)| err >= 0.5 * seed_errors[worst_probe] && cosine(a, top) >= 0.9)
+            .map(|((s, _), _)| s.clone())
+            .collect();
+        let (seed, mean) = (average(&missing), average(&means));
         let data = self.varmap.data().lock().expect("var map lock");
         let head = |what: &str| {
-            data.get(&format!("keypoint_predictor.model.15.{what}"))
+            data.get(what)
                 .cloned()
                 .ok_or_else(|| Error::invalid(format!("keypoint restart: no head {what}")))
         };
-        let (weight, bias) = (head("weight")?, head("bias")?);
+        let (weight, bias) = (head(HEAD_WEIGHT)?, head(HEAD_BIAS)?);
         let mut wv: Vec<Vec<f32>> = weight
             .as_tensor()
             .flatten_from(1)
@@ -1177,6 +1257,71 @@ mod tests {
     }
 
     #[test]
+    fn a_run_starts_from_a_trained_model_with_more_keypoints() {
+        let dev = Device::Cpu;
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        let mut source = PerceptionRun::new(&a, tiny_options(2, 1), &dev).unwrap();
+        source
+            .save(&RunSummary {
+                steps_done: 0,
+                last_train_loss: f64::NAN,
+                last_valid_loss: None,
+                train_secs: 0.0,
+                interrupted: false,
+            })
+            .unwrap();
+        let file = a.join(PERCEPTION_FILE);
+        let tensor = |run: &PerceptionRun, name: &str| -> Vec<f32> {
+            run.varmap.data().lock().unwrap()[name]
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        // Five keypoints from three: the source's rows, then zero rows; the rest copied.
+        let mut wider = tiny_options(2, 7);
+        wider.architecture.num_keypoints = 5;
+        let mut run = PerceptionRun::new(&b, wider, &dev).unwrap();
+        assert_eq!(run.init_from(&file).unwrap(), 3);
+        let (w, w0) = (tensor(&run, HEAD_WEIGHT), tensor(&source, HEAD_WEIGHT));
+        let row = w0.len() / 3;
+        assert_eq!(&w[..3 * row], &w0[..]);
+        assert!(w[3 * row..].iter().all(|v| *v == 0.0));
+        let bias = tensor(&run, HEAD_BIAS);
+        assert_eq!(&bias[..3], &tensor(&source, HEAD_BIAS)[..]);
+        assert_eq!(&bias[3..], &[0.0, 0.0]);
+        let names: Vec<String> = run.varmap.data().lock().unwrap().keys().cloned().collect();
+        for name in names
+            .iter()
+            .filter(|n| *n != HEAD_WEIGHT && *n != HEAD_BIAS)
+        {
+            assert_eq!(tensor(&run, name), tensor(&source, name), "{name}");
+        }
+        // Another width, or fewer keypoints than the source, is refused with the tensor named.
+        let mut other = tiny_options(2, 7);
+        other.architecture.nf = 8;
+        let err = PerceptionRun::new(&dir.path().join("c"), other, &dev)
+            .unwrap()
+            .init_from(&file)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("has shape"), "{err}");
+        let mut fewer = tiny_options(2, 7);
+        fewer.architecture.num_keypoints = 2;
+        let err = PerceptionRun::new(&dir.path().join("d"), fewer, &dev)
+            .unwrap()
+            .init_from(&file)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains(HEAD_WEIGHT) || err.contains(HEAD_BIAS),
+            "{err}"
+        );
+    }
+
+    #[test]
     fn without_a_live_keypoint_nothing_is_restarted() {
         // A freshly initialised network's keypoints barely move: all count as dead, nothing
         // has been learnt to restart from, so the run's head stays as it is.
@@ -1188,7 +1333,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut run = PerceptionRun::new(dir.path(), options, &dev).unwrap();
         let head = |run: &PerceptionRun| -> Vec<f32> {
-            run.varmap.data().lock().unwrap()["keypoint_predictor.model.15.weight"]
+            run.varmap.data().lock().unwrap()[HEAD_WEIGHT]
                 .as_tensor()
                 .flatten_all()
                 .unwrap()

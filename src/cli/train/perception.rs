@@ -27,9 +27,10 @@ use crate::viz::{self, paths, recording::Recording};
 #[derive(Debug, Args)]
 pub struct TrainPerceptionArgs {
     /// Dataset folder (vcdn or reference layout; `train/` + `valid/`, or flat with the last 5%
-    /// of episodes held out).
-    #[arg(long)]
-    pub data: PathBuf,
+    /// of episodes held out). Repeatable: the datasets' training episodes are pooled, and so
+    /// are their validation episodes (e.g. one dataset per number of balls).
+    #[arg(long, required = true)]
+    pub data: Vec<PathBuf>,
     /// Checkpoint folder to write (and to resume from with --resume).
     #[arg(long)]
     pub out: PathBuf,
@@ -102,6 +103,12 @@ pub struct TrainPerceptionArgs {
     /// keypoints hold on compressed recordings (MP4). With --resume, switches it on.
     #[arg(long)]
     pub augment_codec: bool,
+    /// Start a new run from the weights of a trained perception (a checkpoint folder or its
+    /// `.safetensors` file) instead of a random initialisation: the same architecture, or one
+    /// with more keypoints, whose extra keypoints start still and are placed by
+    /// --revive-dead on what the given model's keypoints do not cover.
+    #[arg(long, value_name = "CHECKPOINT", conflicts_with = "resume")]
+    pub init_from: Option<PathBuf>,
     /// Continue the run saved in --out with its recorded options.
     #[arg(long)]
     pub resume: bool,
@@ -209,7 +216,11 @@ impl TrainObserver for Observer {
 /// Runs `vcdn train perception`.
 pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
-    let dataset = Dataset::open(&args.data)?;
+    let datasets: Vec<Dataset> = args
+        .data
+        .iter()
+        .map(|d| Dataset::open(d))
+        .collect::<crate::Result<_>>()?;
     let (mut run, frames_per_episode) = if args.resume {
         resume(&args, &device)?
     } else {
@@ -256,12 +267,53 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         let mut run = PerceptionRun::new(&args.out, options, &device)?;
         run.record
             .insert("command".into(), recorded_command().into());
-        run.record
-            .insert("data".into(), dataset.describe(args.frames_per_episode));
+        let described: Vec<serde_json::Value> = datasets
+            .iter()
+            .map(|d| d.describe(args.frames_per_episode))
+            .collect();
+        run.record.insert(
+            "data".into(),
+            match <[_; 1]>::try_from(described) {
+                Ok([one]) => one,
+                Err(many) => serde_json::json!({
+                    "frames_per_episode": args.frames_per_episode,
+                    "datasets": many,
+                }),
+            },
+        );
+        if let Some(source) = &args.init_from {
+            let file = if source.is_dir() {
+                source.join(crate::model::checkpoint::PERCEPTION_FILE)
+            } else {
+                source.clone()
+            };
+            let from = run
+                .init_from(&file)
+                .with_context(|| format!("cannot start from {}", file.display()))?;
+            let bytes = std::fs::read(&file).map_err(|e| crate::Error::io(&file, e))?;
+            run.record.insert(
+                "init_from".into(),
+                serde_json::json!({
+                    "weights": file.display().to_string(),
+                    "fingerprint": format!("{:016x}", crate::model::checkpoint::fnv1a(&bytes, crate::model::checkpoint::FNV_OFFSET)),
+                    "keypoints": from,
+                }),
+            );
+            eprintln!(
+                "starting from {} ({from} keypoints of {})",
+                file.display(),
+                run.options.architecture.num_keypoints
+            );
+        }
         (run, args.frames_per_episode)
     };
     run.options.validate()?;
-    let (train_entries, valid_entries) = dataset.split();
+    let (mut train_entries, mut valid_entries) = (Vec::new(), Vec::new());
+    for dataset in &datasets {
+        let (t, v) = dataset.split();
+        train_entries.extend(t);
+        valid_entries.extend(v);
+    }
     let size = run.options.architecture.image_size;
     eprintln!(
         "loading frames of {} training and {} validation episodes",
