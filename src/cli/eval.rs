@@ -103,6 +103,10 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
         None => None,
     };
     let perception = perception_source(args.keypoints, args.perception.as_deref(), checkpoint)?;
+    // A perception with more keypoints than the dynamics was trained on (one made for videos
+    // of more balls) has keypoints left over on the main dataset too: those that find no
+    // ball are dropped there as on the extrapolation sets.
+    let mut drop_unused_main = false;
     if let (Some(p), Some(trained)) = (
         &perception,
         loaded
@@ -111,13 +115,14 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
             .get("num_keypoints")
             .and_then(|v| v.as_u64()),
     ) {
-        let k = load_perception(p, &device)?.config.num_keypoints;
+        let k = load_perception(p, &device)?.config.num_keypoints as u64;
         anyhow::ensure!(
-            k as u64 == trained,
-            "perception {} detects {k} keypoints, the dynamics in {} was trained on {trained}",
+            k >= trained,
+            "perception {} detects {k} keypoints, fewer than the {trained} the dynamics in {} was trained on",
             p.label(),
             checkpoint.label()
         );
+        drop_unused_main = k > trained;
     }
     let protocol = Protocol::default();
     // `drop_unused`: leave out detected keypoints that find no ball (videos with fewer balls
@@ -147,7 +152,7 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
         .with_context(|| format!("evaluating on {}", data.display()))?;
         Ok((report, tracks, entries))
     };
-    let (main, tracks, entries) = measure(&args.data, perception.as_ref(), false)?;
+    let (main, tracks, entries) = measure(&args.data, perception.as_ref(), drop_unused_main)?;
     let counterfactual = if args.counterfactuals == 0 || main.edge_accuracy.is_empty() {
         None
     } else {

@@ -52,7 +52,7 @@ use crate::model::discovery::{
 };
 use crate::model::graph::Topology;
 use crate::model::perception::{Detections, PixelMap};
-use crate::model::tracks::{found_keypoints, Track};
+use crate::model::tracks::{found_keypoints, keep_used, Track};
 use crate::sim::multibody::resimulate_with_edits;
 use crate::stats::ParamCalibration;
 
@@ -94,6 +94,18 @@ impl Models {
             causal,
             baseline,
         })
+    }
+
+    /// Whether the perception has keypoints to spare: more than the graphs the dynamics was
+    /// trained on have nodes (a perception made for videos of up to that many balls). Those
+    /// that find no object in a video are then left out of its graph ([`track_of`]).
+    pub fn spare_keypoints(&self) -> bool {
+        self.causal
+            .section
+            .record
+            .get("num_keypoints")
+            .and_then(|v| v.as_u64())
+            .is_some_and(|trained| (self.perception.config.num_keypoints as u64) > trained)
     }
 
     /// The calibration of the edge parameter to world lengths, per relation.
@@ -271,7 +283,7 @@ impl Inspection {
                 .perception
                 .model
                 .detect(&source.frames, false, &device, on_frames)?;
-        let track = track_of(&source, &detections, models.perception.config.num_keypoints)?;
+        let track = track_of(&source, &detections, models.spare_keypoints())?;
         check_motion(
             &track,
             observe.clone(),
@@ -568,16 +580,32 @@ impl Inspection {
     }
 }
 
-/// The keypoint track of `source`'s frames detected by the perception (`k` keypoints), the
-/// frames where a keypoint lost its object filled in ([`found_keypoints`]): aligned to the
-/// balls (and their forces) of a Multi-Body truth, with the drags of a cloth episode, or bare.
-pub fn track_of(source: &Source, detections: &Detections, k: usize) -> Result<Track> {
-    let (keypoints, lost) = found_keypoints(detections.keypoints.clone(), &detections.spread);
+/// The keypoint track of `source`'s frames detected by the perception, the frames where a
+/// keypoint lost its object filled in ([`found_keypoints`]), and with `drop_unused` the
+/// keypoints that find no object left out ([`keep_used`]): aligned to the balls (and their
+/// forces) of a Multi-Body truth, with the drags of a cloth episode, or bare.
+pub fn track_of(source: &Source, detections: &Detections, drop_unused: bool) -> Result<Track> {
+    let k = detections.keypoints.first().map_or(0, Vec::len);
+    let (keypoints, spread) = if drop_unused {
+        let kept = keep_used(&detections.keypoints, &detections.spread);
+        if kept.ids.len() < 2 {
+            return Err(Error::invalid(format!(
+                "{}: {} of the {k} keypoints find an object of their own, a graph needs at least 2",
+                source.name,
+                kept.ids.len()
+            )));
+        }
+        (kept.keypoints, kept.spread)
+    } else {
+        (detections.keypoints.clone(), detections.spread.clone())
+    };
+    let found = keypoints.first().map_or(0, Vec::len);
+    let (keypoints, lost) = found_keypoints(keypoints, &spread);
     Ok(match &source.truth {
         Some(Truth::Ball { episode, .. }) => {
             Track::detected(source.name.clone(), keypoints, episode).map_err(|e| {
                 Error::invalid(format!(
-                    "{k} keypoints on {} balls: {e}",
+                    "{found} keypoints (of {k}) on {} balls: {e}",
                     episode.num_balls()
                 ))
             })?

@@ -411,6 +411,67 @@ pub fn lost_keypoints(spread: &[Vec<f32>]) -> Vec<Vec<bool>> {
     lost
 }
 
+/// Two used keypoints whose mean distance over the frames is below this (normalised units)
+/// follow the same object: distinct balls (radius 0.075) cannot overlap for long, and a rod
+/// keeps its pair at least 0.375 apart (the simulator's closest start).
+pub const DUPLICATE_KEYPOINT_DISTANCE: f32 = 0.1;
+
+/// The used keypoints ([`used_keypoints`]) less duplicates: of keypoints that follow the same
+/// object (mean distance below [`DUPLICATE_KEYPOINT_DISTANCE`]) the one with the sharpest
+/// heatmap (least median spread) is kept. In order.
+pub fn distinct_keypoints(keypoints: &[Vec<[f32; 2]>], spread: &[Vec<f32>]) -> Vec<usize> {
+    let median = |k: usize| {
+        let mut v: Vec<f32> = spread.iter().map(|f| f[k]).collect();
+        v.sort_by(f32::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f32::INFINITY)
+    };
+    let mut used = used_keypoints(spread);
+    used.sort_by(|&a, &b| median(a).total_cmp(&median(b)).then(a.cmp(&b)));
+    let frames = keypoints.len().max(1) as f32;
+    let mean_distance = |a: usize, b: usize| {
+        keypoints
+            .iter()
+            .map(|f| ((f[a][0] - f[b][0]).powi(2) + (f[a][1] - f[b][1]).powi(2)).sqrt())
+            .sum::<f32>()
+            / frames
+    };
+    let mut kept: Vec<usize> = Vec::with_capacity(used.len());
+    for k in used {
+        if kept
+            .iter()
+            .all(|&j| mean_distance(j, k) >= DUPLICATE_KEYPOINT_DISTANCE)
+        {
+            kept.push(k);
+        }
+    }
+    kept.sort_unstable();
+    kept
+}
+
+/// The detections `keypoints[t][k]` and `spread[t][k]` of the keypoints that find an object
+/// of their own ([`distinct_keypoints`]), and which keypoints those are: a perception with
+/// more keypoints than the video has balls gives a graph of the balls, not of keypoints
+/// floating over the background or doubling up on one ball.
+pub fn keep_used(keypoints: &[Vec<[f32; 2]>], spread: &[Vec<f32>]) -> KeptKeypoints {
+    let ids = distinct_keypoints(keypoints, spread);
+    KeptKeypoints {
+        keypoints: pick(keypoints, &ids),
+        spread: pick(spread, &ids),
+        ids,
+    }
+}
+
+/// What [`keep_used`] keeps of a detection.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeptKeypoints {
+    /// `[T][N]` positions of the kept keypoints.
+    pub keypoints: Vec<Vec<[f32; 2]>>,
+    /// `[T][N]` their heatmap spreads.
+    pub spread: Vec<Vec<f32>>,
+    /// Which of the detection's keypoints they are, in order.
+    pub ids: Vec<usize>,
+}
+
 /// Each frame's entries at `keep`, in order.
 fn pick<T: Copy>(frames: &[Vec<T>], keep: &[usize]) -> Vec<Vec<T>> {
     frames
@@ -502,8 +563,8 @@ pub fn load_tracks_selecting(
                 }
             };
         let (kp, spread) = if drop_unused {
-            let keep = used_keypoints(&spread);
-            (pick(&kp, &keep), pick(&spread, &keep))
+            let kept = keep_used(&kp, &spread);
+            (kept.keypoints, kept.spread)
         } else {
             (kp, spread)
         };
@@ -592,6 +653,33 @@ mod tests {
             .collect();
         assert_eq!(used_keypoints(&spread), vec![0, 2]);
         assert!(used_keypoints(&[]).is_empty());
+    }
+
+    #[test]
+    fn of_keypoints_that_double_up_on_one_ball_the_sharpest_is_kept() {
+        // Keypoints 1 and 3 follow the same moving ball 0.05 apart, 3 the sharper; 0 and 2
+        // follow other balls (2 at 0.15 from keypoint 0: close, but its own); 4 is unused.
+        let keypoints: Vec<Vec<[f32; 2]>> = (0..10)
+            .map(|t| {
+                let x = 0.05 * t as f32;
+                vec![
+                    [-0.5, 0.0],
+                    [x, 0.3],
+                    [-0.35, 0.0],
+                    [x + 0.05, 0.3],
+                    [0.0, 0.0],
+                ]
+            })
+            .collect();
+        let spread: Vec<Vec<f32>> = (0..10).map(|_| vec![0.2, 0.3, 0.25, 0.22, 0.8]).collect();
+        assert_eq!(distinct_keypoints(&keypoints, &spread), vec![0, 2, 3]);
+        let kept = keep_used(&keypoints, &spread);
+        assert_eq!(kept.ids, vec![0, 2, 3]);
+        assert_eq!(
+            kept.keypoints[4],
+            vec![[-0.5, 0.0], [-0.35, 0.0], [0.25, 0.3]]
+        );
+        assert_eq!(kept.spread[0], vec![0.2, 0.25, 0.22]);
     }
 
     #[test]

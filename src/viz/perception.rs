@@ -10,7 +10,7 @@ use crate::data::video::{Video, VideoKind};
 use crate::error::{Error, Result};
 use crate::io::encode_png;
 use crate::model::perception::{Detections, PixelMap};
-use crate::model::tracks::lost_keypoints;
+use crate::model::tracks::{lost_keypoints, used_keypoints};
 
 fn tensor_err(e: candle_core::Error) -> Error {
     Error::invalid(format!("tensor to image: {e}"))
@@ -77,11 +77,14 @@ pub fn peak_normalised(prob: &Tensor, side: usize) -> Result<Tensor> {
 
 /// Logs one frame's keypoints (and their trails) over the frame at `paths::KEYPOINTS`; a
 /// keypoint that lost its object in this frame (`lost[k]`, see
-/// [`crate::model::tracks::lost_keypoints`]) is drawn faint and labelled "lost".
+/// [`crate::model::tracks::lost_keypoints`]) is drawn faint and labelled "lost", one that
+/// finds no object in the video (`spare[k]`, see [`used_keypoints`]) faint and labelled "no
+/// object".
 pub fn log_keypoints(
     rec: &RecordingStream,
     history: &[Vec<[f32; 2]>],
     lost: &[bool],
+    spare: &[bool],
     radius: f32,
 ) -> Result<()> {
     let Some(now) = history.last() else {
@@ -89,13 +92,16 @@ pub fn log_keypoints(
     };
     let k = now.len();
     let is_lost = |j: usize| lost.get(j).copied().unwrap_or(false);
+    let is_spare = |j: usize| spare.get(j).copied().unwrap_or(false);
     rec.log(
         paths::KEYPOINTS,
         &rerun::Points2D::new(now.clone())
-            .with_colors((0..k).map(|j| style::keypoint_rgba_lost(j, is_lost(j))))
+            .with_colors((0..k).map(|j| style::keypoint_rgba_lost(j, is_lost(j) || is_spare(j))))
             .with_radii(vec![radius; k])
             .with_labels((0..k).map(|j| {
-                if is_lost(j) {
+                if is_spare(j) {
+                    format!("{j} no object")
+                } else if is_lost(j) {
                     format!("{j} lost")
                 } else {
                     j.to_string()
@@ -237,6 +243,12 @@ pub fn log_keypoint_video(
     )
     .map_err(rr)?;
     let lost = lost_keypoints(&detections.spread);
+    // Keypoints that find no object in this video (more keypoints than it has balls): drawn
+    // faint and labelled, as graphs and `vcdn eval --extrapolate` leave them out.
+    let used = used_keypoints(&detections.spread);
+    let spare: Vec<bool> = (0..detections.keypoints.first().map_or(0, Vec::len))
+        .map(|k| !used.contains(&k))
+        .collect();
     let mut history: Vec<Vec<[f32; 2]>> = Vec::new();
     for t in 0..video.len() {
         crate::interrupt::check()?;
@@ -251,7 +263,7 @@ pub fn log_keypoint_video(
         if history.len() > super::episode::TRAIL_FRAMES {
             history.remove(0);
         }
-        log_keypoints(rec, &history, &lost[t], radius)?;
+        log_keypoints(rec, &history, &lost[t], &spare, radius)?;
         if let Some(maps) = &detections.heatmaps {
             let heat = peak_normalised(&maps[t], map.map_size)?;
             let layer = image::imageops::resize(

@@ -78,7 +78,7 @@ pub fn log_observation(
             .map(|f| f.iter().map(|p| map.keypoint(*p)).collect())
             .collect();
         let lost_now = track.lost.get(t).map_or(&[][..], Vec::as_slice);
-        super::perception::log_keypoints(rec, &history, lost_now, 1.5)?;
+        super::perception::log_keypoints(rec, &history, lost_now, &[], 1.5)?;
         let px: Vec<[f32; 2]> = kp.iter().map(|p| map.keypoint(*p)).collect();
         super::graph::log_graph_overlay(rec, paths::INFERRED_OVERLAY, graph, &px)?;
     }
