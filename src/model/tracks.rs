@@ -350,13 +350,15 @@ pub const UNUSED_KEYPOINT_SPREAD: f32 = 0.45;
 pub fn used_keypoints(spread: &[Vec<f32>]) -> Vec<usize> {
     let n = spread.first().map_or(0, Vec::len);
     (0..n)
-        .filter(|&k| {
-            let mut v: Vec<f32> = spread.iter().map(|f| f[k]).collect();
-            v.sort_by(f32::total_cmp);
-            v.get(v.len() / 2)
-                .is_some_and(|m| *m <= UNUSED_KEYPOINT_SPREAD)
-        })
+        .filter(|&k| median_spread(spread, k) <= UNUSED_KEYPOINT_SPREAD)
         .collect()
+}
+
+/// Keypoint `k`'s median heatmap spread over the frames (infinite without frames).
+fn median_spread(spread: &[Vec<f32>], k: usize) -> f32 {
+    let mut v: Vec<f32> = spread.iter().map(|f| f[k]).collect();
+    v.sort_by(f32::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f32::INFINITY)
 }
 
 /// A keypoint whose heatmap spreads wider than this in one frame has lost its object there
@@ -420,11 +422,7 @@ pub const DUPLICATE_KEYPOINT_DISTANCE: f32 = 0.1;
 /// object (mean distance below [`DUPLICATE_KEYPOINT_DISTANCE`]) the one with the sharpest
 /// heatmap (least median spread) is kept. In order.
 pub fn distinct_keypoints(keypoints: &[Vec<[f32; 2]>], spread: &[Vec<f32>]) -> Vec<usize> {
-    let median = |k: usize| {
-        let mut v: Vec<f32> = spread.iter().map(|f| f[k]).collect();
-        v.sort_by(f32::total_cmp);
-        v.get(v.len() / 2).copied().unwrap_or(f32::INFINITY)
-    };
+    let median = |k: usize| median_spread(spread, k);
     let mut used = used_keypoints(spread);
     used.sort_by(|&a, &b| median(a).total_cmp(&median(b)).then(a.cmp(&b)));
     let frames = keypoints.len().max(1) as f32;
@@ -531,6 +529,7 @@ pub fn load_tracks_selecting(
         HashMap::new()
     };
     let mut fresh = false;
+    let mut short = 0;
     let mut tracks = Vec::with_capacity(entries.len());
     for ((entry, episode), key) in entries.iter().zip(&episodes).zip(&names) {
         let spread_key = format!("{key}/spread");
@@ -563,8 +562,26 @@ pub fn load_tracks_selecting(
                 }
             };
         let (kp, spread) = if drop_unused {
-            let kept = keep_used(&kp, &spread);
-            (kept.keypoints, kept.spread)
+            let mut ids = keep_used(&kp, &spread).ids;
+            // A ball the perception misses leaves fewer keypoints with an object of their own
+            // than balls. The graph is then scored with the sharpest of the others in its place
+            // (mostly a second keypoint on another ball), so that the pairs of the missed ball
+            // count, as errors where the model gets them wrong, instead of the episode
+            // dropping out.
+            if let EpisodeTruth::Ball(e) = episode {
+                if ids.len() < e.num_balls() {
+                    short += 1;
+                    let mut rest: Vec<usize> = (0..kp.first().map_or(0, Vec::len))
+                        .filter(|k| !ids.contains(k))
+                        .collect();
+                    rest.sort_by(|&a, &b| {
+                        median_spread(&spread, a).total_cmp(&median_spread(&spread, b))
+                    });
+                    ids.extend(rest.into_iter().take(e.num_balls() - ids.len()));
+                    ids.sort_unstable();
+                }
+            }
+            (pick(&kp, &ids), pick(&spread, &ids))
         } else {
             (kp, spread)
         };
@@ -578,6 +595,12 @@ pub fn load_tracks_selecting(
             .marking_lost(lost),
         );
         on_episode();
+    }
+    if short > 0 {
+        eprintln!(
+            "{short} of {} episodes: fewer keypoints with an object of their own than balls; the sharpest others stand in for the missed balls",
+            entries.len()
+        );
     }
     if fresh && writable(cache_dir) {
         // Entries of episodes that changed since are dropped with the rewrite.
