@@ -228,9 +228,16 @@ pub const RECALIBRATION_BATCHES: usize = 32;
 /// of the image (spread ~0.3-0.5), a dead keypoint sits at the image centre (~0.01-0.05).
 pub const DEAD_SPREAD: f64 = 0.1;
 
-/// Two keypoints closer than this on average (normalised units; a ball's radius is ~0.075)
-/// follow the same object.
-pub const DUPLICATE_DISTANCE: f64 = 0.05;
+/// Two keypoints closer than this (normalised units; a ball's radius is 0.075, so two balls'
+/// centres are never closer than 0.15) sit on the same object in that frame.
+pub const DUPLICATE_DISTANCE: f64 = 0.1;
+
+/// Two keypoints that sit on the same object ([`DUPLICATE_DISTANCE`]) in at least this
+/// fraction of the probe frames duplicate each other. Not all of them: in a world of varying
+/// ball counts a keypoint may double up on one ball in the videos of many balls and float
+/// in the others (measured: a spare keypoint on the black ball beside another, 0.06 apart,
+/// in the third of the probes that had one).
+pub const DUPLICATE_FRACTION: f64 = 0.25;
 
 impl KeypointUsage {
     /// From keypoints `[2P, K, 2]` of P (frame, next frame) pairs, interleaved.
@@ -268,6 +275,20 @@ impl KeypointUsage {
         })
     }
 
+    /// The fraction of probe frames in which keypoints `a` and `b` are within
+    /// [`DUPLICATE_DISTANCE`] of each other.
+    pub fn together(&self, a: usize, b: usize) -> f64 {
+        let n = self.positions.len().max(1) as f64;
+        self.positions
+            .iter()
+            .filter(|f| {
+                ((f[a][0] - f[b][0]).powi(2) + (f[a][1] - f[b][1]).powi(2)).sqrt()
+                    < DUPLICATE_DISTANCE
+            })
+            .count() as f64
+            / n
+    }
+
     /// Mean distance between keypoints `a` and `b` over the probe frames.
     pub fn distance(&self, a: usize, b: usize) -> f64 {
         let n = self.positions.len().max(1) as f64;
@@ -294,7 +315,7 @@ impl KeypointUsage {
                     return Some((j, Restart::Dead));
                 }
                 (0..j)
-                    .find(|&i| live(i) && self.distance(i, j) < DUPLICATE_DISTANCE)
+                    .find(|&i| live(i) && self.together(i, j) >= DUPLICATE_FRACTION)
                     .map(|i| (j, Restart::Duplicate(i)))
             })
             .collect()
@@ -302,24 +323,52 @@ impl KeypointUsage {
 }
 
 /// A heatmap-head row (weights, bias) that detects features like `seed` (the detector's
-/// features at poorly reconstructed places) against the average feature `mean`: the logit
-/// gap between the two is 10, so the softmax concentrates on such places. `i` and a little
-/// noise from `rng` set restarted keypoints of one call apart.
-pub fn seeded_head_row(
+/// features at a poorly reconstructed object) against the average feature `mean` and against
+/// every feature of `taken` (what the live keypoints sit on): the least-norm row whose logit
+/// at `seed` exceeds the others' by at least 10, so the softmax concentrates on such places,
+/// found by coordinate ascent on the dual of that hard-margin problem. Without `taken` it is
+/// `10 (seed - mean) / |seed - mean|^2`; a margin that cannot be met (a seed that mixes the
+/// others) is approached as far as 200 sweeps get. `i` and a little noise from `rng` set
+/// restarted keypoints of one call apart.
+pub fn separating_head_row(
     seed: &[f32],
     mean: &[f32],
+    taken: &[Vec<f32>],
     rng: &mut impl Rng,
     i: usize,
 ) -> (Vec<f32>, f32) {
-    let dir: Vec<f32> = seed.iter().zip(mean).map(|(s, m)| s - m).collect();
-    let norm2 = dir.iter().map(|v| v * v).sum::<f32>().max(1e-12);
-    let scale = 10.0 / norm2;
-    let jitter = 0.02 * (1 + i) as f32;
-    let row: Vec<f32> = dir
-        .iter()
-        .map(|v| v * scale * (1.0 + jitter * rng.random_range(-1.0f32..1.0)))
+    const GAP: f32 = 10.0;
+    let diffs: Vec<Vec<f32>> = std::iter::once(mean)
+        .chain(taken.iter().map(Vec::as_slice))
+        .map(|n| seed.iter().zip(n).map(|(s, v)| s - v).collect())
         .collect();
-    let bias = -row.iter().zip(mean).map(|(w, m)| w * m).sum::<f32>();
+    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
+    let norms: Vec<f32> = diffs.iter().map(|d| dot(d, d).max(1e-12)).collect();
+    let mut alpha = vec![0.0f32; diffs.len()];
+    let mut w = vec![0.0f32; seed.len()];
+    for _ in 0..200 {
+        let mut moved = 0.0f32;
+        for (j, d) in diffs.iter().enumerate() {
+            let next = (alpha[j] + (GAP - dot(&w, d)) / norms[j]).max(0.0);
+            let step = next - alpha[j];
+            if step != 0.0 {
+                for (wv, dv) in w.iter_mut().zip(d) {
+                    *wv += step * dv;
+                }
+                alpha[j] = next;
+                moved += step.abs();
+            }
+        }
+        if moved < 1e-6 {
+            break;
+        }
+    }
+    let jitter = 0.02 * (1 + i) as f32;
+    let row: Vec<f32> = w
+        .iter()
+        .map(|v| v * (1.0 + jitter * rng.random_range(-1.0f32..1.0)))
+        .collect();
+    let bias = -dot(&row, mean);
     (row, bias)
 }
 
@@ -594,11 +643,12 @@ impl PerceptionRun {
     }
 
     /// Restarts every dead keypoint (spread under [`DEAD_SPREAD`] over 64 probe pairs of the
-    /// validation frames) and every duplicate (a keypoint that stays within [`DUPLICATE_DISTANCE`]
-    /// of a lower-numbered one) on the object the model reconstructs worst: its row of the 1x1
-    /// heatmap head becomes a detector of the detector features found at the worst-reconstructed
-    /// cell of the probe targets that miss an object most clearly. One keypoint per call. Returns a line per restart and keeps
-    /// them in the run's record.
+    /// validation frames) and every duplicate (a keypoint within [`DUPLICATE_DISTANCE`] of a
+    /// lower-numbered one in [`DUPLICATE_FRACTION`] of the probes) on the object the model
+    /// reconstructs worst: its row of the 1x1 heatmap head becomes a detector of the features
+    /// found at the worst-reconstructed cell of the probe targets that miss an object most
+    /// clearly, told apart from what the live keypoints sit on ([`separating_head_row`]). One
+    /// keypoint per call. Returns a line per restart and keeps them in the run's record.
     ///
     /// Why: a dead keypoint's Gaussian covers no object, so the reconstruction gives it no
     /// gradient and it stays dead for good (a dead cluster in k-means); two keypoints on one
@@ -630,6 +680,8 @@ impl PerceptionRun {
         let mut seeds: Vec<Vec<f32>> = Vec::new();
         let mut seed_errors: Vec<f32> = Vec::new();
         let mut means: Vec<Vec<f32>> = Vec::new();
+        // `at_keypoints[probe][k]`: the features under keypoint `k` in that probe.
+        let mut at_keypoints: Vec<Vec<Vec<f32>>> = Vec::new();
         // Chunks hold whole (frame, next frame) pairs: `ids` comes in pairs, 32 is even.
         for chunk in ids.chunks(32) {
             // Each frame is reconstructed from a frame of another probe pair (mostly another
@@ -670,6 +722,21 @@ impl PerceptionRun {
                 .map_err(e)?
                 .to_vec3()
                 .map_err(e)?;
+            let kp: Vec<Vec<Vec<f32>>> = rec.target_keypoints.to_vec3().map_err(e)?;
+            let cell_of = |p: &[f32]| {
+                let at = |v: f32, n: usize| {
+                    (((v + 1.0) / 2.0 * (n - 1) as f32).round().max(0.0) as usize).min(n - 1)
+                };
+                at(p[1], h) * w + at(p[0], w)
+            };
+            for (img, points) in features.iter().zip(&kp) {
+                at_keypoints.push(
+                    points
+                        .iter()
+                        .map(|p| img.iter().map(|ch| ch[cell_of(p)]).collect())
+                        .collect(),
+                );
+            }
             for (img, &at) in features.iter().zip(&worst) {
                 seeds.push(img.iter().map(|ch| ch[at as usize]).collect());
                 means.push(
@@ -741,14 +808,25 @@ impl PerceptionRun {
         let mut bv: Vec<f32> = bias.as_tensor().to_vec1().map_err(e)?;
         let mut lines = Vec::new();
         for (i, &(k, why)) in restarts.iter().enumerate() {
-            let (row, b) = seeded_head_row(&seed, &mean, &mut rng, i);
+            // What the live keypoints sit on, so that the new one is told apart from them: a
+            // detector of the seed against the average alone also fires on a covered object
+            // that resembles the missed one more strongly than the missed one itself (on Ball,
+            // the chocolate ball outscored the tomato one it was seeded on, every restart).
+            let taken: Vec<Vec<f32>> = (0..usage.spread.len())
+                .filter(|&j| j != k && usage.spread[j] >= DEAD_SPREAD)
+                .map(|j| {
+                    let rows: Vec<Vec<f32>> = at_keypoints.iter().map(|p| p[j].clone()).collect();
+                    average(&rows)
+                })
+                .collect();
+            let (row, b) = separating_head_row(&seed, &mean, &taken, &mut rng, i);
             wv[k] = row;
             bv[k] = b;
             let why = match why {
                 Restart::Dead => format!("dead (spread {:.3})", usage.spread[k]),
                 Restart::Duplicate(of) => format!(
-                    "a duplicate of keypoint {of} (mean distance {:.3})",
-                    usage.distance(k, of)
+                    "a duplicate of keypoint {of} (within {DUPLICATE_DISTANCE} of it in {:.0}% of the probes)",
+                    100.0 * usage.together(k, of)
                 ),
             };
             lines.push(format!(
@@ -1236,6 +1314,7 @@ mod tests {
         assert!(usage.spread[2] < DEAD_SPREAD && usage.spread[0] > DEAD_SPREAD);
         assert!(usage.hops[1] > 10.0 * usage.hops[0], "{usage:?}");
         assert!(usage.distance(0, 3) < 0.02 && usage.distance(0, 1) > 0.5);
+        assert_eq!((usage.together(0, 3), usage.together(0, 1)), (1.0, 0.0));
         assert_eq!(
             usage.restarts(),
             vec![(2, Restart::Dead), (3, Restart::Duplicate(0))]
@@ -1249,11 +1328,39 @@ mod tests {
         let seed = [1.0f32, 0.0, 2.0, -1.0];
         let mean = [0.5f32, 0.5, 0.5, 0.5];
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let (row, bias) = seeded_head_row(&seed, &mean, &mut rng, 0);
+        let (row, bias) = separating_head_row(&seed, &mean, &[], &mut rng, 0);
         let logit = |f: &[f32]| row.iter().zip(f).map(|(w, v)| w * v).sum::<f32>() + bias;
         assert!(logit(&mean).abs() < 0.3, "{}", logit(&mean));
         let gap = logit(&seed) - logit(&mean);
         assert!((gap - 10.0).abs() < 0.3, "gap {gap}");
+    }
+
+    #[test]
+    fn a_seeded_head_row_is_told_apart_from_what_live_keypoints_sit_on() {
+        // A covered object `look_alike` lies along the seed's direction from the mean, further
+        // out: a detector of the seed against the mean alone scores it higher than the seed.
+        let mean = [0.0f32, 0.0, 0.0];
+        let seed = [1.0f32, 1.0, 0.0];
+        let look_alike = vec![2.0f32, 1.6, 0.2];
+        let other = vec![0.0f32, -1.0, 1.0];
+        let logit = |(row, bias): &(Vec<f32>, f32), f: &[f32]| {
+            row.iter().zip(f).map(|(w, v)| w * v).sum::<f32>() + bias
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let plain = separating_head_row(&seed, &mean, &[], &mut rng, 0);
+        assert!(logit(&plain, &look_alike) > logit(&plain, &seed));
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let apart = separating_head_row(
+            &seed,
+            &mean,
+            &[look_alike.clone(), other.clone()],
+            &mut rng,
+            0,
+        );
+        let s = logit(&apart, &seed);
+        for f in [&mean[..], &look_alike, &other] {
+            assert!(s - logit(&apart, f) > 9.5, "{} vs {}", s, logit(&apart, f));
+        }
     }
 
     #[test]
