@@ -529,7 +529,7 @@ pub fn load_tracks_selecting(
         HashMap::new()
     };
     let mut fresh = false;
-    let mut short = 0;
+    let mut off_count = 0;
     let mut tracks = Vec::with_capacity(entries.len());
     for ((entry, episode), key) in entries.iter().zip(&episodes).zip(&names) {
         let spread_key = format!("{key}/spread");
@@ -563,23 +563,31 @@ pub fn load_tracks_selecting(
             };
         let (kp, spread) = if drop_unused {
             let mut ids = keep_used(&kp, &spread).ids;
-            // A ball the perception misses leaves fewer keypoints with an object of their own
-            // than balls. The graph is then scored with the sharpest of the others in its place
-            // (mostly a second keypoint on another ball), so that the pairs of the missed ball
-            // count, as errors where the model gets them wrong, instead of the episode
-            // dropping out.
+            // Scored against the truth, a graph has a node per ball. A ball the perception
+            // misses leaves fewer keypoints with an object of their own than balls: the
+            // sharpest of the others stand in (mostly a second keypoint on another ball), so
+            // that the missed ball's pairs count, as errors where the model gets them wrong,
+            // instead of the episode dropping out. A keypoint on something that is no ball
+            // leaves more: the sharpest as many as there are balls are kept.
             if let EpisodeTruth::Ball(e) = episode {
-                if ids.len() < e.num_balls() {
-                    short += 1;
+                let sharpness = |a: &usize, b: &usize| {
+                    median_spread(&spread, *a).total_cmp(&median_spread(&spread, *b))
+                };
+                let balls = e.num_balls();
+                if ids.len() != balls {
+                    off_count += 1;
+                }
+                if ids.len() < balls {
                     let mut rest: Vec<usize> = (0..kp.first().map_or(0, Vec::len))
                         .filter(|k| !ids.contains(k))
                         .collect();
-                    rest.sort_by(|&a, &b| {
-                        median_spread(&spread, a).total_cmp(&median_spread(&spread, b))
-                    });
-                    ids.extend(rest.into_iter().take(e.num_balls() - ids.len()));
-                    ids.sort_unstable();
+                    rest.sort_by(sharpness);
+                    ids.extend(rest.into_iter().take(balls - ids.len()));
+                } else if ids.len() > balls {
+                    ids.sort_by(sharpness);
+                    ids.truncate(balls);
                 }
+                ids.sort_unstable();
             }
             (pick(&kp, &ids), pick(&spread, &ids))
         } else {
@@ -596,9 +604,9 @@ pub fn load_tracks_selecting(
         );
         on_episode();
     }
-    if short > 0 {
+    if off_count > 0 {
         eprintln!(
-            "{short} of {} episodes: fewer keypoints with an object of their own than balls; the sharpest others stand in for the missed balls",
+            "{off_count} of {} episodes: the keypoints with an object of their own are not one per ball; the graph takes the sharpest as many as there are balls",
             entries.len()
         );
     }
