@@ -214,3 +214,51 @@ fn keypoints_that_find_no_ball_are_dropped_for_fewer_balls() {
     assert_eq!(x["from_pixels"]["nodes"], 3);
     assert!(x["from_pixels"]["keypoint_mse_mean"].as_f64().unwrap() > 0.0);
 }
+
+/// `checkpoints/ball-multi`: a perception with 8 keypoints for videos of 3 to 8 balls beside
+/// the Ball dynamics. On a 6-ball and on a 3-ball video `vcdn infer` gives a graph of the
+/// balls, the keypoints without a ball of their own left out.
+#[test]
+fn the_multi_count_checkpoint_gives_a_graph_of_the_balls_in_view() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/ball-multi");
+    let ckpt = ckpt.to_str().unwrap();
+    for (balls, seed) in [(6usize, "64"), (3, "65")] {
+        let out = format!("b{balls}");
+        common::ok(&common::run_in(
+            dir.path(),
+            &[
+                "simulate",
+                "--episodes",
+                "1",
+                "--frames",
+                "120",
+                "--balls",
+                &balls.to_string(),
+                "--seed",
+                seed,
+                "--size",
+                "110",
+                "--out",
+                &out,
+            ],
+        ));
+        let json = format!("{out}.json");
+        common::ok(&common::run_in(
+            dir.path(),
+            &[
+                "infer",
+                "--checkpoint",
+                ckpt,
+                "--video",
+                &format!("{out}/0"),
+                "--json",
+                &json,
+            ],
+        ));
+        let graph: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join(&json)).unwrap()).unwrap();
+        let pairs = graph["pairs"].as_array().unwrap().len();
+        assert_eq!(pairs, balls * (balls - 1) / 2, "{balls} balls");
+    }
+}
