@@ -472,21 +472,27 @@ fn eval_measures_edges_parameters_rollouts_and_extrapolation() {
     ));
     assert!(out.contains("keypoint MSE 0.00000"), "{out}");
 
-    // A perception that disagrees with the dynamics on the number of keypoints.
+    // A perception with fewer keypoints than the dynamics was trained on is refused; one
+    // with more is taken, its keypoints without a ball of their own left out.
+    train_perception(dir, "two", "2");
+    let eval_with = |perception: &str| {
+        run_in(
+            dir,
+            &[
+                "eval",
+                "--checkpoint",
+                "ckpt",
+                "--data",
+                "test",
+                "--perception",
+                perception,
+            ],
+        )
+    };
+    assert_clean_failure(&eval_with("two"), "detects 2 keypoints, fewer than the 3");
     train_perception(dir, "four", "4");
-    let out = run_in(
-        dir,
-        &[
-            "eval",
-            "--checkpoint",
-            "ckpt",
-            "--data",
-            "test",
-            "--perception",
-            "four",
-        ],
-    );
-    assert_clean_failure(&out, "detects 4 keypoints");
+    let out = ok(&eval_with("four"));
+    assert!(out.contains("3 keypoints"), "{out}");
 }
 
 #[test]
