@@ -589,13 +589,17 @@ pub fn track_of(source: &Source, detections: &Detections, drop_unused: bool) -> 
     let (keypoints, spread) = if drop_unused {
         let kept = keep_used(&detections.keypoints, &detections.spread);
         if kept.ids.len() < 2 {
-            return Err(Error::invalid(format!(
-                "{}: {} of the {k} keypoints find an object of their own, a graph needs at least 2",
+            // Nothing to tell spare keypoints apart by (heatmaps that find no object at all,
+            // as an untrained perception's): the graph takes every keypoint, as without spares.
+            eprintln!(
+                "{}: {} of the {k} keypoints find an object of their own; the graph takes all {k}",
                 source.name,
                 kept.ids.len()
-            )));
+            );
+            (detections.keypoints.clone(), detections.spread.clone())
+        } else {
+            (kept.keypoints, kept.spread)
         }
-        (kept.keypoints, kept.spread)
     } else {
         (detections.keypoints.clone(), detections.spread.clone())
     };
