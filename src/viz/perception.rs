@@ -75,6 +75,31 @@ pub fn peak_normalised(prob: &Tensor, side: usize) -> Result<Tensor> {
         .map_err(tensor_err)
 }
 
+/// How strongly the heatmap of a keypoint that finds no object is drawn, against 1 for the
+/// others: such a keypoint's softmax is spread over the whole frame, so at full strength its
+/// peak-normalised map would wash the frame in its colour and hide the balls' own maps.
+pub const SPARE_HEATMAP_STRENGTH: f32 = 0.15;
+
+/// Scales the rows `[K, h, w]` of the keypoints marked in `spare` by
+/// [`SPARE_HEATMAP_STRENGTH`], leaving the others as they are.
+pub fn fade_spare_heatmaps(heat: &Tensor, spare: &[bool]) -> Result<Tensor> {
+    let k = heat.dim(0).map_err(tensor_err)?;
+    if !spare.iter().take(k).any(|&s| s) {
+        return Ok(heat.clone());
+    }
+    let scale: Vec<f32> = (0..k)
+        .map(|j| {
+            if spare.get(j).copied().unwrap_or(false) {
+                SPARE_HEATMAP_STRENGTH
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let scale = Tensor::from_vec(scale, (k, 1, 1), heat.device()).map_err(tensor_err)?;
+    heat.broadcast_mul(&scale).map_err(tensor_err)
+}
+
 /// Logs one frame's keypoints (and their trails) over the frame at `paths::KEYPOINTS`; a
 /// keypoint that lost its object in this frame (`lost[k]`, see
 /// [`crate::model::tracks::lost_keypoints`]) is drawn faint and labelled "lost", one that
@@ -265,7 +290,7 @@ pub fn log_keypoint_video(
         }
         log_keypoints(rec, &history, &lost[t], &spare, radius)?;
         if let Some(maps) = &detections.heatmaps {
-            let heat = peak_normalised(&maps[t], map.map_size)?;
+            let heat = fade_spare_heatmaps(&peak_normalised(&maps[t], map.map_size)?, &spare)?;
             let layer = image::imageops::resize(
                 &heatmap_image(&heat, map.map_size as u32)?,
                 heat_side,
@@ -289,4 +314,42 @@ pub fn log_keypoint_video(
         on_frame();
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn spare_keypoints_heatmaps_are_faded_and_lose_to_used_ones() -> Result<()> {
+        // Keypoint 0 peaks in cell 0, keypoint 1 (spare) is flat over the whole 2x2 map.
+        let heat = Tensor::from_vec(
+            vec![1.0f32, 0.1, 0.1, 0.1, 1.0, 1.0, 1.0, 1.0],
+            (2, 2, 2),
+            &Device::Cpu,
+        )
+        .map_err(tensor_err)?;
+        let faded = fade_spare_heatmaps(&heat, &[false, true])?;
+        let v: Vec<f32> = faded
+            .flatten_all()
+            .and_then(|t| t.to_vec1())
+            .map_err(tensor_err)?;
+        assert_eq!(&v[..4], &[1.0, 0.1, 0.1, 0.1]);
+        assert!(v[4..]
+            .iter()
+            .all(|&x| (x - SPARE_HEATMAP_STRENGTH).abs() < 1e-6));
+        let image = heatmap_image(&faded, 2)?;
+        // Cell 0 is keypoint 0's at full strength; the others are the spare one's, faint.
+        assert_eq!(image.get_pixel(0, 0)[3], 255);
+        assert!(image.get_pixel(1, 1)[3] <= (SPARE_HEATMAP_STRENGTH * 255.0) as u8 + 1);
+        // Without spare keypoints nothing changes.
+        let same = fade_spare_heatmaps(&heat, &[false, false])?;
+        let w: Vec<f32> = same
+            .flatten_all()
+            .and_then(|t| t.to_vec1())
+            .map_err(tensor_err)?;
+        assert_eq!(w[4], 1.0);
+        Ok(())
+    }
 }

@@ -14,9 +14,12 @@ use crate::error::{Error, Result};
 use crate::inspect::keypoints::reconstructions;
 use crate::inspect::Inspection;
 use crate::model::perception::{PixelMap, Transporter};
+use crate::model::tracks::used_keypoints;
 use crate::sim::render::render_frame;
 use crate::viz::inspection::drawn;
-use crate::viz::perception::{heatmap_image, model_image_to_rgb, peak_normalised};
+use crate::viz::perception::{
+    fade_spare_heatmaps, heatmap_image, model_image_to_rgb, peak_normalised,
+};
 
 /// What a keypoint panel shows.
 pub struct KeypointPanel<'a> {
@@ -64,11 +67,17 @@ pub fn keypoint_figure(
         let det = model.detect(&shown, true, device, &mut |_| ())?;
         let heat = det.heatmaps.as_deref().unwrap_or_default();
         let rec = reconstructions(model, &frames[panel.reference], &shown, device)?;
+        // As in recordings: keypoints that find no object in these frames are drawn faint.
+        let used = used_keypoints(&det.spread);
+        let spare: Vec<bool> = (0..model.config.num_keypoints)
+            .map(|j| !used.contains(&j))
+            .collect();
         picked
             .iter()
             .enumerate()
             .map(|(k, &t)| {
-                let heatmap = heatmap_image(&peak_normalised(&heat[k], map.map_size)?, w.max(h))?;
+                let heat = fade_spare_heatmaps(&peak_normalised(&heat[k], map.map_size)?, &spare)?;
+                let heatmap = heatmap_image(&heat, w.max(h))?;
                 Ok(KeypointColumn {
                     frame_index: t,
                     frame: frames[t].clone(),
