@@ -106,7 +106,7 @@ fn conv_blocking(isa: Isa, n_out: usize) -> (usize, usize) {
         (Isa::Avx512, _) => (8, 3),
         (_, 1..=2) => (2, 4),
         (_, 3) => (3, 3),
-        _ => (4, 2),
+        _ => (4, 3),
     }
 }
 
@@ -376,17 +376,22 @@ fn tap_conv_padded(
         .collect();
     let blocks = n_out.div_ceil(mr);
     let plane = oh * ow;
+    // Each block's biases, gathered once per call rather than once per tile (building the
+    // array was most of the per-tile call overhead).
+    let biases: Vec<[f32; 8]> = (0..blocks)
+        .map(|b| {
+            let o0 = b * mr;
+            std::array::from_fn(|m| match epilogue.bias {
+                Some(bs) if o0 + m < n_out && m < mr => bs[o0 + m],
+                _ => 0.0,
+            })
+        })
+        .collect();
     let run = |b: usize, tile: &Tile, out: OutPtr| {
         let wb = &packed[b * n_taps * mr..][..n_taps * mr];
         let o0 = b * mr;
         let valid = mr.min(n_out - o0);
-        let bias: [f32; 8] = std::array::from_fn(|m| {
-            if m < valid {
-                epilogue.bias.map_or(0.0, |bs| bs[o0 + m])
-            } else {
-                0.0
-            }
-        });
+        let bias = &biases[b];
         // SAFETY: each (block, tile) pair writes only its own outputs `o0..o0 + valid` at its
         // own chunks, so concurrent pairs write disjoint elements of `out`, which outlives
         // the calls; every read `src + offset + lane` lies inside the padded input (Padded).
@@ -396,33 +401,33 @@ fn tap_conv_padded(
             match (isa, mr) {
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx512, 8) => {
-                    x86::conv_avx512::<8, 3>(padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx512::<8, 3>(padded, wb, tile, valid, bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx512, 4) => {
-                    x86::conv_avx512::<4, 5>(padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx512::<4, 5>(padded, wb, tile, valid, bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx512, 3) => {
-                    x86::conv_avx512::<3, 6>(padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx512::<3, 6>(padded, wb, tile, valid, bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx512, _) => {
-                    x86::conv_avx512::<2, 8>(padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx512::<2, 8>(padded, wb, tile, valid, bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx2, 4) => {
-                    x86::conv_avx2::<4, 2>(padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx2::<4, 3>(padded, wb, tile, valid, bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx2, 3) => {
-                    x86::conv_avx2::<3, 3>(padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx2::<3, 3>(padded, wb, tile, valid, bias, leaky, dst, plane)
                 }
                 #[cfg(target_arch = "x86_64")]
                 (Isa::Avx2, _) => {
-                    x86::conv_avx2::<2, 4>(padded, wb, tile, valid, &bias, leaky, dst, plane)
+                    x86::conv_avx2::<2, 4>(padded, wb, tile, valid, bias, leaky, dst, plane)
                 }
-                _ => conv_scalar(padded, wb, mr, tile, valid, &bias, leaky, dst, plane),
+                _ => conv_scalar(padded, wb, mr, tile, valid, bias, leaky, dst, plane),
             }
         }
     };
@@ -731,6 +736,90 @@ mod x86 {
         }
     }
 
+    /// The tap loop of the AVX2 block of 4 outputs x 3 chunks: 12 accumulators, 3 input
+    /// vectors and a broadcast weight, all 16 ymm registers. Written in assembly because LLVM,
+    /// given the same loop in intrinsics, rotates the accumulators through spare registers
+    /// and spills one to the stack every tap (a store and a reload on an accumulator's chain:
+    /// twice the time of the 4 x 2 block). With 12 independent FMA chains instead of 8 the
+    /// loop is no longer bound by the FMA latency (4 cycles, 2 per cycle: 8 chains leave no
+    /// slack).
+    ///
+    /// # Safety
+    /// AVX2 and FMA must be available; `wb` holds `4 * offsets.len()` weights (tap-major, 4
+    /// outputs each) and every `src[v] + offsets[t] .. + 8` lies inside one allocation.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn taps_4x3_avx2(
+        src: [*const f32; 3],
+        offsets: &[usize],
+        wb: &[f32],
+    ) -> [[__m256; 3]; 4] {
+        debug_assert!(wb.len() >= 4 * offsets.len());
+        let z = _mm256_setzero_ps();
+        let (mut a00, mut a01, mut a02, mut a10, mut a11, mut a12) = (z, z, z, z, z, z);
+        let (mut a20, mut a21, mut a22, mut a30, mut a31, mut a32) = (z, z, z, z, z, z);
+        if !offsets.is_empty() {
+            // SAFETY: reads `offsets.len()` offsets and `4 * offsets.len()` weights, and the
+            // input vectors the caller guarantees; writes only the registers named.
+            std::arch::asm!(
+                "2:",
+                "mov {o}, qword ptr [{offs}]",
+                "vmovups ymm12, ymmword ptr [{s0} + 4*{o}]",
+                "vmovups ymm13, ymmword ptr [{s1} + 4*{o}]",
+                "vmovups ymm14, ymmword ptr [{s2} + 4*{o}]",
+                "vbroadcastss ymm15, dword ptr [{w}]",
+                "vfmadd231ps ymm0, ymm15, ymm12",
+                "vfmadd231ps ymm1, ymm15, ymm13",
+                "vfmadd231ps ymm2, ymm15, ymm14",
+                "vbroadcastss ymm15, dword ptr [{w} + 4]",
+                "vfmadd231ps ymm3, ymm15, ymm12",
+                "vfmadd231ps ymm4, ymm15, ymm13",
+                "vfmadd231ps ymm5, ymm15, ymm14",
+                "vbroadcastss ymm15, dword ptr [{w} + 8]",
+                "vfmadd231ps ymm6, ymm15, ymm12",
+                "vfmadd231ps ymm7, ymm15, ymm13",
+                "vfmadd231ps ymm8, ymm15, ymm14",
+                "vbroadcastss ymm15, dword ptr [{w} + 12]",
+                "vfmadd231ps ymm9, ymm15, ymm12",
+                "vfmadd231ps ymm10, ymm15, ymm13",
+                "vfmadd231ps ymm11, ymm15, ymm14",
+                "add {w}, 16",
+                "add {offs}, 8",
+                "dec {n}",
+                "jnz 2b",
+                offs = inout(reg) offsets.as_ptr() => _,
+                w = inout(reg) wb.as_ptr() => _,
+                n = inout(reg) offsets.len() => _,
+                o = out(reg) _,
+                s0 = in(reg) src[0],
+                s1 = in(reg) src[1],
+                s2 = in(reg) src[2],
+                inout("ymm0") a00,
+                inout("ymm1") a01,
+                inout("ymm2") a02,
+                inout("ymm3") a10,
+                inout("ymm4") a11,
+                inout("ymm5") a12,
+                inout("ymm6") a20,
+                inout("ymm7") a21,
+                inout("ymm8") a22,
+                inout("ymm9") a30,
+                inout("ymm10") a31,
+                inout("ymm11") a32,
+                out("ymm12") _,
+                out("ymm13") _,
+                out("ymm14") _,
+                out("ymm15") _,
+                options(nostack, readonly),
+            );
+        }
+        [
+            [a00, a01, a02],
+            [a10, a11, a12],
+            [a20, a21, a22],
+            [a30, a31, a32],
+        ]
+    }
+
     /// The lanes `0..len` of an 8-lane AVX2 vector as a load/store mask.
     #[target_feature(enable = "avx2")]
     unsafe fn lanes256(len: usize) -> __m256i {
@@ -756,16 +845,25 @@ mod x86 {
         let mut acc = [[_mm256_setzero_ps(); V]; MR];
         let base = input.data.as_ptr();
         let src: [*const f32; V] = std::array::from_fn(|v| base.add(tile.src[v]));
-        let mut w = wb.as_ptr();
-        for &off in &input.offsets {
-            let xv: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(src[v].add(off)));
-            for (m, row) in acc.iter_mut().enumerate() {
-                let wm = _mm256_broadcast_ss(&*w.add(m));
-                for v in 0..V {
-                    row[v] = _mm256_fmadd_ps(wm, xv[v], row[v]);
+        if MR == 4 && V == 3 {
+            let block = taps_4x3_avx2([src[0], src[1], src[2]], &input.offsets, wb);
+            for (m, row) in block.iter().enumerate() {
+                for (v, a) in row.iter().enumerate() {
+                    acc[m][v] = *a;
                 }
             }
-            w = w.add(MR);
+        } else {
+            let mut w = wb.as_ptr();
+            for &off in &input.offsets {
+                let xv: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(src[v].add(off)));
+                for (m, row) in acc.iter_mut().enumerate() {
+                    let wm = _mm256_broadcast_ss(&*w.add(m));
+                    for v in 0..V {
+                        row[v] = _mm256_fmadd_ps(wm, xv[v], row[v]);
+                    }
+                }
+                w = w.add(MR);
+            }
         }
         let zero = _mm256_setzero_ps();
         let s = _mm256_set1_ps(slope.unwrap_or(1.0));
