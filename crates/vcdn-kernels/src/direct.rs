@@ -33,10 +33,10 @@
 //! output channels by `V` chunks of accumulators in registers and streams over the taps: per
 //! tap, `V` loads, `MR` broadcasts of the weights and `MR·V` fused multiply-adds. AVX-512: 16
 //! lanes, `MR = 8`, `V = 3` (24 of the 32 registers; the weights are broadcast from memory
-//! inside the FMAs); AVX2: 8 lanes, `MR = 4`, `V = 2` (8 of 16: AVX2 has no broadcast
-//! operand, so the weight and the loaded vectors need registers too; at 4 x 3 the compiler
-//! spilled accumulators and the kernel ran a third slower); layers with fewer outputs trade
-//! rows for chunks (`conv_blocking`). Only the last chunk of a row is stored under a mask.
+//! inside the FMAs); AVX2: 8 lanes, `MR = 4`, `V = 3` (all 16 registers: 12 accumulators,
+//! 3 loaded vectors and one broadcast weight, since AVX2 has no broadcast operand; the tap
+//! loop is written in assembly, as LLVM spilled an accumulator every tap from the same loop
+//! in intrinsics); layers with fewer outputs trade rows for chunks (`conv_blocking`). Only the last chunk of a row is stored under a mask.
 //! `CorrAcc` holds `MR` outputs by `NT` taps of
 //! vector accumulators and streams over the chunks of a band of rows (AVX-512 4 x 5, AVX2
 //! 2 x 6), keeping the band's gradient rows in L1 while it walks the taps. A scalar path
