@@ -242,6 +242,13 @@ fn a_run_with_more_keypoints_starts_from_a_trained_one_on_pooled_datasets() {
     let record = &config["perception"];
     assert_eq!(record["architecture"]["num_keypoints"], 5);
     assert_eq!(record["init_from"]["keypoints"], 3);
+    // The fingerprint is that of the source's weights file as it was read.
+    let source = std::fs::read(dir.path().join("ck/perception.safetensors")).unwrap();
+    let expected = vcdn::model::checkpoint::fnv1a(&source, vcdn::model::checkpoint::FNV_OFFSET);
+    assert_eq!(
+        record["init_from"]["fingerprint"],
+        format!("{expected:016x}")
+    );
     assert_eq!(record["data"]["datasets"].as_array().map(Vec::len), Some(2));
     let w = weights(&dir.path().join("ck5/perception.safetensors"));
     assert_eq!(w["keypoint_predictor.model.15.bias"].len(), 5);

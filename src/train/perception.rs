@@ -22,7 +22,7 @@ use super::adam::{Adam, AdamConfig};
 use super::frames::FrameBank;
 use crate::error::{Error, Result};
 use crate::model::checkpoint::{
-    read_safetensors, safetensors_bytes, CheckpointConfig, PerceptionSection, PERCEPTION_FILE,
+    parse_safetensors, safetensors_bytes, CheckpointConfig, PerceptionSection, PERCEPTION_FILE,
 };
 use crate::model::perception::{with_batch_norm_momentum, PerceptionConfig, Transporter};
 
@@ -432,6 +432,15 @@ fn metadata(cfg: &PerceptionConfig, step: usize) -> HashMap<String, String> {
     ])
 }
 
+/// What [`PerceptionRun::init_from`] started a run from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StartedFrom {
+    /// The source's keypoint count (at most the run's).
+    pub keypoints: usize,
+    /// FNV-1a fingerprint of the source file's bytes.
+    pub fingerprint: u64,
+}
+
 /// A training run in progress.
 pub struct PerceptionRun {
     /// The run's folder: weights, optimizer state and `config.json`.
@@ -529,9 +538,11 @@ impl PerceptionRun {
     /// keypoints than this run. Its rows are copied and the rows beyond stay zero: a keypoint
     /// whose head row is zero has a flat heatmap, sits still at the centre and is restarted
     /// by `revive_dead` on the object the model reconstructs worst, i.e. one the source's
-    /// keypoints do not cover. Returns the source's keypoint count.
-    pub fn init_from(&mut self, source: &Path) -> Result<usize> {
-        let (tensors, _) = read_safetensors(source)?;
+    /// keypoints do not cover. Returns the source's keypoint count and the fingerprint of the
+    /// file as read (for the run's record).
+    pub fn init_from(&mut self, source: &Path) -> Result<StartedFrom> {
+        let bytes = std::fs::read(source).map_err(|e| Error::io(source, e))?;
+        let (tensors, _) = parse_safetensors(&bytes, source)?;
         let head = |n: &str| n == HEAD_WEIGHT || n == HEAD_BIAS;
         let mut source_keypoints = self.options.architecture.num_keypoints;
         let data = self.varmap.data().lock().expect("var map lock");
@@ -564,7 +575,13 @@ impl PerceptionRun {
             var.set(&t.to_device(var.device()).map_err(Error::from)?)
                 .map_err(|e| Error::format(source, crate::error::candle_message(&e)))?;
         }
-        Ok(source_keypoints)
+        Ok(StartedFrom {
+            keypoints: source_keypoints,
+            fingerprint: crate::model::checkpoint::fnv1a(
+                &bytes,
+                crate::model::checkpoint::FNV_OFFSET,
+            ),
+        })
     }
 
     /// Sets the learning rate from the next step on.
@@ -1391,7 +1408,7 @@ mod tests {
         let mut wider = tiny_options(2, 7);
         wider.architecture.num_keypoints = 5;
         let mut run = PerceptionRun::new(&b, wider, &dev).unwrap();
-        assert_eq!(run.init_from(&file).unwrap(), 3);
+        assert_eq!(run.init_from(&file).unwrap().keypoints, 3);
         let (w, w0) = (tensor(&run, HEAD_WEIGHT), tensor(&source, HEAD_WEIGHT));
         let row = w0.len() / 3;
         assert_eq!(&w[..3 * row], &w0[..]);

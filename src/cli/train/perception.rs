@@ -287,15 +287,15 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
             } else {
                 source.clone()
             };
-            let from = run
+            let started = run
                 .init_from(&file)
                 .with_context(|| format!("cannot start from {}", file.display()))?;
-            let bytes = std::fs::read(&file).map_err(|e| crate::Error::io(&file, e))?;
+            let from = started.keypoints;
             run.record.insert(
                 "init_from".into(),
                 serde_json::json!({
                     "weights": file.display().to_string(),
-                    "fingerprint": format!("{:016x}", crate::model::checkpoint::fnv1a(&bytes, crate::model::checkpoint::FNV_OFFSET)),
+                    "fingerprint": format!("{:016x}", started.fingerprint),
                     "keypoints": from,
                 }),
             );
