@@ -206,6 +206,16 @@ impl Conv {
 }
 
 impl Conv {
+    /// The same convolution on detached copies of its weights: no gradient flows into them
+    /// and ops on them record no graph.
+    pub fn detached(&self) -> Conv {
+        Conv {
+            weight: self.weight.detach(),
+            bias: self.bias.detach(),
+            ..self.clone()
+        }
+    }
+
     /// `leaky_relu(self.forward(x))` in one op, for inference (no backward).
     pub fn forward_leaky_inference(&self, x: &Tensor) -> Result<Tensor> {
         kernels::conv_leaky_inference(
@@ -512,6 +522,13 @@ impl Transporter {
 
     /// Precomputes every block's BatchNorm-folded convolution, for a model that will only run
     /// in evaluation mode (a loaded checkpoint); a model that trains must not be frozen.
+    ///
+    /// The folded weights and the heads are detached: the running statistics are variables
+    /// (so that training saves them), and without this every detection would build a
+    /// backward graph, hold each layer's activations until its output is dropped, and hand
+    /// the graph networks an input that "needs gradients", which sends them down candle's
+    /// differentiable path instead of the fused one (a graph from 100 detected frames took
+    /// 9-12 ms instead of 2-3 ms that way).
     pub fn freeze(&mut self) -> Result<()> {
         let blocks = self
             .feature_extractor
@@ -520,8 +537,10 @@ impl Transporter {
             .chain(self.keypoint_predictor.encoder.blocks.iter_mut())
             .chain(self.refiner_blocks.iter_mut());
         for block in blocks {
-            block.frozen = Some(block.folded()?);
+            block.frozen = Some(block.folded()?.detached());
         }
+        self.keypoint_predictor.head = self.keypoint_predictor.head.detached();
+        self.refiner_out = self.refiner_out.detached();
         Ok(())
     }
 
@@ -740,5 +759,41 @@ impl PixelMap {
             (keypoint_to_image_fraction(v as f64, self.map_size) * len as f64) as f32
         };
         [f(p[0], self.width), f(p[1], self.height)]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::DType;
+    use candle_nn::VarMap;
+
+    #[test]
+    fn a_frozen_model_detects_the_same_keypoints_without_recording_a_graph() -> Result<()> {
+        let device = Device::Cpu;
+        let vars = VarMap::new();
+        let cfg = PerceptionConfig {
+            num_keypoints: 3,
+            nf: 4,
+            inv_std: 10.0,
+            image_size: 16,
+        };
+        let model = Transporter::new(cfg, VarBuilder::from_varmap(&vars, DType::F32, &device))?;
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 16, 16), &device)?;
+        // Trainable weights: evaluation mode still records the ops for a backward pass.
+        let before = model.keypoints(&x)?;
+        assert!(before.track_op());
+        let mut frozen = model.clone();
+        frozen.freeze()?;
+        let after = frozen.keypoints(&x)?;
+        assert!(
+            !after.track_op(),
+            "a frozen model's detections need no gradients"
+        );
+        let diff = (before - &after)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 1e-5, "frozen keypoints differ by {diff}");
+        // The model it was cloned from still trains.
+        assert!(model.keypoints(&x)?.track_op());
+        Ok(())
     }
 }
