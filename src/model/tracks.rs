@@ -354,6 +354,15 @@ pub fn used_keypoints(spread: &[Vec<f32>]) -> Vec<usize> {
         .collect()
 }
 
+/// Which keypoints of a detection find no object (`!used`, see [`used_keypoints`]), one flag
+/// per keypoint, as the recordings and figures draw them faint.
+pub fn spare_keypoints(spread: &[Vec<f32>]) -> Vec<bool> {
+    let used = used_keypoints(spread);
+    (0..spread.first().map_or(0, Vec::len))
+        .map(|k| !used.contains(&k))
+        .collect()
+}
+
 /// Keypoint `k`'s median heatmap spread over the frames (infinite without frames).
 fn median_spread(spread: &[Vec<f32>], k: usize) -> f32 {
     let mut v: Vec<f32> = spread.iter().map(|f| f[k]).collect();

@@ -10,7 +10,7 @@ use crate::data::video::{Video, VideoKind};
 use crate::error::{Error, Result};
 use crate::io::encode_png;
 use crate::model::perception::{Detections, PixelMap};
-use crate::model::tracks::{lost_keypoints, used_keypoints};
+use crate::model::tracks::{lost_keypoints, spare_keypoints};
 
 fn tensor_err(e: candle_core::Error) -> Error {
     Error::invalid(format!("tensor to image: {e}"))
@@ -103,7 +103,7 @@ pub fn fade_spare_heatmaps(heat: &Tensor, spare: &[bool]) -> Result<Tensor> {
 /// Logs one frame's keypoints (and their trails) over the frame at `paths::KEYPOINTS`; a
 /// keypoint that lost its object in this frame (`lost[k]`, see
 /// [`crate::model::tracks::lost_keypoints`]) is drawn faint and labelled "lost", one that
-/// finds no object in the video (`spare[k]`, see [`used_keypoints`]) faint and labelled "no
+/// finds no object in the video (`spare[k]`, see [`spare_keypoints`]) faint and labelled "no
 /// object".
 pub fn log_keypoints(
     rec: &RecordingStream,
@@ -270,10 +270,7 @@ pub fn log_keypoint_video(
     let lost = lost_keypoints(&detections.spread);
     // Keypoints that find no object in this video (more keypoints than it has balls): drawn
     // faint and labelled, as graphs and `vcdn eval --extrapolate` leave them out.
-    let used = used_keypoints(&detections.spread);
-    let spare: Vec<bool> = (0..detections.keypoints.first().map_or(0, Vec::len))
-        .map(|k| !used.contains(&k))
-        .collect();
+    let spare = spare_keypoints(&detections.spread);
     let mut history: Vec<Vec<[f32; 2]>> = Vec::new();
     for t in 0..video.len() {
         crate::interrupt::check()?;

@@ -36,8 +36,8 @@
 //! inside the FMAs); AVX2: 8 lanes, `MR = 4`, `V = 3` (all 16 registers: 12 accumulators,
 //! 3 loaded vectors and one broadcast weight, since AVX2 has no broadcast operand; the tap
 //! loop is written in assembly, as LLVM spilled an accumulator every tap from the same loop
-//! in intrinsics); layers with fewer outputs trade rows for chunks (`conv_blocking`). Only the last chunk of a row is stored under a mask.
-//! `CorrAcc` holds `MR` outputs by `NT` taps of
+//! in intrinsics); layers with fewer outputs trade rows for chunks (`conv_blocking`). Only
+//! the last chunk of a row is stored under a mask. `CorrAcc` holds `MR` outputs by `NT` taps of
 //! vector accumulators and streams over the chunks of a band of rows (AVX-512 4 x 5, AVX2
 //! 2 x 6), keeping the band's gradient rows in L1 while it walks the taps. A scalar path
 //! computes the same sums for other CPUs and for comparison. Outputs are written without a

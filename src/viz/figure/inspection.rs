@@ -14,7 +14,7 @@ use crate::error::{Error, Result};
 use crate::inspect::keypoints::reconstructions;
 use crate::inspect::Inspection;
 use crate::model::perception::{PixelMap, Transporter};
-use crate::model::tracks::used_keypoints;
+use crate::model::tracks::spare_keypoints;
 use crate::sim::render::render_frame;
 use crate::viz::inspection::drawn;
 use crate::viz::perception::{
@@ -68,10 +68,7 @@ pub fn keypoint_figure(
         let heat = det.heatmaps.as_deref().unwrap_or_default();
         let rec = reconstructions(model, &frames[panel.reference], &shown, device)?;
         // As in recordings: keypoints that find no object in these frames are drawn faint.
-        let used = used_keypoints(&det.spread);
-        let spare: Vec<bool> = (0..model.config.num_keypoints)
-            .map(|j| !used.contains(&j))
-            .collect();
+        let spare = spare_keypoints(&det.spread);
         picked
             .iter()
             .enumerate()
