@@ -149,6 +149,70 @@ fn a_resume_keeps_its_options_and_refuses_conflicting_ones() {
         last["changed"]["keypoints"],
         serde_json::json!(["Perception", "GroundTruth"])
     );
+    assert!(last["changed"].get("data").is_none(), "same data: {last}");
+
+    // A fine-tuning stage on pooled datasets of two ball counts: the new data is recorded
+    // with the stage, the first stage's stays, and the fewest node count is what the dynamics
+    // needs of a perception.
+    ok(&run_in(
+        dir,
+        &[
+            "simulate",
+            "--episodes",
+            "4",
+            "--frames",
+            "40",
+            "--balls",
+            "4",
+            "--size",
+            "32",
+            "--seed",
+            "11",
+            "--out",
+            "data4",
+        ],
+    ));
+    ok(&dynamics(&["--data", "data4", "--steps", "8"]));
+    let cfg = config(&dir.join("ckpt/config.json"));
+    let d = &cfg["dynamics"];
+    assert_eq!(d["summary"]["steps_done"], 8);
+    assert_eq!(d["num_keypoints"], 3);
+    assert_eq!(d["node_counts"], serde_json::json!([3, 4]));
+    assert!(d["data"]["root"].as_str().unwrap().ends_with("data"));
+    let last = d["resume_commands"].as_array().unwrap().last().unwrap();
+    let [before, after] = last["changed"]["data"].as_array().unwrap().as_slice() else {
+        panic!("data change not recorded as [before, after]: {last}");
+    };
+    assert!(before["root"].as_str().unwrap().ends_with("data"));
+    let roots: Vec<&str> = after["datasets"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d["root"].as_str().unwrap())
+        .collect();
+    assert_eq!(roots.len(), 2, "{after}");
+    assert!(roots[1].ends_with("data4"), "{roots:?}");
+    // Resumed again on the same pool: nothing changed, so no data entry; how often to
+    // validate may change (a schedule, not what is learnt), recorded.
+    ok(&dynamics(&[
+        "--data",
+        "data4",
+        "--steps",
+        "9",
+        "--valid-every",
+        "50",
+    ]));
+    let cfg = config(&dir.join("ckpt/config.json"));
+    let last = cfg["dynamics"]["resume_commands"]
+        .as_array()
+        .unwrap()
+        .last()
+        .unwrap()
+        .clone();
+    assert!(last["changed"].get("data").is_none(), "{last}");
+    assert_eq!(last["changed"]["valid_every"], serde_json::json!([0, 50]));
+    let cfg = config(&dir.join("ckpt/config.json"));
+    assert_eq!(cfg["dynamics"]["training"]["valid_every"], 50);
 }
 
 #[test]

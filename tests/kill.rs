@@ -1,6 +1,6 @@
 //! Killing a run at any point leaves nothing half-written once one normal run follows:
 //! SIGTERM and SIGKILL at (seeded) random moments of `simulate`, `train perception` and
-//! `rollout --save`. SIGTERM stops cleanly (training writes its final checkpoint) and exits
+//! `rollout --save` (and SIGTERM in `train dynamics`). SIGTERM stops cleanly (training writes its final checkpoint) and exits
 //! with 143; a SIGKILL's staging is removed by the next run into the same destination.
 
 mod common;
@@ -164,6 +164,51 @@ fn killed_training_keeps_a_loadable_checkpoint() {
         assert!(staging(dir).is_empty(), "round {round}: {:?}", staging(dir));
         load("after the next run");
     }
+}
+
+#[test]
+fn sigterm_during_dynamics_validation_saves_the_steps_done() {
+    // Validating every step, the signal lands in a validation (or a save) nearly every time:
+    // the run must still write its final checkpoint, not stop with the error of the graph
+    // refinement the signal also interrupted.
+    let tmp = common::tiny_inspection_checkpoint();
+    let dir = tmp.path();
+    let args = [
+        "train",
+        "dynamics",
+        "--data",
+        "data",
+        "--out",
+        "dyn",
+        "--keypoints",
+        "ground-truth",
+        "--steps",
+        "1000000",
+        "--batch",
+        "2",
+        "--hidden",
+        "8",
+        "--rollout",
+        "2",
+        "--min-observed",
+        "10",
+        "--valid-every",
+        "1",
+        "--checkpoint-every",
+        "0",
+    ];
+    let code = kill_after(dir, &args, Duration::from_millis(2500), libc::SIGTERM);
+    assert_eq!(code, Some(143), "train dynamics after SIGTERM");
+    assert!(staging(dir).is_empty(), "SIGTERM left {:?}", staging(dir));
+    let cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("dyn/config.json")).unwrap()).unwrap();
+    let summary = &cfg["dynamics"]["summary"];
+    assert_eq!(summary["interrupted"], true, "{summary}");
+    assert!(summary["steps_done"].as_u64().unwrap() > 0, "{summary}");
+    let ck = vcdn::model::checkpoint::Checkpoint::Folder(dir.join("dyn"));
+    let full = vcdn::model::discovery::Variant::Full;
+    vcdn::model::discovery::load_causal(&ck, full, &candle_core::Device::Cpu)
+        .unwrap_or_else(|e| panic!("the checkpoint does not load after SIGTERM: {e}"));
 }
 
 #[test]

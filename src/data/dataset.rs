@@ -47,6 +47,25 @@ impl Dataset {
         })
     }
 
+    /// What a checkpoint records of several pooled datasets: one dataset as
+    /// [`Dataset::describe`] gives it, several as `{"frames_per_episode", "datasets": [...]}`.
+    pub fn describe_all(
+        datasets: &[Dataset],
+        frames_per_episode: Option<usize>,
+    ) -> serde_json::Value {
+        let described: Vec<serde_json::Value> = datasets
+            .iter()
+            .map(|d| d.describe(frames_per_episode))
+            .collect();
+        match <[_; 1]>::try_from(described) {
+            Ok([one]) => one,
+            Err(many) => serde_json::json!({
+                "frames_per_episode": frames_per_episode,
+                "datasets": many,
+            }),
+        }
+    }
+
     /// Opens `root`: with `train/` (and optionally `valid/`) subfolders, those; otherwise every
     /// episode in `root` counts as training data.
     pub fn open(root: &Path) -> Result<Self> {

@@ -97,7 +97,8 @@ impl Models {
     }
 
     /// Whether the perception has keypoints to spare: more than the graphs the dynamics was
-    /// trained on have nodes (a perception made for videos of up to that many balls). Those
+    /// trained on have nodes (the fewest, when it was trained on several ball counts: a
+    /// perception made for videos of up to that many balls). Those
     /// that find no object in a video are then left out of its graph ([`track_of`]).
     pub fn spare_keypoints(&self) -> bool {
         self.causal

@@ -582,23 +582,44 @@ impl DynamicsRun {
             let done = self.adam.step == o.steps;
             let every = |n: usize| n > 0 && self.adam.step.is_multiple_of(n);
             if (every(o.valid_every) || done) && !valid_usable.is_empty() {
-                let nll = self.validation_nll(&valid_usable, device)?;
-                let acc = self.validation_accuracy(valid, device)?;
+                let measured = (|| {
+                    let nll = self.validation_nll(&valid_usable, device)?;
+                    Ok((nll, self.validation_accuracy(valid, device)?))
+                })();
+                let Some((nll, acc)) = unless_interrupted(measured)? else {
+                    summary.interrupted = true;
+                    break;
+                };
                 summary.last_valid_nll = Some(nll);
                 summary.last_valid_edge_accuracy = acc;
                 observer.on_validation(self.adam.step, nll, acc);
                 clock.restart();
             }
             if every(o.checkpoint_every) || since_save.elapsed().as_secs() > 600 {
-                self.name_relations(train, device)?;
+                if unless_interrupted(self.name_relations(train, device))?.is_none() {
+                    summary.interrupted = true;
+                    break;
+                }
                 self.save(&summary)?;
                 since_save = Instant::now();
                 clock.restart();
             }
         }
-        self.record
-            .insert("num_keypoints".into(), usable[0].num_nodes().into());
-        let agreement = self.name_relations(train, device)?;
+        // Trained on several ball counts, the fewest is what matters downstream: a perception
+        // with more keypoints than that has keypoints to spare in some videos.
+        let mut counts: Vec<usize> = groups.keys().copied().collect();
+        counts.sort_unstable();
+        self.record.insert("num_keypoints".into(), counts[0].into());
+        if counts.len() > 1 {
+            self.record.insert("node_counts".into(), counts.into());
+        }
+        // Stopped by a signal, the run saves at once: naming the relations refines graphs
+        // and would stop at the same signal (the naming of the last checkpoint stays).
+        let agreement = match summary.interrupted {
+            true => None,
+            false => unless_interrupted(self.name_relations(train, device))?.flatten(),
+        };
+        summary.interrupted |= crate::interrupt::interrupted();
         if let Some(a) = agreement {
             self.record
                 .insert("naming_agreement_on_training_data".into(), a.into());
@@ -650,6 +671,15 @@ impl DynamicsRun {
             }
             None => name_and_calibrate(&samples, self.options.architecture.prior.len()).1,
         }))
+    }
+}
+
+/// `None` where a signal stopped the work (the run then saves what it has and stops, instead
+/// of losing the steps since its last checkpoint); other errors pass.
+fn unless_interrupted<T>(r: Result<T>) -> Result<Option<T>> {
+    match r {
+        Err(Error::Interrupted(_)) => Ok(None),
+        r => r.map(Some),
     }
 }
 

@@ -28,9 +28,12 @@ use crate::viz::{self, paths, recording::Recording};
 /// the record.
 #[derive(Debug, Args)]
 pub struct TrainDynamicsArgs {
-    /// Dataset folder with ground truth and frames.
-    #[arg(long)]
-    pub data: PathBuf,
+    /// Dataset folder with ground truth and frames. Repeatable: the datasets' training
+    /// episodes are pooled, and so are their validation episodes (e.g. one dataset per number
+    /// of balls; each step draws its batch from the episodes of one ball count). On --resume
+    /// the datasets may change (a fine-tuning stage); the change is recorded.
+    #[arg(long, required = true)]
+    pub data: Vec<PathBuf>,
     /// Checkpoint folder to write (and to resume from with --resume).
     #[arg(long)]
     pub out: PathBuf,
@@ -134,11 +137,11 @@ pub struct TrainDynamicsArgs {
     /// detected keypoints after one on true positions). Kept on --resume once set.
     #[arg(long)]
     pub freeze_dynamics: bool,
-    /// Validate every this many steps [default: 200].
+    /// Validate every this many steps [default: 200; may change on --resume, recorded].
     #[arg(long, value_parser = ranges::count(0, 10_000_000))]
     pub valid_every: Option<usize>,
     /// Checkpoint every this many steps (and every 10 minutes, at the end and on a signal)
-    /// [default: 500].
+    /// [default: 500; may change on --resume, recorded].
     #[arg(long, value_parser = ranges::count(0, 10_000_000))]
     pub checkpoint_every: Option<usize>,
     /// Continue the run saved in --out with its recorded options.
@@ -209,9 +212,14 @@ impl DynamicsObserver for Observer {
 /// Runs `vcdn train dynamics`.
 pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
-    let dataset = Dataset::open(&args.data)?;
+    let datasets: Vec<Dataset> = args
+        .data
+        .iter()
+        .map(|d| Dataset::open(d))
+        .collect::<crate::Result<_>>()?;
+    let data = Dataset::describe_all(&datasets, None);
     let (mut run, from) = if args.resume {
-        resume(&args, &device)?
+        resume(&args, &data, &device)?
     } else {
         if args.out.join(args.variant.file()).exists() {
             bail!(
@@ -252,7 +260,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
         let mut run = DynamicsRun::new(&args.out, options, &device)?;
         run.record
             .insert("command".into(), recorded_command().into());
-        run.record.insert("data".into(), dataset.describe(None));
+        run.record.insert("data".into(), data);
         (run, from)
     };
     let perception = perception_source(
@@ -268,10 +276,26 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
         }
         .into(),
     );
-    let (train_entries, valid_entries) = dataset.split();
-    let cache = dataset.root.join(".vcdn-cache");
-    let train = tracks_with_progress(&train_entries, perception.as_ref(), false, &cache, &device)?;
-    let valid = tracks_with_progress(&valid_entries, perception.as_ref(), false, &cache, &device)?;
+    let (mut train, mut valid) = (Vec::new(), Vec::new());
+    for dataset in &datasets {
+        let (train_entries, valid_entries) = dataset.split();
+        let cache = dataset.root.join(".vcdn-cache");
+        let p = perception.as_ref();
+        train.extend(tracks_with_progress(
+            &train_entries,
+            p,
+            false,
+            &cache,
+            &device,
+        )?);
+        valid.extend(tracks_with_progress(
+            &valid_entries,
+            p,
+            false,
+            &cache,
+            &device,
+        )?);
+    }
     match mean_keypoint_mse(&train) {
         Some(mse) => eprintln!(
             "{} training and {} validation tracks (keypoint MSE against the balls {mse:.4})",
@@ -330,6 +354,21 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
         args.out.display()
     );
     Ok(())
+}
+
+/// What identifies a recorded dataset: its folders and manifests, not its episode counts'
+/// formatting or the order of the keys.
+fn data_key(data: &serde_json::Value) -> Vec<(String, String)> {
+    let one = |d: &serde_json::Value| {
+        (
+            d["root"].as_str().unwrap_or_default().to_string(),
+            d["manifest"].to_string(),
+        )
+    };
+    match data.get("datasets").and_then(|d| d.as_array()) {
+        Some(many) => many.iter().map(one).collect(),
+        None => vec![one(data)],
+    }
 }
 
 fn mean_keypoint_mse(tracks: &[Track]) -> Option<f64> {
@@ -413,6 +452,7 @@ fn recorded_keypoints(run: &DynamicsRun) -> KeypointsFrom {
 /// them (and the change recorded), refused where they conflict; and its keypoint source.
 fn resume(
     args: &TrainDynamicsArgs,
+    data: &serde_json::Value,
     device: &Device,
 ) -> anyhow::Result<(DynamicsRun, KeypointsFrom)> {
     let mut run = DynamicsRun::resume(&args.out, args.variant, device)
@@ -462,13 +502,20 @@ fn resume(
         args.supervise_types,
         o.supervise_types_weight,
     )?;
-    agree("--valid-every", args.valid_every, o.valid_every)?;
-    agree(
-        "--checkpoint-every",
-        args.checkpoint_every,
-        o.checkpoint_every,
-    )?;
     let mut changed = serde_json::Map::new();
+    // How often to validate and save schedules the run without changing what it learns: a
+    // stage may change them (validation on more, larger graphs costs more), recorded.
+    if let Some(v) = args.valid_every.filter(|v| *v != o.valid_every) {
+        run.options.valid_every = v;
+        changed.insert("valid_every".into(), serde_json::json!([o.valid_every, v]));
+    }
+    if let Some(v) = args.checkpoint_every.filter(|v| *v != o.checkpoint_every) {
+        run.options.checkpoint_every = v;
+        changed.insert(
+            "checkpoint_every".into(),
+            serde_json::json!([o.checkpoint_every, v]),
+        );
+    }
     if let Some(steps) = args.steps {
         run.set_steps(steps)?;
         changed.insert("steps".into(), serde_json::json!([o.steps, steps]));
@@ -481,6 +528,21 @@ fn resume(
         changed.insert(
             "keypoints".into(),
             serde_json::json!([format!("{recorded:?}"), format!("{from:?}")]),
+        );
+    }
+    // New data starts a fine-tuning stage too (say, on more ball counts): the datasets of
+    // the stage are recorded, the original "data" stays the first stage's.
+    let data_now = run
+        .record
+        .get("resume_commands")
+        .and_then(|r| r.as_array())
+        .and_then(|r| r.iter().rev().find_map(|c| c["changed"].get("data")))
+        .map(|d| d[1].clone())
+        .or_else(|| run.record.get("data").cloned());
+    if data_now.as_ref().map(data_key) != Some(data_key(data)) {
+        changed.insert(
+            "data".into(),
+            serde_json::json!([data_now.unwrap_or(serde_json::Value::Null), data]),
         );
     }
     if args.targets_from_truth && !o.targets_from_truth {

@@ -267,19 +267,9 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         let mut run = PerceptionRun::new(&args.out, options, &device)?;
         run.record
             .insert("command".into(), recorded_command().into());
-        let described: Vec<serde_json::Value> = datasets
-            .iter()
-            .map(|d| d.describe(args.frames_per_episode))
-            .collect();
         run.record.insert(
             "data".into(),
-            match <[_; 1]>::try_from(described) {
-                Ok([one]) => one,
-                Err(many) => serde_json::json!({
-                    "frames_per_episode": args.frames_per_episode,
-                    "datasets": many,
-                }),
-            },
+            Dataset::describe_all(&datasets, args.frames_per_episode),
         );
         if let Some(source) = &args.init_from {
             let file = if source.is_dir() {
