@@ -113,6 +113,43 @@ fn a_resume_keeps_its_options_and_refuses_conflicting_ones() {
     assert_eq!(last["at_step"], 6);
     assert_eq!(last["changed"]["lr"], serde_json::json!([0.002, 0.0005]));
     assert_eq!(last["changed"]["steps"], serde_json::json!([6, 8]));
+    assert!(last["changed"].get("data").is_none(), "same data: {last}");
+    // More data for a stage (here videos of four balls) is recorded with it.
+    ok(&run_in(
+        dir,
+        &[
+            "simulate",
+            "--episodes",
+            "4",
+            "--frames",
+            "40",
+            "--balls",
+            "4",
+            "--size",
+            "32",
+            "--seed",
+            "11",
+            "--out",
+            "data4",
+        ],
+    ));
+    ok(&train_perception(
+        dir,
+        &["--resume", "--steps", "9", "--data", "data4"],
+    ));
+    let cfg = config(&dir.join("kp/config.json"));
+    let last = cfg["perception"]["resume_commands"]
+        .as_array()
+        .unwrap()
+        .last()
+        .unwrap()
+        .clone();
+    let after = &last["changed"]["data"][1]["datasets"];
+    assert_eq!(after.as_array().map(Vec::len), Some(2), "{last}");
+    assert!(
+        after[1]["root"].as_str().unwrap().ends_with("data4"),
+        "{last}"
+    );
 
     // The dynamics: the architecture is the run's; the keypoint source may change (a
     // fine-tuning stage), recorded.
@@ -154,24 +191,6 @@ fn a_resume_keeps_its_options_and_refuses_conflicting_ones() {
     // A fine-tuning stage on pooled datasets of two ball counts: the new data is recorded
     // with the stage, the first stage's stays, and the fewest node count is what the dynamics
     // needs of a perception.
-    ok(&run_in(
-        dir,
-        &[
-            "simulate",
-            "--episodes",
-            "4",
-            "--frames",
-            "40",
-            "--balls",
-            "4",
-            "--size",
-            "32",
-            "--seed",
-            "11",
-            "--out",
-            "data4",
-        ],
-    ));
     ok(&dynamics(&["--data", "data4", "--steps", "8"]));
     let cfg = config(&dir.join("ckpt/config.json"));
     let d = &cfg["dynamics"];

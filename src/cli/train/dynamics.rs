@@ -356,21 +356,6 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// What identifies a recorded dataset: its folders and manifests, not its episode counts'
-/// formatting or the order of the keys.
-fn data_key(data: &serde_json::Value) -> Vec<(String, String)> {
-    let one = |d: &serde_json::Value| {
-        (
-            d["root"].as_str().unwrap_or_default().to_string(),
-            d["manifest"].to_string(),
-        )
-    };
-    match data.get("datasets").and_then(|d| d.as_array()) {
-        Some(many) => many.iter().map(one).collect(),
-        None => vec![one(data)],
-    }
-}
-
 fn mean_keypoint_mse(tracks: &[Track]) -> Option<f64> {
     let v: Vec<f64> = tracks
         .iter()
@@ -532,18 +517,8 @@ fn resume(
     }
     // New data starts a fine-tuning stage too (say, on more ball counts): the datasets of
     // the stage are recorded, the original "data" stays the first stage's.
-    let data_now = run
-        .record
-        .get("resume_commands")
-        .and_then(|r| r.as_array())
-        .and_then(|r| r.iter().rev().find_map(|c| c["changed"].get("data")))
-        .map(|d| d[1].clone())
-        .or_else(|| run.record.get("data").cloned());
-    if data_now.as_ref().map(data_key) != Some(data_key(data)) {
-        changed.insert(
-            "data".into(),
-            serde_json::json!([data_now.unwrap_or(serde_json::Value::Null), data]),
-        );
+    if let Some(change) = super::data_change(&run.record, data) {
+        changed.insert("data".into(), change);
     }
     if args.targets_from_truth && !o.targets_from_truth {
         run.options.targets_from_truth = true;

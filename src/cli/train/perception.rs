@@ -222,7 +222,7 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         .map(|d| Dataset::open(d))
         .collect::<crate::Result<_>>()?;
     let (mut run, frames_per_episode) = if args.resume {
-        resume(&args, &device)?
+        resume(&args, &datasets, &device)?
     } else {
         if args
             .out
@@ -366,6 +366,7 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
 /// episode it was trained with.
 fn resume(
     args: &TrainPerceptionArgs,
+    datasets: &[Dataset],
     device: &Device,
 ) -> anyhow::Result<(PerceptionRun, Option<usize>)> {
     let mut run = PerceptionRun::resume(&args.out, device)
@@ -429,6 +430,12 @@ fn resume(
     if let Some(w) = args.appearance.filter(|w| *w != o.appearance) {
         run.options.appearance = w;
         changed.insert("appearance".into(), serde_json::json!([o.appearance, w]));
+    }
+    // New data (say, more ball counts for a perception with more keypoints) is recorded with
+    // the stage; the original "data" stays the first stage's.
+    let data = Dataset::describe_all(datasets, frames_per_episode);
+    if let Some(change) = super::data_change(&run.record, &data) {
+        changed.insert("data".into(), change);
     }
     run.options
         .validate()
