@@ -489,3 +489,32 @@ pub fn dynamics_section_mut(
         .and_then(|v| v.as_object_mut())
         .context("the checkpoint's config.json has no dynamics section")
 }
+
+/// The data change a resumed stage records, `[before, after]`, or `None` when its datasets
+/// are the ones the run last trained on (the first stage's `data`, or the latest change).
+/// Datasets are compared by folder and manifest, not by how their description is formatted.
+pub fn resumed_data_change(
+    record: &serde_json::Map<String, serde_json::Value>,
+    data: &serde_json::Value,
+) -> Option<serde_json::Value> {
+    let key = |data: &serde_json::Value| -> Vec<(String, String)> {
+        let one = |d: &serde_json::Value| {
+            (
+                d["root"].as_str().unwrap_or_default().to_string(),
+                d["manifest"].to_string(),
+            )
+        };
+        match data.get("datasets").and_then(|d| d.as_array()) {
+            Some(many) => many.iter().map(one).collect(),
+            None => vec![one(data)],
+        }
+    };
+    let now = record
+        .get("resume_commands")
+        .and_then(|r| r.as_array())
+        .and_then(|r| r.iter().rev().find_map(|c| c["changed"].get("data")))
+        .map(|d| d[1].clone())
+        .or_else(|| record.get("data").cloned());
+    (now.as_ref().map(key) != Some(key(data)))
+        .then(|| serde_json::json!([now.unwrap_or(serde_json::Value::Null), data]))
+}

@@ -10,7 +10,7 @@ use indicatif::ProgressBar;
 
 use super::super::common::{
     agree, agree_optional, perception_source, progress, ranges, recorded_command,
-    tracks_with_progress, KeypointsFrom, RecordingArgs,
+    resumed_data_change, tracks_with_progress, KeypointsFrom, RecordingArgs,
 };
 use crate::data::dataset::Dataset;
 use crate::model::checkpoint::Checkpoint;
@@ -517,7 +517,7 @@ fn resume(
     }
     // New data starts a fine-tuning stage too (say, on more ball counts): the datasets of
     // the stage are recorded, the original "data" stays the first stage's.
-    if let Some(change) = super::data_change(&run.record, data) {
+    if let Some(change) = resumed_data_change(&run.record, data) {
         changed.insert("data".into(), change);
     }
     if args.targets_from_truth && !o.targets_from_truth {

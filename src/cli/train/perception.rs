@@ -8,7 +8,7 @@ use clap::Args;
 use indicatif::ProgressBar;
 
 use super::super::common::{
-    agree, agree_optional, progress, ranges, recorded_command, RecordingArgs,
+    agree, agree_optional, progress, ranges, recorded_command, resumed_data_change, RecordingArgs,
 };
 use crate::data::dataset::Dataset;
 use crate::model::perception::{
@@ -434,7 +434,7 @@ fn resume(
     // New data (say, more ball counts for a perception with more keypoints) is recorded with
     // the stage; the original "data" stays the first stage's.
     let data = Dataset::describe_all(datasets, frames_per_episode);
-    if let Some(change) = super::data_change(&run.record, &data) {
+    if let Some(change) = resumed_data_change(&run.record, &data) {
         changed.insert("data".into(), change);
     }
     run.options
