@@ -64,6 +64,16 @@ pub fn progress(len: u64, what: &str) -> ProgressBar {
     bar
 }
 
+/// The progress bar of a training run at step `done` of `total`: a resumed run's bar starts
+/// at its step, so that the ETA is the rate of this run's steps (the bar counting the resumed
+/// steps as done in no time had every ETA of a resumed run at zero).
+pub fn training_progress(total: usize, done: usize) -> ProgressBar {
+    let bar = progress(total as u64, "training");
+    bar.set_position(done as u64);
+    bar.reset_eta();
+    bar
+}
+
 /// `--checkpoint PATH`, or the shipped Ball checkpoint built into the binary.
 pub fn checkpoint_or_shipped(path: Option<&Path>) -> anyhow::Result<Checkpoint> {
     Ok(Checkpoint::or_shipped(path)?)

@@ -9,8 +9,8 @@ use clap::Args;
 use indicatif::ProgressBar;
 
 use super::super::common::{
-    agree, agree_optional, perception_source, progress, ranges, recorded_command,
-    resumed_data_change, tracks_with_progress, KeypointsFrom, RecordingArgs,
+    agree, agree_optional, perception_source, ranges, recorded_command, resumed_data_change,
+    tracks_with_progress, training_progress, KeypointsFrom, RecordingArgs,
 };
 use crate::data::dataset::Dataset;
 use crate::model::checkpoint::Checkpoint;
@@ -317,7 +317,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
         None => None,
     };
     let mut observer = Observer {
-        bar: progress(run.options.steps as u64, "training"),
+        bar: training_progress(run.options.steps, run.adam.step),
         rec,
         error: None,
     };

@@ -8,7 +8,8 @@ use clap::Args;
 use indicatif::ProgressBar;
 
 use super::super::common::{
-    agree, agree_optional, progress, ranges, recorded_command, resumed_data_change, RecordingArgs,
+    agree, agree_optional, ranges, recorded_command, resumed_data_change, training_progress,
+    RecordingArgs,
 };
 use crate::data::dataset::Dataset;
 use crate::model::perception::{
@@ -335,7 +336,7 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         None => None,
     };
     let mut observer = Observer {
-        bar: progress(run.options.steps as u64, "training"),
+        bar: training_progress(run.options.steps, run.adam.step),
         rec,
         sample,
         error: None,
