@@ -11,6 +11,16 @@ fn config(path: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
 }
 
+/// The latest entry of a section's `resume_commands`.
+fn last_resume(cfg: &serde_json::Value, section: &str) -> serde_json::Value {
+    cfg[section]["resume_commands"]
+        .as_array()
+        .unwrap()
+        .last()
+        .unwrap()
+        .clone()
+}
+
 fn train_perception(dir: &Path, extra: &[&str]) -> std::process::Output {
     let mut args = vec![
         "train",
@@ -108,8 +118,7 @@ fn a_resume_keeps_its_options_and_refuses_conflicting_ones() {
     ));
     let cfg = config(&dir.join("kp/config.json"));
     assert_eq!(cfg["perception"]["training"]["lr"], 0.0005);
-    let resumed = cfg["perception"]["resume_commands"].as_array().unwrap();
-    let last = resumed.last().unwrap();
+    let last = last_resume(&cfg, "perception");
     assert_eq!(last["at_step"], 6);
     assert_eq!(last["changed"]["lr"], serde_json::json!([0.002, 0.0005]));
     assert_eq!(last["changed"]["steps"], serde_json::json!([6, 8]));
@@ -138,12 +147,7 @@ fn a_resume_keeps_its_options_and_refuses_conflicting_ones() {
         &["--resume", "--steps", "9", "--data", "data4"],
     ));
     let cfg = config(&dir.join("kp/config.json"));
-    let last = cfg["perception"]["resume_commands"]
-        .as_array()
-        .unwrap()
-        .last()
-        .unwrap()
-        .clone();
+    let last = last_resume(&cfg, "perception");
     let after = &last["changed"]["data"][1]["datasets"];
     assert_eq!(after.as_array().map(Vec::len), Some(2), "{last}");
     assert!(
@@ -176,12 +180,7 @@ fn a_resume_keeps_its_options_and_refuses_conflicting_ones() {
     let cfg = config(&dir.join("ckpt/config.json"));
     assert_eq!(cfg["dynamics"]["summary"]["steps_done"], 6);
     assert_eq!(cfg["dynamics"]["keypoints"], "ground truth");
-    let last = cfg["dynamics"]["resume_commands"]
-        .as_array()
-        .unwrap()
-        .last()
-        .unwrap()
-        .clone();
+    let last = last_resume(&cfg, "dynamics");
     assert_eq!(
         last["changed"]["keypoints"],
         serde_json::json!(["Perception", "GroundTruth"])
@@ -198,7 +197,7 @@ fn a_resume_keeps_its_options_and_refuses_conflicting_ones() {
     assert_eq!(d["num_keypoints"], 3);
     assert_eq!(d["node_counts"], serde_json::json!([3, 4]));
     assert!(d["data"]["root"].as_str().unwrap().ends_with("data"));
-    let last = d["resume_commands"].as_array().unwrap().last().unwrap();
+    let last = last_resume(&cfg, "dynamics");
     let [before, after] = last["changed"]["data"].as_array().unwrap().as_slice() else {
         panic!("data change not recorded as [before, after]: {last}");
     };
@@ -222,15 +221,9 @@ fn a_resume_keeps_its_options_and_refuses_conflicting_ones() {
         "50",
     ]));
     let cfg = config(&dir.join("ckpt/config.json"));
-    let last = cfg["dynamics"]["resume_commands"]
-        .as_array()
-        .unwrap()
-        .last()
-        .unwrap()
-        .clone();
+    let last = last_resume(&cfg, "dynamics");
     assert!(last["changed"].get("data").is_none(), "{last}");
     assert_eq!(last["changed"]["valid_every"], serde_json::json!([0, 50]));
-    let cfg = config(&dir.join("ckpt/config.json"));
     assert_eq!(cfg["dynamics"]["training"]["valid_every"], 50);
 }
 

@@ -1,7 +1,8 @@
 //! Killing a run at any point leaves nothing half-written once one normal run follows:
 //! SIGTERM and SIGKILL at (seeded) random moments of `simulate`, `train perception` and
-//! `rollout --save` (and SIGTERM in `train dynamics`). SIGTERM stops cleanly (training writes its final checkpoint) and exits
-//! with 143; a SIGKILL's staging is removed by the next run into the same destination.
+//! `rollout --save` (and SIGTERM in `train dynamics`). SIGTERM stops cleanly (training writes
+//! its final checkpoint) and exits with 143; a SIGKILL's staging is removed by the next run
+//! into the same destination.
 
 mod common;
 
@@ -173,7 +174,7 @@ fn sigterm_during_dynamics_validation_saves_the_steps_done() {
     // refinement the signal also interrupted.
     let tmp = common::tiny_inspection_checkpoint();
     let dir = tmp.path();
-    let args = [
+    let mut args = vec![
         "train",
         "dynamics",
         "--data",
@@ -184,19 +185,12 @@ fn sigterm_during_dynamics_validation_saves_the_steps_done() {
         "ground-truth",
         "--steps",
         "1000000",
-        "--batch",
-        "2",
-        "--hidden",
-        "8",
-        "--rollout",
-        "2",
-        "--min-observed",
-        "10",
         "--valid-every",
         "1",
         "--checkpoint-every",
         "0",
     ];
+    args.extend_from_slice(&common::TINY_DYNAMICS);
     let code = kill_after(dir, &args, Duration::from_millis(2500), libc::SIGTERM);
     assert_eq!(code, Some(143), "train dynamics after SIGTERM");
     assert!(staging(dir).is_empty(), "SIGTERM left {:?}", staging(dir));

@@ -356,6 +356,18 @@ pub fn copy_tree(from: &Path, to: &Path) {
     }
 }
 
+/// The sizes of the tiny fixture's dynamics (`train dynamics` options).
+pub const TINY_DYNAMICS: [&str; 8] = [
+    "--batch",
+    "2",
+    "--hidden",
+    "8",
+    "--rollout",
+    "2",
+    "--min-observed",
+    "10",
+];
+
 /// Simulates the tiny dataset and trains the tiny checkpoint into `dir`.
 fn build_tiny_fixture(dir: &Path) {
     ok(&run_in(
@@ -402,33 +414,19 @@ fn build_tiny_fixture(dir: &Path) {
         ],
     ));
     for variant in ["full", "baseline"] {
-        ok(&run_in(
-            dir,
-            &[
-                "train",
-                "dynamics",
-                "--data",
-                "data",
-                "--out",
-                "ckpt",
-                "--steps",
-                "3",
-                "--batch",
-                "2",
-                "--hidden",
-                "8",
-                "--rollout",
-                "2",
-                "--min-observed",
-                "10",
-                "--valid-every",
-                "0",
-                "--checkpoint-every",
-                "0",
-                "--variant",
-                variant,
-            ],
-        ));
+        let mut args = vec![
+            "train", "dynamics", "--data", "data", "--out", "ckpt", "--steps", "3",
+        ];
+        args.extend_from_slice(&TINY_DYNAMICS);
+        args.extend_from_slice(&[
+            "--valid-every",
+            "0",
+            "--checkpoint-every",
+            "0",
+            "--variant",
+            variant,
+        ]);
+        ok(&run_in(dir, &args));
     }
     // The keypoint cache belongs to the run that filled it; copies start without one.
     let _ = std::fs::remove_dir_all(dir.join("data/.vcdn-cache"));

@@ -280,21 +280,11 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
     for dataset in &datasets {
         let (train_entries, valid_entries) = dataset.split();
         let cache = dataset.root.join(".vcdn-cache");
-        let p = perception.as_ref();
-        train.extend(tracks_with_progress(
-            &train_entries,
-            p,
-            false,
-            &cache,
-            &device,
-        )?);
-        valid.extend(tracks_with_progress(
-            &valid_entries,
-            p,
-            false,
-            &cache,
-            &device,
-        )?);
+        let tracks = |entries: &[_]| {
+            tracks_with_progress(entries, perception.as_ref(), false, &cache, &device)
+        };
+        train.extend(tracks(&train_entries)?);
+        valid.extend(tracks(&valid_entries)?);
     }
     match mean_keypoint_mse(&train) {
         Some(mse) => eprintln!(
