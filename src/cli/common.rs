@@ -528,3 +528,33 @@ pub fn resumed_data_change(
     (now.as_ref().map(key) != Some(key(data)))
         .then(|| serde_json::json!([now.unwrap_or(serde_json::Value::Null), data]))
 }
+
+/// Records a resumed stage in the run's `config.json` record (`resume_commands`: the step it
+/// starts at, its command and what it changed), after checking that the stage has steps left:
+/// every command that shaped the weights stays on record.
+pub fn record_resumed_stage(
+    record: &mut serde_json::Map<String, serde_json::Value>,
+    out: &Path,
+    step: usize,
+    total: usize,
+    changed: serde_json::Map<String, serde_json::Value>,
+) -> anyhow::Result<()> {
+    if step >= total {
+        return Err(crate::Error::usage(format!(
+            "the run in {} is complete at step {step} of {total}: pass --steps with a larger total to continue it",
+            out.display(),
+        ))
+        .into());
+    }
+    let resumed = record
+        .entry("resume_commands")
+        .or_insert_with(|| serde_json::json!([]));
+    if let Some(list) = resumed.as_array_mut() {
+        list.push(serde_json::json!({
+            "at_step": step,
+            "command": recorded_command(),
+            "changed": changed,
+        }));
+    }
+    Ok(())
+}

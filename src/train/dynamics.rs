@@ -247,23 +247,13 @@ impl DynamicsRun {
         run.relation_names = section.relation_names;
         run.param_calibration = section.param_calibration;
         run.record = section.record;
-        run.train_secs = run
-            .record
-            .get("summary")
-            .and_then(|s| s.get("train_secs"))
-            .and_then(|v| v.as_f64())
-            .unwrap_or(0.0);
+        run.train_secs = super::resume::recorded_train_secs(&run.record);
         Ok(run)
     }
 
     /// Sets the planned total of a resumed run; it must lie beyond the current step.
     pub fn set_steps(&mut self, steps: usize) -> Result<()> {
-        if steps <= self.adam.step {
-            return Err(Error::usage(format!(
-                "--steps {steps} is not beyond the run's current step {}: give a total above it",
-                self.adam.step
-            )));
-        }
+        super::resume::check_steps_beyond(steps, self.adam.step)?;
         self.options.steps = steps;
         Ok(())
     }

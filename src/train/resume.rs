@@ -14,6 +14,25 @@ use super::adam::Adam;
 use crate::error::{Error, Result};
 use crate::model::checkpoint::read_safetensors;
 
+/// The seconds of training a run's record says were spent so far (0 for a fresh record).
+pub fn recorded_train_secs(record: &serde_json::Map<String, serde_json::Value>) -> f64 {
+    record
+        .get("summary")
+        .and_then(|s| s.get("train_secs"))
+        .and_then(|v| v.as_f64())
+        .unwrap_or(0.0)
+}
+
+/// Checks that a resumed run's new planned total lies beyond its current step.
+pub fn check_steps_beyond(steps: usize, step: usize) -> Result<()> {
+    if steps <= step {
+        return Err(Error::usage(format!(
+            "--steps {steps} is not beyond the run's current step {step}: give a total above it"
+        )));
+    }
+    Ok(())
+}
+
 /// Loads `weights` into `varmap` and `optimizer` into `adam`; returns the step they are from.
 pub fn restore(
     varmap: &VarMap,

@@ -9,8 +9,8 @@ use clap::Args;
 use indicatif::ProgressBar;
 
 use super::super::common::{
-    agree, agree_optional, perception_source, ranges, recorded_command, resumed_data_change,
-    tracks_with_progress, training_progress, KeypointsFrom, RecordingArgs,
+    agree, agree_optional, perception_source, ranges, record_resumed_stage, recorded_command,
+    resumed_data_change, tracks_with_progress, training_progress, KeypointsFrom, RecordingArgs,
 };
 use crate::data::dataset::Dataset;
 use crate::model::checkpoint::Checkpoint;
@@ -521,26 +521,8 @@ fn resume(
         run.options.freeze_dynamics = true;
         changed.insert("freeze_dynamics".into(), serde_json::json!([false, true]));
     }
-    if run.adam.step >= run.options.steps {
-        return Err(crate::Error::usage(format!(
-            "the run in {} is complete at step {} of {}: pass --steps with a larger total to continue it",
-            args.out.display(),
-            run.adam.step,
-            run.options.steps
-        ))
-        .into());
-    }
-    let resumed = run
-        .record
-        .entry("resume_commands")
-        .or_insert_with(|| serde_json::json!([]));
-    if let Some(list) = resumed.as_array_mut() {
-        list.push(serde_json::json!({
-            "at_step": run.adam.step,
-            "command": recorded_command(),
-            "changed": changed,
-        }));
-    }
+    let (step, total) = (run.adam.step, run.options.steps);
+    record_resumed_stage(&mut run.record, &args.out, step, total, changed)?;
     eprintln!(
         "resuming {} ({}) at step {} of {}",
         args.out.display(),

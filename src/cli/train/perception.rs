@@ -8,8 +8,8 @@ use clap::Args;
 use indicatif::ProgressBar;
 
 use super::super::common::{
-    agree, agree_optional, ranges, recorded_command, resumed_data_change, training_progress,
-    RecordingArgs,
+    agree, agree_optional, ranges, record_resumed_stage, recorded_command, resumed_data_change,
+    training_progress, RecordingArgs,
 };
 use crate::data::dataset::Dataset;
 use crate::model::perception::{
@@ -441,27 +441,8 @@ fn resume(
     run.options
         .validate()
         .map_err(|e| crate::Error::usage(e.to_string()))?;
-    if run.adam.step >= run.options.steps {
-        return Err(crate::Error::usage(format!(
-            "the run in {} is complete at step {} of {}: pass --steps with a larger total to continue it",
-            args.out.display(),
-            run.adam.step,
-            run.options.steps
-        ))
-        .into());
-    }
-    // Every command that shaped the weights stays on record, with what it changed.
-    let resumed = run
-        .record
-        .entry("resume_commands")
-        .or_insert_with(|| serde_json::json!([]));
-    if let Some(list) = resumed.as_array_mut() {
-        list.push(serde_json::json!({
-            "at_step": run.adam.step,
-            "command": recorded_command(),
-            "changed": changed,
-        }));
-    }
+    let (step, total) = (run.adam.step, run.options.steps);
+    record_resumed_stage(&mut run.record, &args.out, step, total, changed)?;
     eprintln!(
         "resuming {} at step {} of {}",
         args.out.display(),
