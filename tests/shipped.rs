@@ -23,7 +23,7 @@ fn shipped(name: &str) -> Checkpoint {
 
 /// On the five reference demos (the reference's own engine and renderer), from pixels: the
 /// README reports keypoint MSE 0.00068 over the first 100 frames, edge accuracy 100% median
-/// and 94% mean at 100 observed frames, and a step-40 error of 0.068 against the baseline's
+/// and 96% mean at 100 observed frames, and a step-40 error of 0.048 against the baseline's
 /// 0.214.
 #[test]
 fn the_shipped_ball_checkpoint_on_the_reference_demos() {
