@@ -670,4 +670,38 @@ fn calibrate_fits_the_posterior_temperature_and_eval_reports_calibration() {
     assert_clean_failure(&run_in(dir, &args("none")), "--search none");
     assert_clean_failure(&run_in(dir, &args("spirng")), "unknown relation 'spirng'");
     assert_eq!(before, std::fs::read(dir.join("ckpt/config.json")).unwrap());
+    // A range for the searched relation's parameter: written with the fit and kept by the
+    // next calibration; `KIND=any` removes it; a malformed one fails before anything runs.
+    let ranged = |range: &str| {
+        let mut a = args(&names[searched]).to_vec();
+        a.extend(["--param-range", range]);
+        run_in(dir, &a)
+    };
+    let spec = format!("{}=0.25:0.875", names[searched]);
+    ok(&ranged(&spec));
+    let c = config(dir);
+    assert_eq!(
+        c["dynamics"]["architecture"]["refine"]["param_ranges"],
+        serde_json::json!([{"edge_type": searched, "min": 0.25, "max": 0.875}])
+    );
+    assert!(c["dynamics"]["calibration"]["command"]
+        .as_str()
+        .unwrap()
+        .contains(&spec));
+    ok(&run_in(dir, &args(&names[searched])));
+    assert_eq!(
+        config(dir)["dynamics"]["architecture"]["refine"]["param_ranges"],
+        c["dynamics"]["architecture"]["refine"]["param_ranges"]
+    );
+    ok(&ranged(&format!("{}=any", names[searched])));
+    assert!(config(dir)["dynamics"]["architecture"]["refine"]
+        .get("param_ranges")
+        .is_none());
+    let before = std::fs::read(dir.join("ckpt/config.json")).unwrap();
+    for bad in ["0.9:0.2", "0.2", "-1:2"] {
+        let spec = format!("{}={bad}", names[searched]);
+        assert_clean_failure(&ranged(&spec), &format!("--param-range {spec}"));
+    }
+    assert_clean_failure(&ranged("none=0.1:1"), "--param-range none=0.1:1");
+    assert_eq!(before, std::fs::read(dir.join("ckpt/config.json")).unwrap());
 }

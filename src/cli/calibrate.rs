@@ -16,7 +16,7 @@ use crate::data::relation::RelationKind;
 use crate::eval::calibration::{fit_posterior, mean_nll, reliability, Scored};
 use crate::model::checkpoint::{Checkpoint, CheckpointConfig};
 use crate::model::discovery::{infer_graphs, load_causal, Variant};
-use crate::model::refine::RefineConfig;
+use crate::model::refine::{ParamRange, RefineConfig};
 
 /// Arguments of `vcdn calibrate`.
 #[derive(Debug, Args)]
@@ -49,6 +49,13 @@ pub struct CalibrateArgs {
     /// checkpoint's setting; every relation when it has none).
     #[arg(long, value_delimiter = ',')]
     pub search: Option<Vec<String>>,
+    /// The range a relation's parameter may take when the likelihood scores it, as
+    /// `KIND=MIN:MAX` in keypoint units (world units / 80), repeatable, e.g.
+    /// `spring=0.125:1.5` for the rest lengths of `vcdn simulate`'s default
+    /// `--rest-range 10,120` (default: the checkpoint's setting; `KIND=any` removes it).
+    /// Written into the checkpoint with the fit.
+    #[arg(long = "param-range", value_name = "KIND=MIN:MAX")]
+    pub param_range: Vec<String>,
     /// Fit the temperature and the floor only, keeping the checkpoint's type offsets.
     #[arg(long)]
     pub no_bias: bool,
@@ -99,6 +106,11 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
                     })
             })
             .collect::<anyhow::Result<_>>()?;
+    }
+    for spec in &args.param_range {
+        let (edge_type, range) = parse_param_range(spec, &names)?;
+        base.param_ranges.retain(|r| r.edge_type != edge_type);
+        base.param_ranges.extend(range);
     }
     let mut candidate = loaded.model.config.clone();
     candidate.refine = Some(base.clone());
@@ -272,6 +284,11 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         fit.searched_types.clone().into(),
         fit.searched_types.is_empty(),
     );
+    set(
+        "param_ranges",
+        serde_json::to_value(&fit.param_ranges)?,
+        fit.param_ranges.is_empty(),
+    );
     section.insert(
         "calibration".into(),
         serde_json::json!({
@@ -292,4 +309,89 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         args.checkpoint.join("config.json").display()
     );
     Ok(())
+}
+
+/// One `--param-range KIND=MIN:MAX` (or `KIND=any`): the learned edge type of `KIND` among
+/// the checkpoint's `names`, and its range (None: unbounded).
+fn parse_param_range(
+    spec: &str,
+    names: &[RelationKind],
+) -> anyhow::Result<(usize, Option<ParamRange>)> {
+    let bad = || {
+        anyhow::anyhow!(
+            "--param-range {spec}: expected KIND=MIN:MAX with 0 < MIN <= MAX in keypoint units (e.g. spring=0.125:1.5), or KIND=any"
+        )
+    };
+    let (name, range) = spec.split_once('=').ok_or_else(bad)?;
+    let kind = RelationKind::from_name(name.trim())?;
+    anyhow::ensure!(
+        kind != RelationKind::None,
+        "--param-range {spec}: a pair without a relation has no parameter to hold in a range"
+    );
+    let edge_type = names
+        .iter()
+        .position(|n| *n == kind)
+        .filter(|&t| t != 0)
+        .with_context(|| {
+            format!(
+                "--param-range {spec}: the checkpoint has no learned relation {name} with a parameter (its types: {})",
+                names.iter().map(|n| n.name()).collect::<Vec<_>>().join(", ")
+            )
+        })?;
+    if range.trim() == "any" {
+        return Ok((edge_type, None));
+    }
+    let (min, max) = range.split_once(':').ok_or_else(bad)?;
+    let parse = |v: &str| v.trim().parse::<f64>().ok().filter(|v| v.is_finite());
+    let (Some(min), Some(max)) = (parse(min), parse(max)) else {
+        return Err(bad());
+    };
+    if !(min > 0.0 && min <= max) {
+        return Err(bad());
+    }
+    Ok((
+        edge_type,
+        Some(ParamRange {
+            edge_type,
+            min,
+            max,
+        }),
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parameter_ranges_are_parsed_or_refused_in_one_line() {
+        let names = [RelationKind::None, RelationKind::Rod, RelationKind::Spring];
+        let (t, r) = parse_param_range("spring=0.125:1.5", &names).unwrap();
+        assert_eq!(t, 2);
+        assert_eq!(
+            r,
+            Some(ParamRange {
+                edge_type: 2,
+                min: 0.125,
+                max: 1.5
+            })
+        );
+        assert_eq!(parse_param_range("rod=any", &names).unwrap(), (1, None));
+        for bad in [
+            "spring",
+            "spring=1.5",
+            "spring=1.5:0.5",
+            "spring=0:1",
+            "spring=a:b",
+            "spring=0.1:inf",
+            "none=0.1:1",
+            "cable=0.1:1",
+        ] {
+            let err = parse_param_range(bad, &names).unwrap_err().to_string();
+            assert!(
+                !err.contains('\n') && err.contains(bad.split('=').next().unwrap()),
+                "{bad}: {err}"
+            );
+        }
+    }
 }

@@ -165,6 +165,17 @@ impl CausalConfig {
                     r.searched_types
                 ));
             }
+            if let Some(bad) = r
+                .param_ranges
+                .iter()
+                .find(|b| b.edge_type >= self.prior.len())
+            {
+                return Err(format!(
+                    "the refinement's parameter range is for edge type {}, but the model has {} types",
+                    bad.edge_type,
+                    self.prior.len()
+                ));
+            }
         }
         let sum: f64 = self.prior.iter().sum();
         let finite = sum.is_finite() && self.prior.iter().all(|p| p.is_finite());
@@ -664,6 +675,7 @@ mod tests {
     use super::*;
     use crate::model::dynamics::{gaussian_nll, Prediction};
     use crate::model::graph::seeded_linear_init;
+    use crate::model::refine::ParamRange;
     use candle_core::IndexOp;
     use candle_nn::VarMap;
 
@@ -926,6 +938,25 @@ mod tests {
             }
             assert!(c.validate().unwrap_err().contains("searched types"));
         }
+        if let Some(r) = c.refine.as_mut() {
+            r.searched_types = vec![2];
+        }
+        for (edge_type, min, max, says) in [
+            (3, 0.1, 1.0, "edge type 3"),
+            (0, 0.1, 1.0, "parameter ranges"),
+            (2, 1.0, 0.5, "parameter ranges"),
+            (2, f64::NAN, 0.5, "parameter ranges"),
+        ] {
+            if let Some(r) = c.refine.as_mut() {
+                r.param_ranges = vec![ParamRange {
+                    edge_type,
+                    min,
+                    max,
+                }];
+            }
+            let err = c.validate().unwrap_err();
+            assert!(err.contains(says), "{err}");
+        }
     }
 
     /// With a parameter search the refinement keeps the parameters of pairs without a
@@ -992,6 +1023,51 @@ mod tests {
         for p in 0..only.types.len() {
             if only.types[p] != 2 {
                 assert_eq!(only.params[p], before.params[p], "pair {p}");
+            }
+        }
+        // With a range for type 2 around its searched values' lower end, every pair kept as
+        // type 2 reports a parameter inside it, and the other pairs keep theirs.
+        let of_two: Vec<f32> = (0..only.types.len())
+            .filter(|&p| only.types[p] == 2)
+            .map(|p| only.params[p])
+            .collect();
+        let (lo, hi) = of_two
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
+                (a.min(v), b.max(v))
+            });
+        let max = if of_two.is_empty() {
+            0.3
+        } else {
+            lo + 0.5 * (hi - lo)
+        };
+        let mut config = tiny();
+        config.refine = Some(RefineConfig {
+            rollout: 3,
+            sweeps: 4,
+            stride: 2,
+            smoothing: 0,
+            param_search: 2,
+            searched_types: vec![2],
+            param_ranges: vec![ParamRange {
+                edge_type: 2,
+                min: 0.01,
+                max: max as f64,
+            }],
+            ..RefineConfig::default()
+        });
+        config.validate().unwrap();
+        let ranged = infer_graphs(&seeded_model(config, 3), &[&track], 0, 30, &dev)
+            .unwrap()
+            .remove(0);
+        for p in 0..ranged.types.len() {
+            match ranged.types[p] {
+                2 => assert!(
+                    (0.01..=max).contains(&ranged.params[p]),
+                    "pair {p}: {} outside 0.01..={max}",
+                    ranged.params[p]
+                ),
+                _ => assert_eq!(ranged.params[p], before.params[p], "pair {p}"),
             }
         }
     }

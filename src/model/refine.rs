@@ -81,6 +81,26 @@ pub struct RefineConfig {
     /// from 0.994 to 0.981, searching springs took theirs from 0.785 to 0.885).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub searched_types: Vec<usize>,
+    /// Per learned edge type, the range its parameter may take when the likelihood scores
+    /// it (none: unbounded). A relation's parameter outside what the dynamics was trained
+    /// on is an extrapolation of its learned force law: a "spring" longer than any spring of
+    /// the training worlds, at about the pair's own distance, pulls almost nothing and
+    /// soaks up the model's small errors, so pairs without a relation were taken for such
+    /// springs (see `vcdn calibrate --param-range`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub param_ranges: Vec<ParamRange>,
+}
+
+/// The range of one learned edge type's parameter (model units), see
+/// [`RefineConfig::param_ranges`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ParamRange {
+    /// The learned edge type.
+    pub edge_type: usize,
+    /// The smallest parameter it may take.
+    pub min: f64,
+    /// The largest.
+    pub max: f64,
 }
 
 fn is_zero(n: &usize) -> bool {
@@ -104,6 +124,7 @@ impl Default for RefineConfig {
             bias: Vec::new(),
             param_search: 0,
             searched_types: Vec::new(),
+            param_ranges: Vec::new(),
         }
     }
 }
@@ -122,10 +143,13 @@ impl RefineConfig {
             && self.temperature <= 1e6
             && (0.0..=2.0).contains(&self.temperature_exponent)
             && (0.0..0.5).contains(&self.floor)
-            && self.bias.iter().all(|b| b.is_finite() && b.abs() <= 20.0);
+            && self.bias.iter().all(|b| b.is_finite() && b.abs() <= 20.0)
+            && self.param_ranges.iter().all(|r| {
+                r.edge_type > 0 && r.min.is_finite() && r.max.is_finite() && r.min <= r.max
+            });
         if !fits {
             return Err(format!(
-                "graph refinement needs a rollout, sweep count and stride of 1 to 100, a smoothing of at most 50 frames, a parameter search of at most 20 steps, a temperature above 0 (at most 1e6), a temperature exponent of 0 to 2, a floor in [0, 0.5) and type offsets of at most 20 in size, got {self:?}"
+                "graph refinement needs a rollout, sweep count and stride of 1 to 100, a smoothing of at most 50 frames, a parameter search of at most 20 steps, a temperature above 0 (at most 1e6), a temperature exponent of 0 to 2, a floor in [0, 0.5), type offsets of at most 20 in size and parameter ranges of a relation (not type 0) with a finite minimum at most their maximum, got {self:?}"
             ));
         }
         Ok(())
@@ -146,6 +170,15 @@ impl RefineConfig {
             .enumerate()
             .map(|(k, s)| (best - s) / t + self.bias.get(k).copied().unwrap_or(0.0))
             .collect()
+    }
+
+    /// `param` held inside the range of edge type `edge_type` (see
+    /// [`RefineConfig::param_ranges`]).
+    pub fn bounded_param(&self, edge_type: usize, param: f32) -> f32 {
+        self.param_ranges
+            .iter()
+            .filter(|r| r.edge_type == edge_type)
+            .fold(param, |p, r| (p as f64).clamp(r.min, r.max) as f32)
     }
 
     /// The type a pair's scores choose: the largest logit (see [`RefineConfig::logits`]).
@@ -305,9 +338,10 @@ pub fn refine_types(
             .unsqueeze(1)?
             .repeat((1, w, 1, 1))?
             .reshape((c * w, pairs, k))?;
+        // Each pair's parameter as its candidate type may take it.
         let flat: Vec<f32> = candidates
             .iter()
-            .flat_map(|(_, p)| p.iter().copied())
+            .flat_map(|(t, p)| t.iter().zip(p).map(|(&t, &p)| config.bounded_param(t, p)))
             .collect();
         let param = Tensor::from_vec(flat, (c, 1, pairs, 1), device)?
             .repeat((1, w, 1, 1))?
@@ -369,16 +403,19 @@ pub fn refine_types(
         };
         for p in (0..pairs).filter(|&p| searched(types[p])) {
             for (step, reach) in [(0.1f32, config.param_search as i32), (0.025, 3)] {
-                let centre = params[p];
+                let centre = config.bounded_param(types[p], params[p]);
                 let candidates: Vec<(Vec<usize>, Vec<f32>)> = (-reach..=reach)
                     .map(|i| centre + i as f32 * step)
-                    .filter(|&l| l > 0.0)
+                    .filter(|&l| l > 0.0 && config.bounded_param(types[p], l) == l)
                     .map(|l| {
                         let mut c = params.clone();
                         c[p] = l;
                         (types.clone(), c)
                     })
                     .collect();
+                if candidates.is_empty() {
+                    break;
+                }
                 let scores = score(&candidates)?;
                 let best = scores
                     .iter()
@@ -394,6 +431,10 @@ pub fn refine_types(
         for p in (0..pairs).filter(|&p| !searched(types[p])) {
             params[p] = proposal.params[p];
         }
+    }
+    // The parameters reported are the ones the kept types were scored with.
+    for (p, &t) in params.iter_mut().zip(&types) {
+        *p = config.bounded_param(t, *p);
     }
     let evidence = Evidence {
         scores: conditional,
