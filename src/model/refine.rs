@@ -9,9 +9,11 @@
 //! every window inside the observed frames (but those that see a keypoint that lost its
 //! object, whose position there is filled in) plus the prior's `-ln p(type)`, and the best kept
 //! (after the calibrated posterior's offset per type, [`RefineConfig::bias`]); sweeps repeat
-//! until nothing changes. The edge parameters stay the inference module's. The
-//! reported probabilities of a pair are its conditional posterior given the final graph of
-//! the others, `softmax(-score)`.
+//! until nothing changes. The edge parameters are the inference module's, or with
+//! [`RefineConfig::param_search`] the likelihood's best for the searched relations, each
+//! held within its relation's [`RefineConfig::param_ranges`]. The reported probabilities of
+//! a pair are its conditional posterior given the final graph of the others,
+//! `softmax(-score)`.
 //!
 //! Why rollouts of several steps: on detected keypoints one-step targets carry the detector's
 //! jitter, as large as the accelerations the relations cause; over a few steps a wrong
