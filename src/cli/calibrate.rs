@@ -88,23 +88,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     if let Some(kinds) = &args.search {
         base.searched_types = kinds
             .iter()
-            .map(|name| {
-                let kind = RelationKind::from_name(name.trim())?;
-                anyhow::ensure!(
-                    kind != RelationKind::None,
-                    "--search none: a pair without a relation has no parameter to search"
-                );
-                names
-                    .iter()
-                    .position(|n| *n == kind)
-                    .filter(|&t| t != 0)
-                    .with_context(|| {
-                        format!(
-                            "--search {name}: the checkpoint has no learned relation of that kind to search (its types: {})",
-                            names.iter().map(|n| n.name()).collect::<Vec<_>>().join(", ")
-                        )
-                    })
-            })
+            .map(|name| learned_relation(name, &names, &format!("--search {name}"), "to search"))
             .collect::<anyhow::Result<_>>()?;
     }
     for spec in &args.param_range {
@@ -311,6 +295,31 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The learned edge type among the checkpoint's `names` of the relation called `name`, which
+/// must be one with a parameter; errors start with `flag` and say what `purpose` needed it.
+fn learned_relation(
+    name: &str,
+    names: &[RelationKind],
+    flag: &str,
+    purpose: &str,
+) -> anyhow::Result<usize> {
+    let kind = RelationKind::from_name(name.trim())?;
+    anyhow::ensure!(
+        kind != RelationKind::None,
+        "{flag}: a pair without a relation has no parameter {purpose}"
+    );
+    names
+        .iter()
+        .position(|n| *n == kind)
+        .filter(|&t| t != 0)
+        .with_context(|| {
+            format!(
+                "{flag}: the checkpoint has no learned relation of that kind {purpose} (its types: {})",
+                names.iter().map(|n| n.name()).collect::<Vec<_>>().join(", ")
+            )
+        })
+}
+
 /// One `--param-range KIND=MIN:MAX` (or `KIND=any`): the learned edge type of `KIND` among
 /// the checkpoint's `names`, and its range (None: unbounded).
 fn parse_param_range(
@@ -323,21 +332,12 @@ fn parse_param_range(
         )
     };
     let (name, range) = spec.split_once('=').ok_or_else(bad)?;
-    let kind = RelationKind::from_name(name.trim())?;
-    anyhow::ensure!(
-        kind != RelationKind::None,
-        "--param-range {spec}: a pair without a relation has no parameter to hold in a range"
-    );
-    let edge_type = names
-        .iter()
-        .position(|n| *n == kind)
-        .filter(|&t| t != 0)
-        .with_context(|| {
-            format!(
-                "--param-range {spec}: the checkpoint has no learned relation {name} with a parameter (its types: {})",
-                names.iter().map(|n| n.name()).collect::<Vec<_>>().join(", ")
-            )
-        })?;
+    let edge_type = learned_relation(
+        name,
+        names,
+        &format!("--param-range {spec}"),
+        "to hold in a range",
+    )?;
     if range.trim() == "any" {
         return Ok((edge_type, None));
     }

@@ -1017,7 +1017,7 @@ mod tests {
             searched_types: vec![2],
             ..RefineConfig::default()
         });
-        let only = infer_graphs(&seeded_model(config, 3), &[&track], 0, 30, &dev)
+        let only = infer_graphs(&seeded_model(config.clone(), 3), &[&track], 0, 30, &dev)
             .unwrap()
             .remove(0);
         for p in 0..only.types.len() {
@@ -1041,21 +1041,13 @@ mod tests {
         } else {
             lo + 0.5 * (hi - lo)
         };
-        let mut config = tiny();
-        config.refine = Some(RefineConfig {
-            rollout: 3,
-            sweeps: 4,
-            stride: 2,
-            smoothing: 0,
-            param_search: 2,
-            searched_types: vec![2],
-            param_ranges: vec![ParamRange {
+        if let Some(r) = config.refine.as_mut() {
+            r.param_ranges = vec![ParamRange {
                 edge_type: 2,
                 min: 0.01,
                 max: max as f64,
-            }],
-            ..RefineConfig::default()
-        });
+            }];
+        }
         config.validate().unwrap();
         let ranged = infer_graphs(&seeded_model(config, 3), &[&track], 0, 30, &dev)
             .unwrap()
