@@ -225,6 +225,21 @@ fn a_resume_keeps_its_options_and_refuses_conflicting_ones() {
     assert!(last["changed"].get("data").is_none(), "{last}");
     assert_eq!(last["changed"]["valid_every"], serde_json::json!([0, 50]));
     assert_eq!(cfg["dynamics"]["training"]["valid_every"], 50);
+    // A correction pass added by a stage: recorded, part of the architecture the checkpoint
+    // loads with from then on, and never removed again.
+    ok(&dynamics(&[
+        "--data", "data4", "--steps", "10", "--passes", "1",
+    ]));
+    let cfg = config(&dir.join("ckpt/config.json"));
+    let last = last_resume(&cfg, "dynamics");
+    assert_eq!(last["changed"]["passes"], serde_json::json!([0, 1]));
+    assert_eq!(cfg["dynamics"]["architecture"]["dynamics"]["passes"], 1);
+    assert_eq!(cfg["dynamics"]["summary"]["steps_done"], 10);
+    ok(&dynamics(&["--data", "data4", "--steps", "11"]));
+    assert_clean_failure(
+        &dynamics(&["--data", "data4", "--steps", "12", "--passes", "0"]),
+        "cannot be removed",
+    );
 }
 
 #[test]

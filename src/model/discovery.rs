@@ -98,6 +98,7 @@ impl CausalConfig {
                 log_std_max: super::dynamics::LOG_STD_RANGE.1,
                 relations: RelationForm::Central,
                 sided_law: true,
+                passes: 0,
             },
             prior: vec![0.4, 0.3, 0.3],
             temperature: 0.5,
@@ -123,9 +124,16 @@ impl CausalConfig {
             || i.temporal_layers > 8
             || i.steps > 8
             || d.steps > 8
+            || d.passes > 8
         {
             return Err(format!(
-                "sizes out of range: 2 or 3 edge types, widths 1..=1024, kernel 1..=15, at most 8 layers or steps (got {i:?}, {d:?})"
+                "sizes out of range: 2 or 3 edge types, widths 1..=1024, kernel 1..=15, at most 8 layers, steps or passes (got {i:?}, {d:?})"
+            ));
+        }
+        if d.passes > 0 && d.relations != RelationForm::Central {
+            return Err(format!(
+                "correction passes need the central dynamics, got {} with {:?} relations",
+                d.passes, d.relations
             ));
         }
         if !(2..=50).contains(&d.history) {

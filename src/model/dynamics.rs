@@ -16,7 +16,7 @@ use candle_core::{IndexOp, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::dynamics_fused::{FusedCentral, FusedRollout, Inputs};
+use super::dynamics_fused::{FusedCentral, FusedPass, FusedRollout, Inputs};
 use super::features::{edge_features, lengths, ACCELERATION_SCALE, ACTION_SCALE, VELOCITY_SCALE};
 use super::graph::{EdgeTypes, GraphBlock, GraphBlockConfig, Mlp, Topology};
 
@@ -100,6 +100,20 @@ pub struct DynamicsConfig {
     /// apart, so it could only learn the average of the two. Off in older checkpoints.
     #[serde(default, skip_serializing_if = "is_false")]
     pub sided_law: bool,
+    /// Central form: correction passes after the forces (0 in older checkpoints). Each pass
+    /// moves the keypoints to where the forces so far take them and adds, per edge type, a
+    /// learned law of the stretch *there*, scaled by a gate that starts at 0 (so a pass added to
+    /// trained weights changes nothing until it is trained). Why: a ball held by several
+    /// rods is moved by all of them at once, and the sum of what each rod alone would do
+    /// overshoots or falls short; the forces of one pass, each from the pair's own state,
+    /// cannot see that, a pass on the moved positions can (a Jacobi step of a constraint
+    /// solver).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub passes: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 fn is_false(v: &bool) -> bool {
@@ -155,7 +169,19 @@ enum Body {
         node_decoder: Mlp,
         /// Per active edge type (1..K): edge features to a force magnitude.
         force_encoders: Vec<Mlp>,
+        /// [`DynamicsConfig::passes`], in order.
+        corrections: Vec<CorrectionPass>,
     },
+}
+
+/// One correction pass of the central form: per active edge type a law like the force
+/// encoders' and its gate.
+#[derive(Debug, Clone)]
+struct CorrectionPass {
+    /// Types `1..K`.
+    encoders: Vec<Mlp>,
+    /// `[K - 1]`, zero at initialisation.
+    gate: Tensor,
 }
 
 /// Per-edge input of the message form: relative position, distance, relative velocity,
@@ -188,19 +214,35 @@ impl DynamicsModule {
                 )?,
                 decoder: Mlp::new(&[h, h, 5], vb.pp("decoder"))?,
             },
-            RelationForm::Central => Body::Central {
-                node_decoder: Mlp::new(&[node_in, h, h, 5], vb.pp("node_decoder"))?,
-                force_encoders: (1..config.edge_types)
-                    .map(|k| {
-                        let input = if config.sided_law {
-                            CENTRAL_SIDED_IN
-                        } else {
-                            CENTRAL_IN
-                        };
-                        Mlp::new(&[input, h, h, 1], vb.pp(format!("force_encoder.{k}")))
-                    })
-                    .collect::<Result<_>>()?,
-            },
+            RelationForm::Central => {
+                let input = if config.sided_law {
+                    CENTRAL_SIDED_IN
+                } else {
+                    CENTRAL_IN
+                };
+                let laws = |vb: &VarBuilder| -> Result<Vec<Mlp>> {
+                    (1..config.edge_types)
+                        .map(|k| Mlp::new(&[input, h, h, 1], vb.pp(format!("force_encoder.{k}"))))
+                        .collect()
+                };
+                Body::Central {
+                    node_decoder: Mlp::new(&[node_in, h, h, 5], vb.pp("node_decoder"))?,
+                    force_encoders: laws(&vb)?,
+                    corrections: (0..config.passes)
+                        .map(|p| {
+                            let vb = vb.pp(format!("correction.{p}"));
+                            Ok(CorrectionPass {
+                                encoders: laws(&vb)?,
+                                gate: vb.get_with_hints(
+                                    config.edge_types - 1,
+                                    "gate",
+                                    candle_nn::Init::Const(0.0),
+                                )?,
+                            })
+                        })
+                        .collect::<Result<_>>()?,
+                }
+            }
         };
         Ok(DynamicsModule { config, body })
     }
@@ -258,28 +300,42 @@ impl DynamicsModule {
             Body::Central {
                 node_decoder,
                 force_encoders,
+                corrections,
             } => {
                 let own = node_decoder.forward(&nodes)?;
-                let (stretch, law_in, unit) =
-                    central_features(topology, &last, &velocity, &param, self.config.sided_law)?;
-                // A restoring force: the stretch times a non-negative stiffness that may depend
-                // on the stretch's size and the motion, so that at the rest length nothing acts.
-                let mut magnitude: Option<Tensor> = None;
-                for (i, encoder) in force_encoders.iter().enumerate() {
-                    let stiffness = softplus(&encoder.forward(&law_in)?)?;
-                    let term = (stiffness * &stretch)?.broadcast_mul(&weights.narrow(
-                        D::Minus1,
-                        i + 1,
-                        1,
-                    )?)?;
-                    magnitude = Some(match magnitude {
-                        Some(m) => (m + term)?,
-                        None => term,
-                    });
+                // The forces of `laws` at positions `pos` moving by `vel`: per pair a restoring
+                // force, the stretch times a non-negative stiffness that may depend on the
+                // stretch's size and the motion (so that at the rest length nothing acts),
+                // times the pass's gate per type.
+                let forces = |laws: &[Mlp], gate: Option<&Tensor>, pos: &Tensor, vel: &Tensor| {
+                    let (stretch, law_in, unit) =
+                        central_features(topology, pos, vel, &param, self.config.sided_law)?;
+                    let mut magnitude: Option<Tensor> = None;
+                    for (i, encoder) in laws.iter().enumerate() {
+                        let mut stiffness = softplus(&encoder.forward(&law_in)?)?;
+                        if let Some(gate) = gate {
+                            stiffness = stiffness.broadcast_mul(&gate.narrow(0, i, 1)?)?;
+                        }
+                        let term = (stiffness * &stretch)?.broadcast_mul(&weights.narrow(
+                            D::Minus1,
+                            i + 1,
+                            1,
+                        )?)?;
+                        magnitude = Some(match magnitude {
+                            Some(m) => (m + term)?,
+                            None => term,
+                        });
+                    }
+                    let magnitude = magnitude.expect("at least two edge types");
+                    topology.sum_at_receivers(&unit.broadcast_mul(&magnitude)?)
+                };
+                let mut accel = (own.narrow(D::Minus1, 0, 2)?
+                    + forces(force_encoders, None, &last, &velocity)?)?;
+                for pass in corrections {
+                    let moved = (&velocity + (&accel / ACCELERATION_SCALE)?)?;
+                    let at = (&last + &moved)?;
+                    accel = (accel + forces(&pass.encoders, Some(&pass.gate), &at, &moved)?)?;
                 }
-                let magnitude = magnitude.expect("at least two edge types");
-                let force = topology.sum_at_receivers(&unit.broadcast_mul(&magnitude)?)?;
-                let accel = (own.narrow(D::Minus1, 0, 2)? + force)?;
                 Tensor::cat(&[&accel, &own.narrow(D::Minus1, 2, 3)?], D::Minus1)?
             }
         };
@@ -405,6 +461,7 @@ impl DynamicsModule {
         let Body::Central {
             node_decoder,
             force_encoders,
+            corrections,
         } = &self.body
         else {
             return Ok(None);
@@ -425,6 +482,19 @@ impl DynamicsModule {
             force_encoders: force_encoders
                 .iter()
                 .map(|e| e.fused())
+                .collect::<Result<_>>()?,
+            corrections: corrections
+                .iter()
+                .map(|c| {
+                    Ok(FusedPass {
+                        encoders: c
+                            .encoders
+                            .iter()
+                            .map(|e| e.fused())
+                            .collect::<Result<_>>()?,
+                        gate: c.gate.to_vec1()?,
+                    })
+                })
                 .collect::<Result<_>>()?,
             isa: vcdn_kernels::isa(),
         }))
@@ -806,6 +876,75 @@ mod rollout_tests {
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 
+    /// A correction pass added to trained weights changes nothing while its gate is zero
+    /// (what `--passes` on a resumed run relies on), and acts once the gate is not.
+    #[test]
+    fn a_correction_pass_acts_only_through_its_gate() {
+        let dev = Device::Cpu;
+        let mut config = crate::model::discovery::CausalConfig::ball().dynamics;
+        config.hidden = 16;
+        config.passes = 1;
+        let varmap = VarMap::new();
+        let with_pass =
+            DynamicsModule::new(config, VarBuilder::from_varmap(&varmap, DType::F32, &dev))
+                .unwrap();
+        crate::model::graph::seeded_linear_init(&varmap, 3).unwrap();
+        // The same weights without the pass.
+        let tensors: std::collections::HashMap<String, Tensor> = varmap
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(k, _)| !k.starts_with("correction."))
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        let without = DynamicsModule::new(
+            DynamicsConfig {
+                passes: 0,
+                ..config
+            },
+            VarBuilder::from_tensors(tensors, DType::F32, &dev),
+        )
+        .unwrap();
+        let n = 4;
+        let topo = Topology::new(n, &dev).unwrap();
+        let pairs = topo.num_pairs();
+        let history = Tensor::from_vec(
+            vec![
+                0.0f32, 0.0, 0.5, 0.1, -0.3, 0.4, 0.2, -0.5, //
+                0.02, 0.01, 0.47, 0.12, -0.28, 0.43, 0.21, -0.52,
+            ],
+            (1, 2, n, 2),
+            &dev,
+        )
+        .unwrap();
+        let actions = Tensor::zeros((1, 2 + 5, n, 2), DType::F32, &dev).unwrap();
+        let mut weights = vec![0f32; pairs * 3];
+        for p in 0..pairs {
+            weights[p * 3 + p % 3] = 1.0;
+        }
+        let graph = EdgeGraph {
+            weights: Tensor::from_vec(weights, (1, pairs, 3), &dev).unwrap(),
+            param: Tensor::from_vec(vec![0.3f32; pairs], (1, pairs, 1), &dev).unwrap(),
+        };
+        let means = |m: &DynamicsModule| -> Vec<f32> {
+            let out = m.rollout(&topo, &history, &actions, &graph, 6).unwrap();
+            out.iter()
+                .flat_map(|p| p.mean.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect()
+        };
+        assert_eq!(means(&with_pass), means(&without));
+        let gate = varmap.data().lock().unwrap()["correction.0.gate"].clone();
+        gate.set(&Tensor::from_slice(&[0.8f32, -0.5], 2, &dev).unwrap())
+            .unwrap();
+        let moved = means(&with_pass)
+            .iter()
+            .zip(means(&without))
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(moved > 1e-4, "the gated pass moved nothing: {moved}");
+    }
+
     /// A history whose last frame puts one keypoint a whole frame away from where it was (a
     /// ball that left the picture, found elsewhere), under a graph of stiff springs with
     /// lengths far from the distances: every predicted and sampled position stays finite,
@@ -893,16 +1032,17 @@ mod rollout_tests {
     /// The fused rollout gives the candle graph's means and Cholesky factors to float
     /// rounding, on every instruction set this CPU runs, for hard and soft graphs, with and
     /// without the sided law and the edge parameter, with actions, over enough steps for the
-    /// bounds to matter.
+    /// bounds to matter, and with correction passes.
     #[test]
     fn the_fused_rollout_is_the_candle_rollout() {
         use rand::Rng;
         let dev = Device::Cpu;
         let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
-        for (case, (sided, edge_param, hidden, history)) in [
-            (true, true, 64, 2),
-            (false, true, 16, 3),
-            (true, false, 8, 2),
+        for (case, (sided, edge_param, hidden, history, passes)) in [
+            (true, true, 64, 2, 0),
+            (false, true, 16, 3, 0),
+            (true, false, 8, 2, 0),
+            (true, true, 32, 2, 2),
         ]
         .into_iter()
         .enumerate()
@@ -912,11 +1052,22 @@ mod rollout_tests {
             config.edge_param = edge_param;
             config.hidden = hidden;
             config.history = history;
+            config.passes = passes;
             let varmap = VarMap::new();
             let module =
                 DynamicsModule::new(config, VarBuilder::from_varmap(&varmap, DType::F32, &dev))
                     .unwrap();
             crate::model::graph::seeded_linear_init(&varmap, case as u64).unwrap();
+            // Gates of both signs, one of them zero (the fused path skips that law).
+            let mut gates = 0;
+            for (name, var) in varmap.data().lock().unwrap().iter() {
+                if name.ends_with(".gate") {
+                    let g = [rng.random_range(-1.5f32..1.5), 0.0];
+                    var.set(&Tensor::from_slice(&g, 2, &dev).unwrap()).unwrap();
+                    gates += 1;
+                }
+            }
+            assert_eq!(gates, passes);
             // Larger weights in one case, so that some rollouts hit the bounds.
             if case == 2 {
                 for var in varmap.all_vars() {

@@ -42,7 +42,16 @@ pub struct FusedCentral {
     pub(crate) node_decoder: FusedMlp,
     /// Types `1..K`.
     pub(crate) force_encoders: Vec<FusedMlp>,
+    /// The correction passes (see `DynamicsConfig::passes`), in order.
+    pub(crate) corrections: Vec<FusedPass>,
     pub(crate) isa: Isa,
+}
+
+/// One correction pass: per type `1..K` its law and its gate.
+#[derive(Debug, Clone)]
+pub struct FusedPass {
+    pub(crate) encoders: Vec<FusedMlp>,
+    pub(crate) gate: Vec<f32>,
 }
 
 /// A batch of graphs and histories, row-major.
@@ -85,7 +94,13 @@ struct Scratch {
     rows: Vec<usize>,
     gathered: Vec<f32>,
     encoded: Vec<f32>,
+    /// `[b, N]` forces of one set of laws.
     force: Vec<[f32; 2]>,
+    /// `[b, N]` accelerations (units of `1 / ACCELERATION_SCALE`) so far.
+    accel: Vec<[f32; 2]>,
+    /// `[b, N]` positions and velocities a correction pass measures its laws at.
+    at: Vec<[f32; 2]>,
+    moved: Vec<[f32; 2]>,
 }
 
 impl FusedCentral {
@@ -114,8 +129,6 @@ impl FusedCentral {
         s: &mut Scratch,
     ) {
         let h = self.history;
-        let k_types = self.edge_types;
-        let pairs = n * (n - 1) / 2;
         let at = |bi: usize, t: usize, k: usize| {
             let o = ((bi * h + t) * n + k) * 2;
             [window[o], window[o + 1]]
@@ -148,6 +161,81 @@ impl FusedCentral {
             let (p, q) = (at(bi, h - 2, k), at(bi, h - 1, k));
             [((q[0] - p[0]) * vs) / vs, ((q[1] - p[1]) * vs) / vs]
         };
+        // The forces, then each correction pass at the positions the accelerations so far
+        // reach (the same sums as the candle step, in its order).
+        s.accel.clear();
+        for bi in 0..b {
+            for k in 0..n {
+                let own = &s.own[(bi * n + k) * 5..];
+                s.accel.push([own[0], own[1]]);
+            }
+        }
+        s.at.clear();
+        s.moved.clear();
+        for bi in 0..b {
+            for k in 0..n {
+                s.at.push(at(bi, h - 1, k));
+                s.moved.push(velocity(bi, k));
+            }
+        }
+        self.forces(b, n, &self.force_encoders, None, weights, param, s);
+        for (a, f) in s.accel.iter_mut().zip(&s.force) {
+            *a = [a[0] + f[0], a[1] + f[1]];
+        }
+        let acc = ACCELERATION_SCALE as f32;
+        for pass in &self.corrections {
+            for bi in 0..b {
+                for k in 0..n {
+                    let r = bi * n + k;
+                    let (last, v, a) = (at(bi, h - 1, k), velocity(bi, k), s.accel[r]);
+                    let moved = [v[0] + a[0] / acc, v[1] + a[1] / acc];
+                    s.moved[r] = moved;
+                    s.at[r] = [last[0] + moved[0], last[1] + moved[1]];
+                }
+            }
+            self.forces(b, n, &pass.encoders, Some(&pass.gate), weights, param, s);
+            for (a, f) in s.accel.iter_mut().zip(&s.force) {
+                *a = [a[0] + f[0], a[1] + f[1]];
+            }
+        }
+        let (lo, hi) = self.log_std_range;
+        let half = (hi - lo) / 2.0;
+        for bi in 0..b {
+            for k in 0..n {
+                let own = &s.own[(bi * n + k) * 5..(bi * n + k + 1) * 5];
+                let last = at(bi, h - 1, k);
+                let v = velocity(bi, k);
+                let a = s.accel[bi * n + k];
+                let o = (bi * n + k) * 2;
+                for d in 0..2 {
+                    let m = (last[d] + v[d]) + a[d] / acc;
+                    let step = (m - last[d]).clamp(-self.max_step, self.max_step);
+                    mean[o + d] = (last[d] + step).clamp(-self.position_limit, self.position_limit);
+                }
+                let c = (bi * n + k) * 3;
+                chol[c] = (own[2] / half).tanh() * half + (lo + half);
+                chol[c + 1] = (own[3] / half).tanh() * half + (lo + half);
+                chol[c + 2] = own[4];
+            }
+        }
+    }
+
+    /// Into `s.force`: the forces of `laws_of_types` (types `1..K`, each times its `gate` if
+    /// given) measured at the positions `s.at` moving by `s.moved`.
+    #[allow(clippy::too_many_arguments)]
+    fn forces(
+        &self,
+        b: usize,
+        n: usize,
+        laws_of_types: &[FusedMlp],
+        gate: Option<&[f32]>,
+        weights: &[f32],
+        param: &[f32],
+        s: &mut Scratch,
+    ) {
+        let k_types = self.edge_types;
+        let pairs = n * (n - 1) / 2;
+        let vs = VELOCITY_SCALE as f32;
         // Per pair (i, j), i > j: the edge i <- j (receiver i, sender j).
         let laws = self.law_width();
         s.law_in.clear();
@@ -157,8 +245,8 @@ impl FusedCentral {
             for i in 1..n {
                 for j in 0..i {
                     let p = i * (i - 1) / 2 + j;
-                    let (pr, ps) = (at(bi, h - 1, i), at(bi, h - 1, j));
-                    let (vr, vsn) = (velocity(bi, i), velocity(bi, j));
+                    let (pr, ps) = (s.at[bi * n + i], s.at[bi * n + j]);
+                    let (vr, vsn) = (s.moved[bi * n + i], s.moved[bi * n + j]);
                     let d = [ps[0] - pr[0], ps[1] - pr[1]];
                     let dist = (d[0] * d[0] + d[1] * d[1] + 1e-8).sqrt();
                     let unit = [d[0] / dist, d[1] / dist];
@@ -196,12 +284,13 @@ impl FusedCentral {
         // Magnitudes: per learned type, its law on the pairs that carry it.
         s.magnitude.clear();
         s.magnitude.resize(b * pairs, 0.0);
-        for (t, encoder) in self.force_encoders.iter().enumerate() {
+        for (t, encoder) in laws_of_types.iter().enumerate() {
             let k = t + 1;
+            let g = gate.map_or(1.0, |g| g[t]);
             s.rows.clear();
             s.rows
                 .extend((0..b * pairs).filter(|&r| weights[r * k_types + k] != 0.0));
-            if s.rows.is_empty() {
+            if s.rows.is_empty() || g == 0.0 {
                 continue;
             }
             s.gathered.clear();
@@ -212,42 +301,26 @@ impl FusedCentral {
             s.encoded.resize(s.rows.len(), 0.0);
             encoder.forward(self.isa, &s.gathered, s.rows.len(), &mut s.encoded);
             for (&r, &e) in s.rows.iter().zip(&s.encoded) {
-                let stiffness = e.max(0.0) + (-e.abs()).exp().ln_1p();
+                let mut stiffness = e.max(0.0) + (-e.abs()).exp().ln_1p();
+                if gate.is_some() {
+                    stiffness *= g;
+                }
                 s.magnitude[r] += stiffness * s.stretch[r] * weights[r * k_types + k];
             }
         }
-        let (lo, hi) = self.log_std_range;
-        let half = (hi - lo) / 2.0;
-        let acc = ACCELERATION_SCALE as f32;
+        s.force.clear();
+        s.force.resize(b * n, [0.0; 2]);
         for bi in 0..b {
-            let force = &mut s.force;
-            force.clear();
-            force.resize(n, [0.0; 2]);
             for i in 1..n {
                 for j in 0..i {
                     let r = bi * pairs + i * (i - 1) / 2 + j;
                     let (u, m) = (s.unit[r], s.magnitude[r]);
-                    force[i][0] += u[0] * m;
-                    force[i][1] += u[1] * m;
-                    force[j][0] -= u[0] * m;
-                    force[j][1] -= u[1] * m;
+                    let (ri, rj) = (bi * n + i, bi * n + j);
+                    s.force[ri][0] += u[0] * m;
+                    s.force[ri][1] += u[1] * m;
+                    s.force[rj][0] -= u[0] * m;
+                    s.force[rj][1] -= u[1] * m;
                 }
-            }
-            for (k, force) in force.iter().enumerate() {
-                let own = &s.own[(bi * n + k) * 5..(bi * n + k + 1) * 5];
-                let last = at(bi, h - 1, k);
-                let v = velocity(bi, k);
-                let o = (bi * n + k) * 2;
-                for d in 0..2 {
-                    let accel = (own[d] + force[d]) / acc;
-                    let m = (last[d] + v[d]) + accel;
-                    let step = (m - last[d]).clamp(-self.max_step, self.max_step);
-                    mean[o + d] = (last[d] + step).clamp(-self.position_limit, self.position_limit);
-                }
-                let c = (bi * n + k) * 3;
-                chol[c] = (own[2] / half).tanh() * half + (lo + half);
-                chol[c + 1] = (own[3] / half).tanh() * half + (lo + half);
-                chol[c + 2] = own[4];
             }
         }
     }

@@ -89,15 +89,23 @@ impl Adam {
     }
 
     /// Restores moments saved by [`Adam::state`] and the step count; every variable's
-    /// moments must be present with the right shape.
+    /// moments must be present with the right shape, except those of the variables for which
+    /// `added` is true (new ones: their moments are set to zero).
     pub fn load_state(
         &mut self,
         state: &HashMap<String, Tensor>,
         step: usize,
+        added: &dyn Fn(&str) -> bool,
     ) -> std::result::Result<(), String> {
         for (name, var, m, v) in &self.params {
             for (kind, slot) in [("m", m), ("v", v)] {
                 let key = format!("adam.{kind}.{name}");
+                if added(name) && !state.contains_key(&key) {
+                    // A variable the model gained on resume: its moments start at zero.
+                    slot.zero_set()
+                        .map_err(|e| format!("optimizer state {key}: {e}"))?;
+                    continue;
+                }
                 let t = state
                     .get(&key)
                     .ok_or_else(|| format!("optimizer state lacks {key}"))?;
@@ -141,7 +149,7 @@ mod tests {
         assert!(v.iter().all(|x| x.abs() < 0.05), "{v:?}");
         let w2 = Var::new(&[0.0f32, 0.0], &Device::Cpu).unwrap();
         let mut opt2 = Adam::new(vec![("w".into(), w2)], AdamConfig::default()).unwrap();
-        opt2.load_state(&opt.state(), opt.step).unwrap();
+        opt2.load_state(&opt.state(), opt.step, &|_| false).unwrap();
         assert_eq!(opt2.step, 300);
         let m1: Vec<f32> = opt.state()["adam.m.w"].to_vec1().unwrap();
         let m2: Vec<f32> = opt2.state()["adam.m.w"].to_vec1().unwrap();

@@ -216,6 +216,19 @@ impl DynamicsRun {
 
     /// Continues the run of `variant` saved in `out`; `steps` replaces the planned total.
     pub fn resume(out: &Path, variant: Variant, device: &Device) -> Result<Self> {
+        Self::resume_with_passes(out, variant, device, None)
+    }
+
+    /// [`DynamicsRun::resume`], with the dynamics grown to `passes` correction passes (see
+    /// `DynamicsConfig::passes`) where that is more than the run has: the new passes start
+    /// from their initialisation (gates at zero, so the model predicts what it did), the
+    /// rest from the saved weights and optimizer state.
+    pub fn resume_with_passes(
+        out: &Path,
+        variant: Variant,
+        device: &Device,
+        passes: Option<usize>,
+    ) -> Result<Self> {
         let cfg = CheckpointConfig::read(out)?;
         let config_path = out.join(checkpoint::CONFIG_FILE);
         let section = CausalSection::read(&cfg, variant, &Checkpoint::Folder(out.to_path_buf()))?
@@ -233,16 +246,34 @@ impl DynamicsRun {
                 .ok_or_else(|| Error::format(&config_path, "no training options to resume"))?,
         )
         .map_err(|e| Error::format(&config_path, format!("training options: {e}")))?;
+        let mut options = options;
+        let saved_passes = options.architecture.dynamics.passes;
+        if let Some(p) = passes {
+            if p < saved_passes {
+                return Err(Error::usage(format!(
+                    "--passes {p}: the run has {saved_passes} correction passes, which cannot be removed"
+                )));
+            }
+            options.architecture.dynamics.passes = p;
+        }
         options
             .architecture
             .validate()
             .map_err(|m| Error::format(&config_path, format!("architecture: {m}")))?;
         let mut run = Self::new(out, options, device)?;
-        super::resume::restore(
+        // The tensors of passes the saved run did not have.
+        let added = |name: &str| {
+            name.strip_prefix("dynamics.correction.")
+                .and_then(|rest| rest.split('.').next())
+                .and_then(|p| p.parse::<usize>().ok())
+                .is_some_and(|p| p >= saved_passes)
+        };
+        super::resume::restore_extended(
             &run.varmap,
             &mut run.adam,
             &out.join(variant.file()),
             &out.join(optimizer_file(variant)),
+            &added,
         )?;
         run.relation_names = section.relation_names;
         run.param_calibration = section.param_calibration;

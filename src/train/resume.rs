@@ -40,10 +40,26 @@ pub fn restore(
     weights: &Path,
     optimizer: &Path,
 ) -> Result<usize> {
+    restore_extended(varmap, adam, weights, optimizer, &|_| false)
+}
+
+/// [`restore`] into a model that may have grown: the variables for which `added` is true
+/// and that the files lack keep their initial values and a zero optimizer state; any other
+/// missing variable is an error.
+pub fn restore_extended(
+    varmap: &VarMap,
+    adam: &mut Adam,
+    weights: &Path,
+    optimizer: &Path,
+    added: &dyn Fn(&str) -> bool,
+) -> Result<usize> {
     let (tensors, meta) = read_safetensors(weights)?;
     {
         let data = varmap.data().lock().expect("var map lock");
         for (name, var) in data.iter() {
+            if added(name) && !tensors.contains_key(name) {
+                continue;
+            }
             let t = tensors
                 .get(name)
                 .ok_or_else(|| Error::format(weights, format!("missing tensor {name}")))?;
@@ -89,7 +105,7 @@ pub fn restore(
             ),
         ));
     }
-    adam.load_state(&state, step)
+    adam.load_state(&state, step, added)
         .map_err(|m| Error::format(optimizer, m))?;
     Ok(step)
 }

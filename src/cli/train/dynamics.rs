@@ -96,6 +96,12 @@ pub struct TrainDynamicsArgs {
     /// History frames of the dynamics (2: position and velocity) [default: 2].
     #[arg(long, value_parser = ranges::count(2, 50))]
     pub history: Option<usize>,
+    /// Correction passes of the central dynamics: each adds per edge type a learned law of
+    /// the stretch at the positions the forces so far reach, so that the constraints on one
+    /// ball act together [default: 0]. On --resume it may grow (the new passes start at
+    /// zero effect; recorded).
+    #[arg(long, value_parser = ranges::count(0, 8))]
+    pub passes: Option<usize>,
     /// Rollout curriculum: start at 2 steps, one more every this many steps (0: off)
     /// [default: 100].
     #[arg(long, value_parser = ranges::count(0, 10_000_000))]
@@ -364,6 +370,13 @@ fn architecture(args: &TrainDynamicsArgs, relations: RelationForm) -> anyhow::Re
     architecture.inference.hidden = hidden;
     architecture.dynamics.hidden = hidden;
     architecture.dynamics.history = args.history.unwrap_or(2);
+    architecture.dynamics.passes = args.passes.unwrap_or(0);
+    if architecture.dynamics.passes > 0 && relations != RelationForm::Central {
+        return Err(crate::Error::usage(
+            "--passes needs the central dynamics (--relations central)",
+        )
+        .into());
+    }
     architecture.dynamics.edge_param = !args.no_edge_param;
     architecture.dynamics.relations = relations;
     architecture.inference.smoothing = args.smoothing.unwrap_or(0);
@@ -430,8 +443,17 @@ fn resume(
     data: &serde_json::Value,
     device: &Device,
 ) -> anyhow::Result<(DynamicsRun, KeypointsFrom)> {
-    let mut run = DynamicsRun::resume(&args.out, args.variant, device)
+    let saved = DynamicsRun::resume(&args.out, args.variant, device)
         .with_context(|| format!("cannot resume from {}", args.out.display()))?;
+    let saved_passes = saved.options.architecture.dynamics.passes;
+    let mut run = match args.passes.filter(|p| *p != saved_passes) {
+        Some(p) => {
+            drop(saved);
+            DynamicsRun::resume_with_passes(&args.out, args.variant, device, Some(p))
+                .with_context(|| format!("cannot resume from {}", args.out.display()))?
+        }
+        None => saved,
+    };
     let o = run.options.clone();
     let (inf, dynm) = (o.architecture.inference, o.architecture.dynamics);
     // A new keypoint source starts a fine-tuning stage (say, on detected keypoints after
@@ -478,6 +500,12 @@ fn resume(
         o.supervise_types_weight,
     )?;
     let mut changed = serde_json::Map::new();
+    if o.architecture.dynamics.passes != saved_passes {
+        changed.insert(
+            "passes".into(),
+            serde_json::json!([saved_passes, o.architecture.dynamics.passes]),
+        );
+    }
     // How often to validate and save schedules the run without changing what it learns: a
     // stage may change them (validation on more, larger graphs costs more), recorded.
     if let Some(v) = args.valid_every.filter(|v| *v != o.valid_every) {
