@@ -67,7 +67,8 @@ pub enum Command {
     Figure(figure::FigureArgs),
     /// Train a module resumably: perception (Transporter keypoints) or dynamics (the
     /// inference and dynamics modules, or the no-inference baseline).
-    Train(train::TrainArgs),
+    // Boxed: the training options are by far the largest arguments.
+    Train(Box<train::TrainArgs>),
     /// Measure throughput: simulation and rendering, the Fabric world, the Transporter
     /// (detection, training steps) and causal discovery (graphs, refinement, rollouts).
     Bench(bench::BenchArgs),
@@ -89,7 +90,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(args) => eval::run(args),
         Command::Calibrate(args) => calibrate::run(args),
         Command::Figure(args) => figure::run(args),
-        Command::Train(args) => train::run(args),
+        Command::Train(args) => train::run(*args),
         Command::Bench(args) => bench::run(args),
     }
 }

@@ -216,19 +216,20 @@ impl DynamicsRun {
 
     /// Continues the run of `variant` saved in `out`; `steps` replaces the planned total.
     pub fn resume(out: &Path, variant: Variant, device: &Device) -> Result<Self> {
-        Self::resume_with_passes(out, variant, device, None)
+        Ok(Self::resume_with_passes(out, variant, device, None)?.0)
     }
 
     /// [`DynamicsRun::resume`], with the dynamics grown to `passes` correction passes (see
     /// `DynamicsConfig::passes`) where that is more than the run has: the new passes start
     /// from their initialisation (gates at zero, so the model predicts what it did), the
-    /// rest from the saved weights and optimizer state.
+    /// rest from the saved weights and optimizer state. Also returns the passes the saved
+    /// run had.
     pub fn resume_with_passes(
         out: &Path,
         variant: Variant,
         device: &Device,
         passes: Option<usize>,
-    ) -> Result<Self> {
+    ) -> Result<(Self, usize)> {
         let cfg = CheckpointConfig::read(out)?;
         let config_path = out.join(checkpoint::CONFIG_FILE);
         let section = CausalSection::read(&cfg, variant, &Checkpoint::Folder(out.to_path_buf()))?
@@ -279,7 +280,7 @@ impl DynamicsRun {
         run.param_calibration = section.param_calibration;
         run.record = section.record;
         run.train_secs = super::resume::recorded_train_secs(&run.record);
-        Ok(run)
+        Ok((run, saved_passes))
     }
 
     /// Sets the planned total of a resumed run; it must lie beyond the current step.

@@ -443,17 +443,9 @@ fn resume(
     data: &serde_json::Value,
     device: &Device,
 ) -> anyhow::Result<(DynamicsRun, KeypointsFrom)> {
-    let saved = DynamicsRun::resume(&args.out, args.variant, device)
-        .with_context(|| format!("cannot resume from {}", args.out.display()))?;
-    let saved_passes = saved.options.architecture.dynamics.passes;
-    let mut run = match args.passes.filter(|p| *p != saved_passes) {
-        Some(p) => {
-            drop(saved);
-            DynamicsRun::resume_with_passes(&args.out, args.variant, device, Some(p))
-                .with_context(|| format!("cannot resume from {}", args.out.display()))?
-        }
-        None => saved,
-    };
+    let (mut run, saved_passes) =
+        DynamicsRun::resume_with_passes(&args.out, args.variant, device, args.passes)
+            .with_context(|| format!("cannot resume from {}", args.out.display()))?;
     let o = run.options.clone();
     let (inf, dynm) = (o.architecture.inference, o.architecture.dynamics);
     // A new keypoint source starts a fine-tuning stage (say, on detected keypoints after
