@@ -164,16 +164,12 @@ impl FusedCentral {
         // The forces, then each correction pass at the positions the accelerations so far
         // reach (the same sums as the candle step, in its order).
         s.accel.clear();
-        for bi in 0..b {
-            for k in 0..n {
-                let own = &s.own[(bi * n + k) * 5..];
-                s.accel.push([own[0], own[1]]);
-            }
-        }
         s.at.clear();
         s.moved.clear();
         for bi in 0..b {
             for k in 0..n {
+                let own = &s.own[(bi * n + k) * 5..];
+                s.accel.push([own[0], own[1]]);
                 s.at.push(at(bi, h - 1, k));
                 s.moved.push(velocity(bi, k));
             }
@@ -301,10 +297,8 @@ impl FusedCentral {
             s.encoded.resize(s.rows.len(), 0.0);
             encoder.forward(self.isa, &s.gathered, s.rows.len(), &mut s.encoded);
             for (&r, &e) in s.rows.iter().zip(&s.encoded) {
-                let mut stiffness = e.max(0.0) + (-e.abs()).exp().ln_1p();
-                if gate.is_some() {
-                    stiffness *= g;
-                }
+                // Times 1 without a gate: exact, the same bits as no multiplication.
+                let stiffness = (e.max(0.0) + (-e.abs()).exp().ln_1p()) * g;
                 s.magnitude[r] += stiffness * s.stretch[r] * weights[r * k_types + k];
             }
         }
