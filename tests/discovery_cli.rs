@@ -704,4 +704,27 @@ fn calibrate_fits_the_posterior_temperature_and_eval_reports_calibration() {
     }
     assert_clean_failure(&ranged("none=0.1:1"), "--param-range none=0.1:1");
     assert_eq!(before, std::fs::read(dir.join("ckpt/config.json")).unwrap());
+    // The likelihood averaged over the searched relation's range needs that range; it is
+    // written with the fit, kept by the next calibration and removed by `--marginal 0`.
+    let with = |extra: &[&str]| {
+        let mut a = args(&names[searched]).to_vec();
+        a.extend(extra);
+        run_in(dir, &a)
+    };
+    assert_clean_failure(&with(&["--marginal", "4"]), "--marginal");
+    assert_eq!(before, std::fs::read(dir.join("ckpt/config.json")).unwrap());
+    ok(&with(&["--marginal", "4", "--param-range", &spec]));
+    assert_eq!(
+        config(dir)["dynamics"]["architecture"]["refine"]["marginal"],
+        4
+    );
+    ok(&with(&[]));
+    assert_eq!(
+        config(dir)["dynamics"]["architecture"]["refine"]["marginal"],
+        4
+    );
+    ok(&with(&["--marginal", "0"]));
+    assert!(config(dir)["dynamics"]["architecture"]["refine"]
+        .get("marginal")
+        .is_none());
 }

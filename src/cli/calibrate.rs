@@ -56,6 +56,13 @@ pub struct CalibrateArgs {
     /// Written into the checkpoint with the fit.
     #[arg(long = "param-range", value_name = "KIND=MIN:MAX")]
     pub param_range: Vec<String>,
+    /// Score each searched relation by its likelihood averaged over this many lengths
+    /// across its `--param-range` instead of at its best length (0: its best; default: the
+    /// checkpoint's setting), so that a relation the frames do not pin to a length gains
+    /// nothing by fitting one. Needs `--param-search` and a range. Written into the
+    /// checkpoint with the fit.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(0..=64))]
+    pub marginal: Option<u32>,
     /// Fit the temperature and the floor only, keeping the checkpoint's type offsets.
     #[arg(long)]
     pub no_bias: bool,
@@ -91,10 +98,23 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
             .map(|name| learned_relation(name, &names, &format!("--search {name}"), "to search"))
             .collect::<anyhow::Result<_>>()?;
     }
+    if let Some(points) = args.marginal {
+        base.marginal = points as usize;
+    }
     for spec in &args.param_range {
         let (edge_type, range) = parse_param_range(spec, &names)?;
         base.param_ranges.retain(|r| r.edge_type != edge_type);
         base.param_ranges.extend(range);
+    }
+    if base.marginal > 0 {
+        for (t, name) in names.iter().enumerate().filter(|&(t, _)| base.searches(t)) {
+            anyhow::ensure!(
+                base.param_ranges.iter().any(|r| r.edge_type == t),
+                "--marginal averages a relation's likelihood over its parameter's range, but the searched relation {} has none (give it one with --param-range {}=MIN:MAX)",
+                name,
+                name
+            );
+        }
     }
     let mut candidate = loaded.model.config.clone();
     candidate.refine = Some(base.clone());
@@ -273,6 +293,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         serde_json::to_value(&fit.param_ranges)?,
         fit.param_ranges.is_empty(),
     );
+    set("marginal", fit.marginal.into(), fit.marginal == 0);
     section.insert(
         "calibration".into(),
         serde_json::json!({

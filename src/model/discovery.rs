@@ -1072,6 +1072,67 @@ mod tests {
         }
     }
 
+    /// The likelihood averaged over a range of one length is the likelihood at that length:
+    /// with the range closed to one value, scoring over a grid gives the graph, parameters
+    /// and scores of scoring at it. Over a real range, every pair ends as a type it scores
+    /// best as and a searched relation's parameter inside its range.
+    #[test]
+    fn the_marginal_over_a_single_length_is_the_likelihood_at_it() {
+        let dev = Device::Cpu;
+        let track = circling_track(4, 30);
+        let refined = |marginal: usize, min: f64, max: f64| {
+            let mut config = tiny();
+            config.refine = Some(RefineConfig {
+                rollout: 3,
+                sweeps: 4,
+                stride: 2,
+                smoothing: 0,
+                temperature: 2.0,
+                param_search: 2,
+                searched_types: vec![2],
+                param_ranges: vec![ParamRange {
+                    edge_type: 2,
+                    min,
+                    max,
+                }],
+                marginal,
+                ..RefineConfig::default()
+            });
+            config.validate().unwrap();
+            infer_graphs(&seeded_model(config, 3), &[&track], 0, 30, &dev)
+                .unwrap()
+                .remove(0)
+        };
+        let point = refined(0, 0.4, 0.4);
+        let averaged = refined(5, 0.4, 0.4);
+        assert_eq!(point.types, averaged.types);
+        assert_eq!(point.params, averaged.params);
+        assert_eq!(point.evidence, averaged.evidence);
+        let wide = refined(6, 0.1, 1.0);
+        let evidence = wide.evidence.as_ref().unwrap();
+        for p in 0..wide.types.len() {
+            let scores = &evidence.scores[p];
+            let t = wide.types[p];
+            let best = wide.probs[p]
+                .iter()
+                .enumerate()
+                .max_by(|x, y| x.1.total_cmp(y.1))
+                .unwrap()
+                .0;
+            assert_eq!(best, t, "pair {p}: {scores:?}");
+            if t == 2 {
+                assert!((0.1..=1.0).contains(&wide.params[p]), "{}", wide.params[p]);
+            }
+        }
+        // A marginal needs a parameter search to report a parameter from.
+        let mut config = tiny();
+        config.refine = Some(RefineConfig {
+            marginal: 4,
+            ..RefineConfig::default()
+        });
+        assert!(config.validate().is_err());
+    }
+
     /// A track of `n` keypoints on circles of different speeds, `frames` long (no simulator:
     /// the model layer never imports one).
     fn circling_track(n: usize, frames: usize) -> crate::model::tracks::Track {

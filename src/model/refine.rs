@@ -91,6 +91,18 @@ pub struct RefineConfig {
     /// springs (see `vcdn calibrate --param-range`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub param_ranges: Vec<ParamRange>,
+    /// Score a searched relation by its likelihood averaged over its parameter's range
+    /// (this many evenly spaced values across [`RefineConfig::param_ranges`], tempered as
+    /// the posterior is) instead of at the parameter the likelihood likes best (0: the
+    /// best). Why: a relation with a free parameter fitted to the frames always explains
+    /// them at least as well as none, and best where it matters least: a spring between two
+    /// balls that rods already hold pulls little at any length, so its best length picks up
+    /// the model's small errors and wins. Averaged over the lengths a spring may have, a
+    /// relation that the frames pin to one length keeps most of its evidence, and one that
+    /// fits equally at every length gains nothing (the Occam factor of Bayesian model
+    /// comparison).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub marginal: usize,
 }
 
 /// The range of one learned edge type's parameter (model units), see
@@ -127,6 +139,7 @@ impl Default for RefineConfig {
             param_search: 0,
             searched_types: Vec::new(),
             param_ranges: Vec::new(),
+            marginal: 0,
         }
     }
 }
@@ -140,6 +153,7 @@ impl RefineConfig {
             && (1..=100).contains(&self.stride)
             && self.smoothing <= 50
             && self.param_search <= 20
+            && self.marginal <= 64
             && self.temperature.is_finite()
             && self.temperature > 0.0
             && self.temperature <= 1e6
@@ -148,10 +162,11 @@ impl RefineConfig {
             && self.bias.iter().all(|b| b.is_finite() && b.abs() <= 20.0)
             && self.param_ranges.iter().all(|r| {
                 r.edge_type > 0 && r.min.is_finite() && r.max.is_finite() && r.min <= r.max
-            });
+            })
+            && (self.marginal == 0 || self.param_search > 0);
         if !fits {
             return Err(format!(
-                "graph refinement needs a rollout, sweep count and stride of 1 to 100, a smoothing of at most 50 frames, a parameter search of at most 20 steps, a temperature above 0 (at most 1e6), a temperature exponent of 0 to 2, a floor in [0, 0.5), type offsets of at most 20 in size and parameter ranges of a relation (not type 0) with a finite minimum at most their maximum, got {self:?}"
+                "graph refinement needs a rollout, sweep count and stride of 1 to 100, a smoothing of at most 50 frames, a parameter search of at most 20 steps, a marginal over at most 64 parameters (with a parameter search), a temperature above 0 (at most 1e6), a temperature exponent of 0 to 2, a floor in [0, 0.5), type offsets of at most 20 in size and parameter ranges of a relation (not type 0) with a finite minimum at most their maximum, got {self:?}"
             ));
         }
         Ok(())
@@ -181,6 +196,46 @@ impl RefineConfig {
             .iter()
             .filter(|r| r.edge_type == edge_type)
             .fold(param, |p, r| (p as f64).clamp(r.min, r.max) as f32)
+    }
+
+    /// Whether the parameter of learned edge type `edge_type` is searched (see
+    /// [`RefineConfig::searched_types`]; type 0 is no relation, whose parameter acts on
+    /// nothing).
+    pub fn searches(&self, edge_type: usize) -> bool {
+        self.param_search > 0
+            && edge_type != 0
+            && (self.searched_types.is_empty() || self.searched_types.contains(&edge_type))
+    }
+
+    /// The parameters a searched type's likelihood is averaged over (see
+    /// [`RefineConfig::marginal`]): the midpoints of `marginal` equal parts of its range.
+    /// None when the type is scored at one parameter (no marginal, not searched, or no range).
+    pub fn marginal_grid(&self, edge_type: usize) -> Option<Vec<f32>> {
+        if self.marginal == 0 || !self.searches(edge_type) {
+            return None;
+        }
+        let range = self
+            .param_ranges
+            .iter()
+            .find(|r| r.edge_type == edge_type)?;
+        let width = (range.max - range.min) / self.marginal as f64;
+        Some(
+            (0..self.marginal)
+                .map(|g| (range.min + (g as f64 + 0.5) * width) as f32)
+                .collect(),
+        )
+    }
+
+    /// The score of a relation averaged over its parameter's grid (see
+    /// [`RefineConfig::marginal`]): `-t ln mean_g exp(-scores[g] / t)`, at the posterior's
+    /// temperature for `windows` windows, so that its logit is the log of the mean tempered
+    /// likelihood.
+    pub fn marginal_score(&self, scores: &[f64], windows: usize) -> f64 {
+        let t = self.temperature_at(windows);
+        let best = scores.iter().copied().fold(f64::INFINITY, f64::min);
+        let mean =
+            scores.iter().map(|s| (-(s - best) / t).exp()).sum::<f64>() / scores.len() as f64;
+        best - t * mean.ln()
     }
 
     /// The type a pair's scores choose: the largest logit (see [`RefineConfig::logits`]).
@@ -367,43 +422,67 @@ pub fn refine_types(
     let mut params = proposal.params.to_vec();
     let mut conditional = vec![vec![0f64; k]; pairs];
     let mut passes = 0;
+    let grids: Vec<Option<Vec<f32>>> = (0..k).map(|t| config.marginal_grid(t)).collect();
+    // Per pair, the grid parameter the likelihood liked best when its type was last scored
+    // over a grid: where a search of that pair's parameter starts.
+    let mut grid_best: Vec<Option<f32>> = vec![None; pairs];
     // Up to `sweeps` sweeps that may move pairs, and one more when the last of them moved
     // some pair, so that every pair is scored against the graph of the others as it ends.
-    let mut sweep =
-        |types: &mut Vec<usize>, params: &[f32], conditional: &mut Vec<Vec<f64>>| -> Result<()> {
-            for _ in 0..=config.sweeps {
-                passes += 1;
-                let mut changed = false;
-                for p in 0..pairs {
-                    crate::interrupt::check()?;
-                    let candidates: Vec<(Vec<usize>, Vec<f32>)> = (0..k)
-                        .map(|t| {
-                            let mut c = types.clone();
-                            c[p] = t;
-                            (c, params.to_vec())
-                        })
-                        .collect();
-                    let scores = score(&candidates)?;
-                    let best = config.choose(&scores, w);
-                    if best != types[p] {
-                        types[p] = best;
-                        changed = true;
+    let mut sweep = |types: &mut Vec<usize>,
+                     params: &[f32],
+                     conditional: &mut Vec<Vec<f64>>,
+                     grid_best: &mut Vec<Option<f32>>|
+     -> Result<()> {
+        for _ in 0..=config.sweeps {
+            passes += 1;
+            let mut changed = false;
+            for p in 0..pairs {
+                crate::interrupt::check()?;
+                // Every type at the pair's parameter, or over its grid (see
+                // `RefineConfig::marginal`), scored in one batch.
+                let mut candidates: Vec<(Vec<usize>, Vec<f32>)> = Vec::new();
+                let mut spans = Vec::with_capacity(k);
+                for (t, grid) in grids.iter().enumerate() {
+                    let mut c = types.clone();
+                    c[p] = t;
+                    let values = grid.clone().unwrap_or_else(|| vec![params[p]]);
+                    spans.push(candidates.len()..candidates.len() + values.len());
+                    for v in values {
+                        let mut q = params.to_vec();
+                        q[p] = v;
+                        candidates.push((c.clone(), q));
                     }
-                    conditional[p] = scores;
                 }
-                if !changed {
-                    break;
+                let all = score(&candidates)?;
+                let scores: Vec<f64> = spans
+                    .iter()
+                    .zip(&grids)
+                    .map(|(span, grid)| match grid {
+                        Some(_) => config.marginal_score(&all[span.clone()], w),
+                        None => all[span.start],
+                    })
+                    .collect();
+                let best = config.choose(&scores, w);
+                if let (Some(grid), Some(span)) = (&grids[best], spans.get(best)) {
+                    let g = argmin(&all[span.clone()]);
+                    grid_best[p] = Some(grid[g]);
                 }
+                if best != types[p] {
+                    types[p] = best;
+                    changed = true;
+                }
+                conditional[p] = scores;
             }
-            Ok(())
-        };
-    sweep(&mut types, &params, &mut conditional)?;
+            if !changed {
+                break;
+            }
+        }
+        Ok(())
+    };
+    sweep(&mut types, &params, &mut conditional, &mut grid_best)?;
     if config.param_search > 0 {
-        // Type 0 is no relation (see `CausalConfig::prior`): its parameter acts on nothing.
-        let searched = |t: usize| {
-            t != 0 && (config.searched_types.is_empty() || config.searched_types.contains(&t))
-        };
-        for p in (0..pairs).filter(|&p| searched(types[p])) {
+        let searched = |t: usize| config.searches(t);
+        let search = |p: usize, types: &[usize], params: &mut Vec<f32>| -> Result<()> {
             for (step, reach) in [(0.1f32, config.param_search as i32), (0.025, 3)] {
                 let centre = config.bounded_param(types[p], params[p]);
                 let candidates: Vec<(Vec<usize>, Vec<f32>)> = (-reach..=reach)
@@ -412,26 +491,42 @@ pub fn refine_types(
                     .map(|l| {
                         let mut c = params.clone();
                         c[p] = l;
-                        (types.clone(), c)
+                        (types.to_vec(), c)
                     })
                     .collect();
                 if candidates.is_empty() {
                     break;
                 }
                 let scores = score(&candidates)?;
-                let best = scores
-                    .iter()
-                    .enumerate()
-                    .min_by(|a, b| a.1.total_cmp(b.1))
-                    .map_or(0, |(i, _)| i);
-                params[p] = candidates[best].1[p];
+                params[p] = candidates[argmin(&scores)].1[p];
             }
+            Ok(())
+        };
+        let mut found = vec![false; pairs];
+        for p in (0..pairs).filter(|&p| searched(types[p])) {
+            // A grid's best value is a better start than the proposal's when the pair's
+            // relation was scored over its whole range.
+            if let Some(l) = grid_best[p] {
+                params[p] = l;
+            }
+            search(p, &types, &mut params)?;
+            found[p] = true;
         }
         // The types again, scored under the parameters found; a pair that ends as a type
-        // that is not searched keeps the proposal's parameter.
-        sweep(&mut types, &params, &mut conditional)?;
+        // that is not searched keeps the proposal's parameter, and one that ends as a
+        // searched type only now gets its parameter searched (scored over the grid, its
+        // type did not depend on it).
+        sweep(&mut types, &params, &mut conditional, &mut grid_best)?;
         for p in (0..pairs).filter(|&p| !searched(types[p])) {
             params[p] = proposal.params[p];
+        }
+        if config.marginal > 0 {
+            for p in (0..pairs).filter(|&p| searched(types[p]) && !found[p]) {
+                if let Some(l) = grid_best[p] {
+                    params[p] = l;
+                }
+                search(p, &types, &mut params)?;
+            }
         }
     }
     // The parameters reported are the ones the kept types were scored with.
@@ -449,6 +544,13 @@ pub fn refine_types(
         passes,
         params,
     }))
+}
+
+fn argmin(v: &[f64]) -> usize {
+    v.iter()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(b.1))
+        .map_or(0, |(i, _)| i)
 }
 
 fn argmax(v: &[f64]) -> usize {
@@ -556,6 +658,46 @@ mod tests {
             };
             assert!(c.validate().is_err());
         }
+    }
+
+    /// Averaged over its parameter's range, a relation that fits equally at every length
+    /// gains nothing over its score there, and one pinned to one length keeps its score
+    /// there less `t ln G` (the share of the range where it fits).
+    #[test]
+    fn the_marginal_charges_a_relation_for_the_lengths_it_does_not_fit() {
+        let config = RefineConfig {
+            temperature: 2.0,
+            temperature_exponent: 0.5,
+            param_search: 2,
+            searched_types: vec![2],
+            param_ranges: vec![ParamRange {
+                edge_type: 2,
+                min: 0.2,
+                max: 1.0,
+            }],
+            marginal: 4,
+            ..RefineConfig::default()
+        };
+        config.validate().unwrap();
+        let grid = config.marginal_grid(2).unwrap();
+        assert_eq!(grid, vec![0.3, 0.5, 0.7, 0.9]);
+        // Only searched types with a range get a grid.
+        assert_eq!(config.marginal_grid(1), None);
+        assert_eq!(config.marginal_grid(0), None);
+        let unranged = RefineConfig {
+            param_ranges: Vec::new(),
+            ..config.clone()
+        };
+        assert_eq!(unranged.marginal_grid(2), None);
+        // t = 2 * 4^0.5 = 4.
+        let flat = config.marginal_score(&[7.0; 4], 4);
+        assert!((flat - 7.0).abs() < 1e-12, "{flat}");
+        let pinned = config.marginal_score(&[7.0, 1e6, 1e6, 1e6], 4);
+        assert!((pinned - (7.0 + 4.0 * 4f64.ln())).abs() < 1e-9, "{pinned}");
+        // Never better than the grid's best, never worse than its mean.
+        let mixed = [5.0, 9.0, 6.0, 20.0];
+        let m = config.marginal_score(&mixed, 4);
+        assert!(m > 5.0 && m < mixed.iter().sum::<f64>() / 4.0, "{m}");
     }
 
     #[test]
