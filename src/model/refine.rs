@@ -529,7 +529,8 @@ pub fn refine_types(
             }
         }
     }
-    // The parameters reported are the ones the kept types were scored with.
+    // The parameters reported are the ones the kept types were scored with (with a marginal,
+    // the best found for a type scored over its range), held within their ranges.
     for (p, &t) in params.iter_mut().zip(&types) {
         *p = config.bounded_param(t, *p);
     }
