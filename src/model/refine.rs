@@ -445,9 +445,9 @@ pub fn refine_types(
                 for (t, grid) in grids.iter().enumerate() {
                     let mut c = types.clone();
                     c[p] = t;
-                    let values = grid.clone().unwrap_or_else(|| vec![params[p]]);
+                    let values = grid.as_deref().unwrap_or(std::slice::from_ref(&params[p]));
                     spans.push(candidates.len()..candidates.len() + values.len());
-                    for v in values {
+                    for &v in values {
                         let mut q = params.to_vec();
                         q[p] = v;
                         candidates.push((c.clone(), q));
@@ -463,9 +463,8 @@ pub fn refine_types(
                     })
                     .collect();
                 let best = config.choose(&scores, w);
-                if let (Some(grid), Some(span)) = (&grids[best], spans.get(best)) {
-                    let g = argmin(&all[span.clone()]);
-                    grid_best[p] = Some(grid[g]);
+                if let Some(grid) = &grids[best] {
+                    grid_best[p] = Some(grid[argmin(&all[spans[best].clone()])]);
                 }
                 if best != types[p] {
                     types[p] = best;
