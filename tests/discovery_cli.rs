@@ -584,6 +584,27 @@ fn calibrate_fits_the_posterior_temperature_and_eval_reports_calibration() {
         (0.0..=1.0).contains(&ece) && (0.0..=2.0).contains(&brier),
         "{cal}"
     );
+    // A sub-pixel fit needs keypoints that follow the balls; this 30-step perception's do
+    // not, and the fit says so without writing anything.
+    let before = std::fs::read(dir.join("ckpt/config.json")).unwrap();
+    assert_clean_failure(
+        &run_in(
+            dir,
+            &[
+                "calibrate",
+                "--checkpoint",
+                "ckpt",
+                "--data",
+                "valid",
+                "--observed",
+                "20",
+                "--subpixel",
+                "fit",
+            ],
+        ),
+        "sub-pixel fit",
+    );
+    assert_eq!(before, std::fs::read(dir.join("ckpt/config.json")).unwrap());
     // Bad input: a folder without episodes, a dry run leaves the config alone.
     std::fs::create_dir(dir.join("empty")).unwrap();
     let out = run_in(

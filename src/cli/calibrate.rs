@@ -9,14 +9,17 @@ use candle_core::Device;
 use clap::Args;
 
 use super::common::{
-    dynamics_section_mut, eval_entries, perception_source, recorded_command, tracks_with_progress,
-    KeypointsFrom,
+    dynamics_section_mut, eval_entries, leaves_out_unused, perception_source, progress,
+    recorded_command, tracks_detected_by, KeypointsFrom,
 };
 use crate::data::relation::RelationKind;
 use crate::eval::calibration::{fit_posterior, mean_nll, reliability, Scored};
+use crate::eval::keypoints::{fit_subpixel, SubpixelFit};
+use crate::model::checkpoint::{load_perception, PerceptionSection};
 use crate::model::checkpoint::{Checkpoint, CheckpointConfig};
 use crate::model::discovery::{infer_graphs, load_causal, Variant};
 use crate::model::refine::{ParamRange, RefineConfig};
+use crate::model::subpixel::{AxisMap, Subpixel};
 
 /// Arguments of `vcdn calibrate`.
 #[derive(Debug, Args)]
@@ -63,6 +66,13 @@ pub struct CalibrateArgs {
     /// checkpoint with the fit.
     #[arg(long, value_parser = clap::value_parser!(u32).range(0..=64))]
     pub marginal: Option<u32>,
+    /// `fit`: first fit the perception's sub-pixel refinement on the same episodes (each
+    /// keypoint moved to its ball's colour centroid and mapped into the dynamics'
+    /// coordinates), then the posterior on the refined keypoints; `off`: detect without one.
+    /// Default: the checkpoint's setting. Written into the checkpoint's perception section.
+    /// Only for the checkpoint's own perception.
+    #[arg(long, value_enum)]
+    pub subpixel: Option<SubpixelAction>,
     /// Fit the temperature and the floor only, keeping the checkpoint's type offsets.
     #[arg(long)]
     pub no_bias: bool,
@@ -74,6 +84,15 @@ pub struct CalibrateArgs {
     /// Print the fit without writing it.
     #[arg(long)]
     pub dry_run: bool,
+}
+
+/// What `vcdn calibrate --subpixel` does to the perception's sub-pixel refinement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SubpixelAction {
+    /// Fit it on the calibration episodes.
+    Fit,
+    /// Remove it.
+    Off,
 }
 
 /// Runs `vcdn calibrate`.
@@ -120,16 +139,60 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     candidate.refine = Some(base.clone());
     candidate.validate().map_err(anyhow::Error::msg)?;
     let perception = perception_source(args.keypoints, args.perception.as_deref(), &checkpoint)?;
+    anyhow::ensure!(
+        args.subpixel.is_none()
+            || (args.perception.is_none() && args.keypoints == KeypointsFrom::Perception),
+        "--subpixel changes the checkpoint's own perception: it cannot go with --perception or --keypoints ground-truth"
+    );
     let entries = eval_entries(&args.data)?;
     anyhow::ensure!(
         !entries.is_empty(),
         "{} holds no episodes",
         args.data.display()
     );
-    let tracks = tracks_with_progress(
+    let mut loaded_perception = perception
+        .as_ref()
+        .map(|p| load_perception(p, &device))
+        .transpose()?;
+    let mut subpixel_fit: Option<SubpixelFit> = None;
+    if let Some(action) = args.subpixel {
+        let p = loaded_perception.take().context("checked: a perception")?;
+        loaded_perception = Some(match action {
+            SubpixelAction::Off => p.with_subpixel(None),
+            SubpixelAction::Fit => {
+                let bar = progress(entries.len() as u64, "sub-pixel fit");
+                let settings = Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY);
+                let fit = fit_subpixel(&p, settings, &entries, &device, &mut || bar.inc(1))?;
+                bar.finish_and_clear();
+                println!(
+                    "sub-pixel refinement fitted on {} keypoints of {} episodes ({} with a colour centroid): distance to the truth (RMS, keypoint units) {:.5} as detected, {:.5} through the detector map, {:.5} refined; image map x {:.5} {:+.5}, y {:.5} {:+.5}",
+                    fit.keypoints,
+                    fit.episodes,
+                    fit.refined,
+                    fit.rmse_detected,
+                    fit.rmse_detector_map,
+                    fit.rmse_refined,
+                    fit.subpixel.image_to_keypoint.scale[0],
+                    fit.subpixel.image_to_keypoint.offset[0],
+                    fit.subpixel.image_to_keypoint.scale[1],
+                    fit.subpixel.image_to_keypoint.offset[1],
+                );
+                let refined = p.with_subpixel(Some(fit.subpixel));
+                subpixel_fit = Some(fit);
+                refined
+            }
+        });
+    }
+    // The nodes `vcdn eval` and `infer` give the graph: a perception with keypoints to spare
+    // leaves out those without a ball of their own.
+    let drop_unused = match &loaded_perception {
+        Some(p) => leaves_out_unused(p, &loaded, &checkpoint)?,
+        None => false,
+    };
+    let tracks = tracks_detected_by(
         &entries,
-        perception.as_ref(),
-        false,
+        loaded_perception.as_ref(),
+        drop_unused,
         &args.data.join(".vcdn-cache"),
         &device,
     )?;
@@ -258,6 +321,31 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let mut cfg = CheckpointConfig::read(&args.checkpoint)?;
+    // `--subpixel` (fit or off) rewrites the perception's refinement and its record.
+    if let (Some(_), Some(p)) = (args.subpixel, &loaded_perception) {
+        let section = cfg.perception.get_or_insert_with(|| PerceptionSection {
+            architecture: p.config,
+            subpixel: None,
+            record: Default::default(),
+        });
+        section.subpixel = p.model.subpixel;
+        match &subpixel_fit {
+            Some(fit) => section.record.insert(
+                "subpixel_calibration".into(),
+                serde_json::json!({
+                    "command": recorded_command(),
+                    "data": args.data.display().to_string(),
+                    "episodes": fit.episodes,
+                    "keypoints": fit.keypoints,
+                    "refined": fit.refined,
+                    "rmse_detected": fit.rmse_detected,
+                    "rmse_detector_map": fit.rmse_detector_map,
+                    "rmse_refined": fit.rmse_refined,
+                }),
+            ),
+            None => section.record.remove("subpixel_calibration"),
+        };
+    }
     let section = dynamics_section_mut(&mut cfg)?;
     let refine = section
         .get_mut("architecture")

@@ -11,7 +11,7 @@ use crate::data::dataset::{list_episodes, Dataset, EpisodeEntry};
 use crate::inspect::graph::NamedPair;
 use crate::inspect::source::{SimulationSpec, Source, SourceSpec, World};
 use crate::inspect::{Branch, InspectOptions, Inspection, Models};
-use crate::model::checkpoint::{load_perception, Checkpoint, PERCEPTION_FILE};
+use crate::model::checkpoint::{load_perception, Checkpoint, LoadedPerception, PERCEPTION_FILE};
 use crate::model::tracks::{load_tracks_selecting, Track};
 use crate::viz::recording::Sink;
 
@@ -362,10 +362,49 @@ pub fn tracks_with_progress(
     device: &Device,
 ) -> anyhow::Result<Vec<Track>> {
     let loaded = perception.map(|p| load_perception(p, device)).transpose()?;
+    tracks_detected_by(entries, loaded.as_ref(), drop_unused, cache_dir, device)
+}
+
+/// Whether detections of `perception` are to leave out the keypoints that find no ball of
+/// their own before the graph of `loaded` (from `checkpoint`) is inferred: when the perception
+/// has more keypoints than the dynamics was trained on (one made for videos of more balls),
+/// it has keypoints left over on videos of fewer balls, as `vcdn eval` measures them. Fewer
+/// keypoints than that is an error.
+pub fn leaves_out_unused(
+    perception: &LoadedPerception,
+    loaded: &crate::model::discovery::LoadedCausal,
+    checkpoint: &Checkpoint,
+) -> anyhow::Result<bool> {
+    let Some(trained) = loaded
+        .section
+        .record
+        .get("num_keypoints")
+        .and_then(|v| v.as_u64())
+    else {
+        return Ok(false);
+    };
+    let k = perception.config.num_keypoints as u64;
+    anyhow::ensure!(
+        k >= trained,
+        "perception {} detects {k} keypoints, fewer than the {trained} the dynamics in {} was trained on",
+        perception.checkpoint.label(),
+        checkpoint.label()
+    );
+    Ok(k > trained)
+}
+
+/// [`tracks_with_progress`] with the perception already loaded.
+pub fn tracks_detected_by(
+    entries: &[EpisodeEntry],
+    perception: Option<&LoadedPerception>,
+    drop_unused: bool,
+    cache_dir: &Path,
+    device: &Device,
+) -> anyhow::Result<Vec<Track>> {
     let bar = progress(entries.len() as u64, "keypoint tracks");
     let tracks = load_tracks_selecting(
         entries,
-        loaded.as_ref(),
+        perception,
         drop_unused,
         cache_dir,
         device,

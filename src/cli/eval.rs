@@ -9,8 +9,8 @@ use candle_core::Device;
 use clap::Args;
 
 use super::common::{
-    checkpoint_or_shipped, dynamics_section_mut, eval_entries, perception_source, progress, ranges,
-    tracks_with_progress, KeypointsFrom,
+    checkpoint_or_shipped, dynamics_section_mut, eval_entries, leaves_out_unused,
+    perception_source, progress, ranges, tracks_with_progress, KeypointsFrom,
 };
 use crate::data::dataset::EpisodeEntry;
 use crate::eval::counterfactual::{
@@ -103,27 +103,10 @@ fn discovery(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
         None => None,
     };
     let perception = perception_source(args.keypoints, args.perception.as_deref(), checkpoint)?;
-    // A perception with more keypoints than the dynamics was trained on (one made for videos
-    // of more balls) has keypoints left over on the main dataset too: those that find no
-    // ball are dropped there as on the extrapolation sets.
-    let mut drop_unused_main = false;
-    if let (Some(p), Some(trained)) = (
-        &perception,
-        loaded
-            .section
-            .record
-            .get("num_keypoints")
-            .and_then(|v| v.as_u64()),
-    ) {
-        let k = load_perception(p, &device)?.config.num_keypoints as u64;
-        anyhow::ensure!(
-            k >= trained,
-            "perception {} detects {k} keypoints, fewer than the {trained} the dynamics in {} was trained on",
-            p.label(),
-            checkpoint.label()
-        );
-        drop_unused_main = k > trained;
-    }
+    let drop_unused_main = match &perception {
+        Some(p) => leaves_out_unused(&load_perception(p, &device)?, &loaded, checkpoint)?,
+        None => false,
+    };
     let protocol = Protocol::default();
     // `drop_unused`: leave out detected keypoints that find no ball (videos with fewer balls
     // than the perception has keypoints).

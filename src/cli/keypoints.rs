@@ -40,11 +40,7 @@ pub fn run(args: KeypointsArgs) -> anyhow::Result<()> {
     let video = Video::open(&args.video)?;
     let model = &loaded.model;
     let (w, h) = video.size();
-    let map = PixelMap {
-        width: w,
-        height: h,
-        map_size: model.config.map_size(),
-    };
+    let map = PixelMap::of(model, w, h);
     let sink = args.recording.sink(None);
     let bar = progress(video.len() as u64, "keypoints");
     let detections = model.detect(&video.frames, sink.is_some(), &device, &mut |n| {
@@ -56,8 +52,7 @@ pub fn run(args: KeypointsArgs) -> anyhow::Result<()> {
         let file = KeypointsFile::new(
             checkpoint.label(),
             args.video.display().to_string(),
-            (w, h),
-            map.map_size,
+            map,
             &detections.keypoints,
             &detections.spread,
         );

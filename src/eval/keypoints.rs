@@ -11,6 +11,8 @@ use crate::data::matching::{match_keypoints, normalised_truth};
 use crate::data::video::Video;
 use crate::error::{Error, Result};
 use crate::model::checkpoint::LoadedPerception;
+use crate::model::subpixel::{fit_axis_map, Subpixel};
+use crate::model::tracks::LOST_KEYPOINT_SPREAD;
 use crate::stats::quartiles;
 
 /// How [`evaluate_keypoints`] measures.
@@ -111,5 +113,142 @@ pub fn evaluate_keypoints(
         max_mse: mse.iter().copied().fold(f64::NEG_INFINITY, f64::max),
         protocol: KEYPOINT_PROTOCOL.into(),
         episodes,
+    })
+}
+
+/// What [`fit_subpixel`] fitted, and how close it brings the keypoints to the truth.
+#[derive(Debug, Clone, Serialize)]
+pub struct SubpixelFit {
+    /// The refinement with its fitted maps.
+    pub subpixel: Subpixel,
+    /// Episodes fitted on.
+    pub episodes: usize,
+    /// Found keypoints (heatmap spread at most the lost bound) on a ball, over all frames.
+    pub keypoints: usize,
+    /// Of those, the ones whose colour centroid was found (the image map is fitted on them).
+    pub refined: usize,
+    /// Root mean squared distance (normalised units) to the truth of the found keypoints: as
+    /// detected, through the fitted detector map, and refined.
+    pub rmse_detected: f64,
+    /// See [`SubpixelFit::rmse_detected`].
+    pub rmse_detector_map: f64,
+    /// See [`SubpixelFit::rmse_detected`].
+    pub rmse_refined: f64,
+}
+
+/// Fits the maps of a sub-pixel refinement with `settings`'s radius, colour sigma and
+/// iterations for `perception` (its own refinement set aside) on `entries` with ground
+/// truth: each episode's keypoints are matched to its balls as [`evaluate_keypoints`] does,
+/// and the found keypoints (spread at most [`LOST_KEYPOINT_SPREAD`]) give pairs of detector
+/// position and colour centroid against the ball's normalised position.
+pub fn fit_subpixel(
+    perception: &LoadedPerception,
+    settings: Subpixel,
+    entries: &[EpisodeEntry],
+    device: &Device,
+    on_episode: &mut dyn FnMut(),
+) -> Result<SubpixelFit> {
+    // Per found keypoint on a ball: its detected position, its colour centroid (when one
+    // was found) and the ball's normalised position.
+    let (mut detected, mut centroid, mut truths) = (Vec::new(), Vec::new(), Vec::new());
+    for entry in entries {
+        let episode = Episode::read(&entry.path)?;
+        let mut video = Video::open(&entry.frames)?;
+        let n = video.len().min(episode.num_frames());
+        video.frames.truncate(n);
+        let d = perception.model.detect_unrefined(&video.frames, device)?;
+        let as64: Vec<Vec<[f64; 2]>> = d
+            .keypoints
+            .iter()
+            .map(|f| f.iter().map(|p| [p[0] as f64, p[1] as f64]).collect())
+            .collect();
+        let truth: Vec<Vec<[f64; 2]>> = (0..n)
+            .map(|t| {
+                episode
+                    .positions(t)
+                    .into_iter()
+                    .map(normalised_truth)
+                    .collect()
+            })
+            .collect();
+        let m = match_keypoints(&as64, &truth).ok_or_else(|| {
+            Error::invalid(format!(
+                "{}: {} keypoints cannot be matched to {} balls",
+                entry.path.display(),
+                perception.config.num_keypoints,
+                episode.num_balls()
+            ))
+        })?;
+        for (((frame, keypoints), spread), balls) in video
+            .frames
+            .iter()
+            .zip(&d.keypoints)
+            .zip(&d.spread)
+            .zip(&truth)
+        {
+            for (b, &k) in m.ball_to_keypoint.iter().enumerate() {
+                if spread[k] <= LOST_KEYPOINT_SPREAD {
+                    detected.push(keypoints[k]);
+                    centroid.push(settings.centroid(frame, keypoints[k]));
+                    truths.push([balls[b][0] as f32, balls[b][1] as f32]);
+                }
+            }
+        }
+        on_episode();
+    }
+    let (centroids, centroid_truth): (Vec<[f32; 2]>, Vec<[f32; 2]>) = centroid
+        .iter()
+        .zip(&truths)
+        .filter_map(|(c, y)| c.map(|c| (c, *y)))
+        .unzip();
+    let too_few = || {
+        Error::invalid(format!(
+            "sub-pixel fit: {} found keypoints on balls in {} episodes are too few to fit a map (at least 10, spread along both axes)",
+            truths.len(),
+            entries.len()
+        ))
+    };
+    let detector_to_keypoint = fit_axis_map(&detected, &truths).ok_or_else(too_few)?;
+    let image_to_keypoint = fit_axis_map(&centroids, &centroid_truth).ok_or_else(too_few)?;
+    let subpixel = Subpixel {
+        image_to_keypoint,
+        detector_to_keypoint,
+        ..settings
+    };
+    if subpixel.validate().is_err() {
+        return Err(Error::invalid(format!(
+            "sub-pixel fit: the keypoints do not follow the balls (fitted maps: detector {detector_to_keypoint:?}, image {image_to_keypoint:?}; a perception that finds the balls fits scales near 1)"
+        )));
+    }
+    let rmse = |points: &[[f32; 2]]| {
+        let sum: f64 = points
+            .iter()
+            .zip(&truths)
+            .map(|(p, y)| ((p[0] - y[0]) as f64).powi(2) + ((p[1] - y[1]) as f64).powi(2))
+            .sum();
+        (sum / points.len().max(1) as f64).sqrt()
+    };
+    let mapped: Vec<[f32; 2]> = detected
+        .iter()
+        .map(|p| detector_to_keypoint.apply(*p))
+        .collect();
+    // As detection refines: the centroid where one was found, the detector's map elsewhere.
+    let refined: Vec<[f32; 2]> = detected
+        .iter()
+        .zip(&centroid)
+        .map(|(p, c)| {
+            c.map_or(detector_to_keypoint.apply(*p), |c| {
+                image_to_keypoint.apply(c)
+            })
+        })
+        .collect();
+    Ok(SubpixelFit {
+        subpixel,
+        episodes: entries.len(),
+        keypoints: detected.len(),
+        refined: centroids.len(),
+        rmse_detected: rmse(&detected),
+        rmse_detector_map: rmse(&mapped),
+        rmse_refined: rmse(&refined),
     })
 }

@@ -7,7 +7,7 @@ use image::RgbImage;
 use serde::Serialize;
 
 use crate::error::Result;
-use crate::model::perception::{keypoint_to_image_fraction, preprocess, Transporter};
+use crate::model::perception::{preprocess, PixelMap, Transporter};
 
 /// One keypoint in one frame.
 #[derive(Debug, Clone, Serialize)]
@@ -44,16 +44,15 @@ pub struct KeypointsFile {
 
 impl KeypointsFile {
     /// The file for `keypoints[t][k]` (in [-1, 1]) with their heatmaps' `spread[t][k]`,
-    /// detected on frames `width` x `height` by a model with heatmaps `map_size` cells wide.
+    /// placed on the frames by `map`.
     pub fn new(
         checkpoint: String,
         video: String,
-        (width, height): (u32, u32),
-        map_size: usize,
+        map: PixelMap,
         keypoints: &[Vec<[f32; 2]>],
         spread: &[Vec<f32>],
     ) -> Self {
-        let px = |v: f64, len: u32| keypoint_to_image_fraction(v, map_size) * len as f64;
+        let (width, height) = (map.width, map.height);
         KeypointsFile {
             checkpoint,
             video,
@@ -68,9 +67,10 @@ impl KeypointsFile {
                         .zip(s)
                         .map(|(p, s)| {
                             let (x, y) = (p[0] as f64, p[1] as f64);
+                            let px = map.keypoint(*p);
                             KeypointJson {
-                                x_px: px(x, width),
-                                y_px: px(y, height),
+                                x_px: px[0] as f64,
+                                y_px: px[1] as f64,
                                 x,
                                 y,
                                 spread: *s as f64,

@@ -302,11 +302,7 @@ impl Inspection {
         )?
         .remove(0);
         let (width, height) = source.frames[0].dimensions();
-        let map = PixelMap {
-            width,
-            height,
-            map_size: models.perception.config.map_size(),
-        };
+        let map = PixelMap::of(&models.perception.model, width, height);
         Ok(Inspection {
             models,
             source,

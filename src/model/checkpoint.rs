@@ -20,6 +20,7 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use super::perception::{PerceptionConfig, Transporter};
+use super::subpixel::Subpixel;
 use crate::error::{Error, Result};
 use crate::io::write_atomic;
 
@@ -44,6 +45,10 @@ pub struct CheckpointConfig {
 pub struct PerceptionSection {
     /// The Transporter's architecture (it must agree with the weights).
     pub architecture: PerceptionConfig,
+    /// Sub-pixel refinement of its keypoints into the dynamics' coordinates (fitted by
+    /// `vcdn calibrate --subpixel fit`), none when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub subpixel: Option<Subpixel>,
     /// Everything about how it was trained and how well it does (free-form, written by training).
     #[serde(default, flatten)]
     pub record: serde_json::Map<String, serde_json::Value>,
@@ -345,8 +350,29 @@ pub struct LoadedPerception {
     pub config: PerceptionConfig,
     /// Where it was loaded from.
     pub checkpoint: Checkpoint,
-    /// FNV-1a hash of the weight file's bytes (keys caches of its detections).
+    /// FNV-1a hash of the weight file's bytes and the sub-pixel settings (keys caches of its
+    /// detections).
     pub fingerprint: u64,
+    /// FNV-1a hash of the weight file's bytes alone.
+    weights_fingerprint: u64,
+}
+
+impl LoadedPerception {
+    /// The perception with `subpixel` as its sub-pixel refinement (None: the detector's
+    /// keypoints), its fingerprint changed with it.
+    pub fn with_subpixel(mut self, subpixel: Option<Subpixel>) -> Self {
+        self.model.subpixel = subpixel;
+        self.fingerprint = detection_fingerprint(self.weights_fingerprint, subpixel.as_ref());
+        self
+    }
+}
+
+/// The fingerprint of detections by weights of fingerprint `weights` refined by `subpixel`.
+fn detection_fingerprint(weights: u64, subpixel: Option<&Subpixel>) -> u64 {
+    match subpixel {
+        None => weights,
+        Some(s) => fnv1a(format!("{s:?}").as_bytes(), weights),
+    }
 }
 
 /// FNV-1a over `bytes`, continuing from `h` (start from [`FNV_OFFSET`]); for cache keys.
@@ -383,7 +409,14 @@ pub fn load_perception(checkpoint: &Checkpoint, device: &Device) -> Result<Loade
     let (tensors, metadata) = parse_safetensors(&bytes, &weights)?;
     check_weights(&tensors, &weights)?;
     let mut config = infer_config(&tensors, &metadata, &weights)?;
+    let mut subpixel = None;
     if let Some(section) = CheckpointConfig::read_from(checkpoint)?.perception {
+        if let Some(s) = section.subpixel {
+            s.validate().map_err(|m| {
+                Error::format(checkpoint.path_of(CONFIG_FILE), format!("perception: {m}"))
+            })?;
+            subpixel = Some(s);
+        }
         let a = section.architecture;
         a.validate().map_err(|m| {
             Error::format(checkpoint.path_of(CONFIG_FILE), format!("perception: {m}"))
@@ -417,10 +450,13 @@ pub fn load_perception(checkpoint: &Checkpoint, device: &Device) -> Result<Loade
     model
         .freeze()
         .map_err(|e| Error::format(&weights, crate::error::candle_message(&e)))?;
+    let weights_fingerprint = fnv1a(&bytes, FNV_OFFSET);
     Ok(LoadedPerception {
         model,
         config,
         checkpoint: checkpoint.clone(),
-        fingerprint: fnv1a(&bytes, FNV_OFFSET),
-    })
+        fingerprint: weights_fingerprint,
+        weights_fingerprint,
+    }
+    .with_subpixel(subpixel))
 }

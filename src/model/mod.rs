@@ -26,4 +26,5 @@ mod inference_fused;
 pub mod perception;
 pub mod refine;
 pub mod resample;
+pub mod subpixel;
 pub mod tracks;

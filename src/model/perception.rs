@@ -490,6 +490,9 @@ pub struct Transporter {
     pub refiner_out: Conv,
     /// `[h]` linspace(-1, 1), for the Gaussian heatmaps.
     grid: Tensor,
+    /// How [`Transporter::detect`] refines its keypoints to sub-pixel precision in the
+    /// dynamics' coordinates (None: the detector's keypoints as they are).
+    pub subpixel: Option<super::subpixel::Subpixel>,
 }
 
 impl Transporter {
@@ -517,6 +520,7 @@ impl Transporter {
             refiner_blocks,
             refiner_out,
             grid,
+            subpixel: None,
         })
     }
 
@@ -648,13 +652,35 @@ pub const DETECT_BATCH: usize = 64;
 
 impl Transporter {
     /// Detects keypoints (and, with `heatmaps`, keeps the softmax heatmaps) on every frame,
-    /// [`DETECT_BATCH`] frames per forward pass in evaluation mode; `on_frames` is told how
+    /// [`DETECT_BATCH`] frames per forward pass in evaluation mode, then refines them where
+    /// [`Transporter::subpixel`] says how; `on_frames` is told how
     /// many frames each batch finished (for progress). Batches always start at the first frame,
     /// so the same video gives the same keypoints whichever command detects them.
     pub fn detect(
         &self,
         frames: &[image::RgbImage],
         heatmaps: bool,
+        device: &Device,
+        on_frames: &mut dyn FnMut(usize),
+    ) -> crate::Result<Detections> {
+        self.detect_then(frames, heatmaps, self.subpixel.as_ref(), device, on_frames)
+    }
+
+    /// [`Transporter::detect`] without the sub-pixel refinement or heatmaps: the detector's
+    /// own keypoints (what a refinement is fitted on).
+    pub fn detect_unrefined(
+        &self,
+        frames: &[image::RgbImage],
+        device: &Device,
+    ) -> crate::Result<Detections> {
+        self.detect_then(frames, false, None, device, &mut |_| ())
+    }
+
+    fn detect_then(
+        &self,
+        frames: &[image::RgbImage],
+        heatmaps: bool,
+        subpixel: Option<&super::subpixel::Subpixel>,
         device: &Device,
         on_frames: &mut dyn FnMut(usize),
     ) -> crate::Result<Detections> {
@@ -693,6 +719,12 @@ impl Transporter {
                 }
             }
             on_frames(chunk.len());
+        }
+        if let Some(subpixel) = subpixel {
+            let lost = super::tracks::LOST_KEYPOINT_SPREAD;
+            for ((frame, kp), spread) in frames.iter().zip(&mut keypoints).zip(&spread) {
+                *kp = subpixel.refine(frame, kp, spread, lost);
+            }
         }
         Ok(Detections {
             keypoints,
@@ -750,15 +782,32 @@ pub struct PixelMap {
     pub height: u32,
     /// Heatmap side of the perception model (keypoints are cell centres of that grid).
     pub map_size: usize,
+    /// When the keypoints are sub-pixel refined: the map from image coordinates to theirs
+    /// (they are drawn where its inverse puts them).
+    pub image_to_keypoint: Option<super::subpixel::AxisMap>,
 }
 
 impl PixelMap {
-    /// Pixel position of a keypoint in [-1, 1].
+    /// The map of `model`'s keypoints onto frames `width` x `height`.
+    pub fn of(model: &Transporter, width: u32, height: u32) -> Self {
+        PixelMap {
+            width,
+            height,
+            map_size: model.config.map_size(),
+            image_to_keypoint: model.subpixel.map(|s| s.image_to_keypoint),
+        }
+    }
+
+    /// Pixel position of a keypoint in [-1, 1] (0 at the frame's left or top edge).
     pub fn keypoint(&self, p: [f32; 2]) -> [f32; 2] {
-        let f = |v: f32, len: u32| {
-            (keypoint_to_image_fraction(v as f64, self.map_size) * len as f64) as f32
+        let fraction = |v: f32, axis: usize| match self.image_to_keypoint {
+            Some(m) => ((v - m.offset[axis]) / m.scale[axis] + 1.0) as f64 * 0.5,
+            None => keypoint_to_image_fraction(v as f64, self.map_size),
         };
-        [f(p[0], self.width), f(p[1], self.height)]
+        [
+            (fraction(p[0], 0) * self.width as f64) as f32,
+            (fraction(p[1], 1) * self.height as f64) as f32,
+        ]
     }
 }
 

@@ -618,6 +618,9 @@ impl PerceptionRun {
         );
         cfg.perception = Some(PerceptionSection {
             architecture: self.options.architecture,
+            // New weights place their keypoints in a frame of their own: a sub-pixel map
+            // fitted to earlier ones no longer holds (`vcdn calibrate --subpixel fit` again).
+            subpixel: None,
             record: self.record.clone(),
         });
         cfg.write(&self.out)

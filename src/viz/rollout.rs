@@ -334,6 +334,7 @@ mod tests {
             width: 100,
             height: 100,
             map_size: 16,
+            image_to_keypoint: None,
         };
         let e = ellipse([0.0, 0.0], [0.04, 0.0, 0.01], map);
         let centre = map.keypoint([0.0, 0.0]);

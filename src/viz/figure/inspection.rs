@@ -57,11 +57,7 @@ pub fn keypoint_figure(
         )));
     }
     let (w, h) = frames[0].dimensions();
-    let map = PixelMap {
-        width: w,
-        height: h,
-        map_size: model.config.map_size(),
-    };
+    let map = PixelMap::of(model, w, h);
     let columns_of = |picked: &[usize]| -> Result<Vec<KeypointColumn>> {
         let shown: Vec<RgbImage> = picked.iter().map(|&t| frames[t].clone()).collect();
         let det = model.detect(&shown, true, device, &mut |_| ())?;
