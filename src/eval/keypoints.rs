@@ -11,8 +11,8 @@ use crate::data::matching::{match_keypoints, normalised_truth};
 use crate::data::video::Video;
 use crate::error::{Error, Result};
 use crate::model::checkpoint::LoadedPerception;
+use crate::model::perception::LOST_KEYPOINT_SPREAD;
 use crate::model::subpixel::{fit_axis_map, Subpixel};
-use crate::model::tracks::LOST_KEYPOINT_SPREAD;
 use crate::stats::quartiles;
 
 /// How [`evaluate_keypoints`] measures.

@@ -646,6 +646,20 @@ pub struct Detections {
     pub spread: Vec<Vec<f32>>,
 }
 
+/// A keypoint whose heatmap spreads wider than this (median over an episode's frames,
+/// normalised units) has found no object to sit on. Measured with the shipped Ball
+/// perception (5 keypoints) on 3- and 4-ball videos: keypoints on a ball 0.21-0.30, the
+/// keypoints left over 0.63-0.89.
+pub const UNUSED_KEYPOINT_SPREAD: f32 = 0.45;
+
+/// A keypoint whose heatmap spreads wider than this in one frame has lost its object there
+/// (mostly a ball at or beyond the picture's edge): measured with the shipped Ball perception
+/// on the 50 validation episodes of seed 31 (37,500 keypoint frames), a keypoint lands more
+/// than 0.1 units from its ball in 1% of the frames with a spread up to 0.35, 7% at 0.35-0.4,
+/// 31% at 0.4-0.45, 53% at 0.45-0.5 and 95-100% above 0.6. The same bound as
+/// [`UNUSED_KEYPOINT_SPREAD`]: lost in most frames is unused.
+pub const LOST_KEYPOINT_SPREAD: f32 = UNUSED_KEYPOINT_SPREAD;
+
 /// Frames per forward pass of [`Transporter::detect`]: large enough to keep the GEMMs busy,
 /// small enough to keep a batch's activations in a few tens of megabytes.
 pub const DETECT_BATCH: usize = 64;
@@ -721,7 +735,7 @@ impl Transporter {
             on_frames(chunk.len());
         }
         if let Some(subpixel) = subpixel {
-            let lost = super::tracks::LOST_KEYPOINT_SPREAD;
+            let lost = LOST_KEYPOINT_SPREAD;
             for ((frame, kp), spread) in frames.iter().zip(&mut keypoints).zip(&spread) {
                 *kp = subpixel.refine(frame, kp, spread, lost);
             }

@@ -14,6 +14,7 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 
 use super::checkpoint::{fnv1a, read_safetensors, safetensors_bytes, LoadedPerception};
+use super::perception::{LOST_KEYPOINT_SPREAD, UNUSED_KEYPOINT_SPREAD};
 use crate::data::cloth::{is_cloth_episode, ClothEpisode, VIEW_HALF};
 use crate::data::dataset::EpisodeEntry;
 use crate::data::episode::Episode;
@@ -338,12 +339,6 @@ pub fn load_tracks(
     load_tracks_selecting(entries, perception, false, cache_dir, device, on_episode)
 }
 
-/// A keypoint whose heatmap spreads wider than this (median over an episode's frames,
-/// normalised units) has found no object to sit on. Measured with the shipped Ball
-/// perception (5 keypoints) on 3- and 4-ball videos: keypoints on a ball 0.21-0.30, the
-/// keypoints left over 0.63-0.89.
-pub const UNUSED_KEYPOINT_SPREAD: f32 = 0.45;
-
 /// The keypoints of a detection that sit on an object: those whose median heatmap spread
 /// over the frames is at most [`UNUSED_KEYPOINT_SPREAD`] (in order). A video with fewer
 /// objects than the perception has keypoints leaves the others unused.
@@ -369,14 +364,6 @@ fn median_spread(spread: &[Vec<f32>], k: usize) -> f32 {
     v.sort_by(f32::total_cmp);
     v.get(v.len() / 2).copied().unwrap_or(f32::INFINITY)
 }
-
-/// A keypoint whose heatmap spreads wider than this in one frame has lost its object there
-/// (mostly a ball at or beyond the picture's edge): measured with the shipped Ball perception
-/// on the 50 validation episodes of seed 31 (37,500 keypoint frames), a keypoint lands more
-/// than 0.1 units from its ball in 1% of the frames with a spread up to 0.35, 7% at 0.35-0.4,
-/// 31% at 0.4-0.45, 53% at 0.45-0.5 and 95-100% above 0.6. The same bound as
-/// [`UNUSED_KEYPOINT_SPREAD`]: lost in most frames is unused.
-pub const LOST_KEYPOINT_SPREAD: f32 = UNUSED_KEYPOINT_SPREAD;
 
 /// Detected keypoints with the frames where a keypoint lost its object (its heatmap spread
 /// above [`LOST_KEYPOINT_SPREAD`]) filled in, and which those are (`lost[t][k]`). A lost
