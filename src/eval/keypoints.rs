@@ -7,11 +7,11 @@ use serde::Serialize;
 
 use crate::data::dataset::EpisodeEntry;
 use crate::data::episode::Episode;
-use crate::data::matching::{match_keypoints, normalised_truth};
+use crate::data::matching::{match_keypoints, normalised_truth, KeypointMatch};
 use crate::data::video::Video;
 use crate::error::{Error, Result};
 use crate::model::checkpoint::LoadedPerception;
-use crate::model::perception::LOST_KEYPOINT_SPREAD;
+use crate::model::perception::{Detections, LOST_KEYPOINT_SPREAD};
 use crate::model::subpixel::{fit_axis_map, Subpixel};
 use crate::stats::quartiles;
 
@@ -65,37 +65,8 @@ pub fn evaluate_keypoints(
     }
     let mut episodes = Vec::with_capacity(entries.len());
     for entry in entries {
-        let episode = Episode::read(&entry.path)?;
-        let mut video = Video::open(&entry.frames)?;
-        let n = frames
-            .unwrap_or(usize::MAX)
-            .min(video.len())
-            .min(episode.num_frames());
-        video.frames.truncate(n);
-        let keypoints: Vec<Vec<[f64; 2]>> = perception
-            .model
-            .detect(&video.frames, false, device, &mut |_| ())?
-            .keypoints
-            .into_iter()
-            .map(|f| f.into_iter().map(|p| [p[0] as f64, p[1] as f64]).collect())
-            .collect();
-        let truth: Vec<Vec<[f64; 2]>> = (0..n)
-            .map(|t| {
-                episode
-                    .positions(t)
-                    .into_iter()
-                    .map(normalised_truth)
-                    .collect()
-            })
-            .collect();
-        let m = match_keypoints(&keypoints, &truth).ok_or_else(|| {
-            Error::invalid(format!(
-                "{}: {} keypoints cannot be matched to {} balls",
-                entry.path.display(),
-                perception.config.num_keypoints,
-                episode.num_balls()
-            ))
-        })?;
+        let e = detect_and_match(perception, entry, frames, true, device)?;
+        let (n, m) = (e.video.frames.len(), e.matched);
         episodes.push(EpisodeKeypoints {
             episode: entry.path.display().to_string(),
             frames: n,
@@ -152,33 +123,12 @@ pub fn fit_subpixel(
     // was found) and the ball's normalised position.
     let (mut detected, mut centroid, mut truths) = (Vec::new(), Vec::new(), Vec::new());
     for entry in entries {
-        let episode = Episode::read(&entry.path)?;
-        let mut video = Video::open(&entry.frames)?;
-        let n = video.len().min(episode.num_frames());
-        video.frames.truncate(n);
-        let d = perception.model.detect_unrefined(&video.frames, device)?;
-        let as64: Vec<Vec<[f64; 2]>> = d
-            .keypoints
-            .iter()
-            .map(|f| f.iter().map(|p| [p[0] as f64, p[1] as f64]).collect())
-            .collect();
-        let truth: Vec<Vec<[f64; 2]>> = (0..n)
-            .map(|t| {
-                episode
-                    .positions(t)
-                    .into_iter()
-                    .map(normalised_truth)
-                    .collect()
-            })
-            .collect();
-        let m = match_keypoints(&as64, &truth).ok_or_else(|| {
-            Error::invalid(format!(
-                "{}: {} keypoints cannot be matched to {} balls",
-                entry.path.display(),
-                perception.config.num_keypoints,
-                episode.num_balls()
-            ))
-        })?;
+        let MatchedEpisode {
+            video,
+            detections: d,
+            truth,
+            matched: m,
+        } = detect_and_match(perception, entry, None, false, device)?;
         for (((frame, keypoints), spread), balls) in video
             .frames
             .iter()
@@ -250,5 +200,66 @@ pub fn fit_subpixel(
         rmse_detected: rmse(&detected),
         rmse_detector_map: rmse(&mapped),
         rmse_refined: rmse(&refined),
+    })
+}
+
+/// One episode's frames (at most `frames` of them), their keypoints (sub-pixel refined when
+/// `refined` and the perception has a refinement), the balls' normalised positions and the
+/// keypoint-to-ball assignment with least error over the episode.
+struct MatchedEpisode {
+    video: Video,
+    detections: Detections,
+    truth: Vec<Vec<[f64; 2]>>,
+    matched: KeypointMatch,
+}
+
+fn detect_and_match(
+    perception: &LoadedPerception,
+    entry: &EpisodeEntry,
+    frames: Option<usize>,
+    refined: bool,
+    device: &Device,
+) -> Result<MatchedEpisode> {
+    let episode = Episode::read(&entry.path)?;
+    let mut video = Video::open(&entry.frames)?;
+    let n = frames
+        .unwrap_or(usize::MAX)
+        .min(video.len())
+        .min(episode.num_frames());
+    video.frames.truncate(n);
+    let detections = if refined {
+        perception
+            .model
+            .detect(&video.frames, false, device, &mut |_| ())?
+    } else {
+        perception.model.detect_unrefined(&video.frames, device)?
+    };
+    let keypoints: Vec<Vec<[f64; 2]>> = detections
+        .keypoints
+        .iter()
+        .map(|f| f.iter().map(|p| [p[0] as f64, p[1] as f64]).collect())
+        .collect();
+    let truth: Vec<Vec<[f64; 2]>> = (0..n)
+        .map(|t| {
+            episode
+                .positions(t)
+                .into_iter()
+                .map(normalised_truth)
+                .collect()
+        })
+        .collect();
+    let matched = match_keypoints(&keypoints, &truth).ok_or_else(|| {
+        Error::invalid(format!(
+            "{}: {} keypoints cannot be matched to {} balls",
+            entry.path.display(),
+            perception.config.num_keypoints,
+            episode.num_balls()
+        ))
+    })?;
+    Ok(MatchedEpisode {
+        video,
+        detections,
+        truth,
+        matched,
     })
 }
