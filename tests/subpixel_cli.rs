@@ -62,33 +62,24 @@ fn calibrate_fits_subpixel_keypoints_that_every_command_uses() {
             "data",
         ],
     ));
-    ok(&run_in(
-        dir,
-        &[
-            "train",
-            "dynamics",
-            "--data",
-            "data",
-            "--out",
-            "ckpt",
-            "--keypoints",
-            "ground-truth",
-            "--steps",
-            "2",
-            "--batch",
-            "2",
-            "--hidden",
-            "8",
-            "--rollout",
-            "2",
-            "--min-observed",
-            "10",
-            "--valid-every",
-            "0",
-            "--checkpoint-every",
-            "0",
-        ],
-    ));
+    let mut train = vec![
+        "train",
+        "dynamics",
+        "--data",
+        "data",
+        "--out",
+        "ckpt",
+        "--keypoints",
+        "ground-truth",
+        "--steps",
+        "2",
+        "--valid-every",
+        "0",
+        "--checkpoint-every",
+        "0",
+    ];
+    train.extend(common::TINY_DYNAMICS);
+    ok(&run_in(dir, &train));
     let released = reference.join("ball/perception.safetensors");
     std::fs::copy(&released, dir.join("ckpt/perception.safetensors")).unwrap();
     let detect = |ckpt: &str, out: &str| {
