@@ -127,6 +127,8 @@ fn calibrate_fits_subpixel_keypoints_that_every_command_uses() {
         assert!((scale - 0.9738).abs() < 0.005, "{s}");
         assert!((offset - 0.0177).abs() < 0.005, "{s}");
     }
+    // Each keypoint follows its ball's colour over the video where its heatmap fails.
+    assert_eq!(s["colour_tracking"].as_f64(), Some(20.0), "{s}");
     let record = &c["perception"]["subpixel_calibration"];
     assert!(
         record["rmse_refined"].as_f64().unwrap() < 0.5 * record["rmse_detected"].as_f64().unwrap(),
@@ -145,6 +147,14 @@ fn calibrate_fits_subpixel_keypoints_that_every_command_uses() {
     // top edge: col + 0.5 = 0.706 x + 54 at 110 pixels).
     let refined = json(&dir.join("after.json"));
     let frame = &refined["keypoints"][10];
+    assert!(
+        frame
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|p| p["recovered"].is_boolean()),
+        "{frame}"
+    );
     for ball in truth["states"][10].as_array().unwrap() {
         let (cx, cy) = (
             0.706 * ball[0].as_f64().unwrap() + 54.0,

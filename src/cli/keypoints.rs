@@ -53,8 +53,7 @@ pub fn run(args: KeypointsArgs) -> anyhow::Result<()> {
             checkpoint.label(),
             args.video.display().to_string(),
             map,
-            &detections.keypoints,
-            &detections.spread,
+            &detections,
         );
         write_json(path, &file)?;
         eprintln!(

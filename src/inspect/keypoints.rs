@@ -7,7 +7,7 @@ use image::RgbImage;
 use serde::Serialize;
 
 use crate::error::Result;
-use crate::model::perception::{preprocess, PixelMap, Transporter};
+use crate::model::perception::{preprocess, Detections, PixelMap, Transporter};
 
 /// One keypoint in one frame.
 #[derive(Debug, Clone, Serialize)]
@@ -23,6 +23,9 @@ pub struct KeypointJson {
     /// Spatial standard deviation of the keypoint's heatmap (normalised units): about the
     /// object's size for a keypoint on an object, much larger for one that found none.
     pub spread: f64,
+    /// The heatmap lost its object in this frame (spread above the lost bound) but the
+    /// sub-pixel step found the object again by its colour: the position is seen.
+    pub recovered: bool,
 }
 
 /// The keypoints of a video, as `vcdn keypoints --json` writes them.
@@ -43,15 +46,10 @@ pub struct KeypointsFile {
 }
 
 impl KeypointsFile {
-    /// The file for `keypoints[t][k]` (in [-1, 1]) with their heatmaps' `spread[t][k]`,
-    /// placed on the frames by `map`.
-    pub fn new(
-        checkpoint: String,
-        video: String,
-        map: PixelMap,
-        keypoints: &[Vec<[f32; 2]>],
-        spread: &[Vec<f32>],
-    ) -> Self {
+    /// The file for a detection's keypoints (in [-1, 1]) with their heatmaps' spreads and
+    /// recovered flags, placed on the frames by `map`.
+    pub fn new(checkpoint: String, video: String, map: PixelMap, detections: &Detections) -> Self {
+        let keypoints = &detections.keypoints;
         let (width, height) = (map.width, map.height);
         KeypointsFile {
             checkpoint,
@@ -61,11 +59,13 @@ impl KeypointsFile {
             num_keypoints: keypoints.first().map_or(0, Vec::len),
             keypoints: keypoints
                 .iter()
-                .zip(spread)
-                .map(|(f, s)| {
+                .zip(&detections.spread)
+                .zip(&detections.recovered)
+                .map(|((f, s), r)| {
                     f.iter()
                         .zip(s)
-                        .map(|(p, s)| {
+                        .zip(r)
+                        .map(|((p, s), r)| {
                             let (x, y) = (p[0] as f64, p[1] as f64);
                             let px = map.keypoint(*p);
                             KeypointJson {
@@ -74,6 +74,7 @@ impl KeypointsFile {
                                 x,
                                 y,
                                 spread: *s as f64,
+                                recovered: *r,
                             }
                         })
                         .collect()

@@ -52,7 +52,7 @@ use crate::model::discovery::{
 };
 use crate::model::graph::Topology;
 use crate::model::perception::{Detections, PixelMap};
-use crate::model::tracks::{found_keypoints, keep_used, Track};
+use crate::model::tracks::{found_keypoints, keep_used, pick, Track};
 use crate::sim::multibody::resimulate_with_edits;
 use crate::stats::ParamCalibration;
 
@@ -583,7 +583,7 @@ impl Inspection {
 /// forces) of a Multi-Body truth, with the drags of a cloth episode, or bare.
 pub fn track_of(source: &Source, detections: &Detections, drop_unused: bool) -> Result<Track> {
     let k = detections.keypoints.first().map_or(0, Vec::len);
-    let (keypoints, spread) = if drop_unused {
+    let (keypoints, spread, recovered) = if drop_unused {
         let kept = keep_used(&detections.keypoints, &detections.spread);
         if kept.ids.len() < 2 {
             // Nothing to tell spare keypoints apart by (heatmaps that find no object at all,
@@ -593,15 +593,24 @@ pub fn track_of(source: &Source, detections: &Detections, drop_unused: bool) -> 
                 source.name,
                 kept.ids.len()
             );
-            (detections.keypoints.clone(), detections.spread.clone())
+            (
+                detections.keypoints.clone(),
+                detections.spread.clone(),
+                detections.recovered.clone(),
+            )
         } else {
-            (kept.keypoints, kept.spread)
+            let recovered = pick(&detections.recovered, &kept.ids);
+            (kept.keypoints, kept.spread, recovered)
         }
     } else {
-        (detections.keypoints.clone(), detections.spread.clone())
+        (
+            detections.keypoints.clone(),
+            detections.spread.clone(),
+            detections.recovered.clone(),
+        )
     };
     let found = keypoints.first().map_or(0, Vec::len);
-    let (keypoints, lost) = found_keypoints(keypoints, &spread);
+    let (keypoints, lost) = found_keypoints(keypoints, &spread, &recovered);
     Ok(match &source.truth {
         Some(Truth::Ball { episode, .. }) => {
             Track::detected(source.name.clone(), keypoints, episode).map_err(|e| {

@@ -644,6 +644,11 @@ pub struct Detections {
     /// (`sqrt(var x + var y)`, normalised units): small for a keypoint on an object, large for
     /// one whose heatmap finds nothing to sit on (a keypoint more than there are objects).
     pub spread: Vec<Vec<f32>>,
+    /// `recovered[t][k]`: keypoint `k`'s heatmap lost its object in frame `t` (spread above
+    /// [`LOST_KEYPOINT_SPREAD`]) but the sub-pixel step found the object again by its colour
+    /// ([`super::subpixel::Subpixel::refine_video`]): its position is seen, not lost. All
+    /// false without that step.
+    pub recovered: Vec<Vec<bool>>,
 }
 
 /// A keypoint whose heatmap spreads wider than this (median over an episode's frames,
@@ -734,16 +739,16 @@ impl Transporter {
             }
             on_frames(chunk.len());
         }
+        let mut recovered: Vec<Vec<bool>> = spread.iter().map(|f| vec![false; f.len()]).collect();
         if let Some(subpixel) = subpixel {
-            let lost = LOST_KEYPOINT_SPREAD;
-            for ((frame, kp), spread) in frames.iter().zip(&mut keypoints).zip(&spread) {
-                *kp = subpixel.refine(frame, kp, spread, lost);
-            }
+            (keypoints, recovered) =
+                subpixel.refine_video(frames, &keypoints, &spread, LOST_KEYPOINT_SPREAD);
         }
         Ok(Detections {
             keypoints,
             heatmaps: maps,
             spread,
+            recovered,
         })
     }
 }

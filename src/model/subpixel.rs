@@ -64,7 +64,37 @@ pub struct Subpixel {
     /// The detector's keypoint coordinates to the same keypoint coordinates, for keypoints
     /// that are not refined.
     pub detector_to_keypoint: AxisMap,
+    /// A pixel's ink counts up to this share of its object's full ink (765 less the RGB sum
+    /// of the object's colour) and no more: inside the object every pixel then weighs the
+    /// same, so that a video codec's noise there moves nothing, while the antialiased rim
+    /// keeps the sub-pixel position (the weight stays a function of the disk's coverage, so
+    /// the centroid of a lone ball stays its centre). 0: ink as it is (checkpoints written
+    /// before this existed, and the shipped Ball checkpoints: on their validation episodes
+    /// 0.5 cut the error of keypoints from H.264 MP4 by a quarter but raised it on clean
+    /// frames, and the graphs lost a point; see docs/training-notes.md).
+    #[serde(default)]
+    pub ink_saturation: f32,
+    /// Colour distances (RGB levels) up to this count as the object's own colour; the
+    /// weight's fall starts beyond it, so that a codec's colour noise inside the object moves
+    /// nothing. 0: none (as [`Subpixel::ink_saturation`]).
+    #[serde(default)]
+    pub colour_dead_zone: f32,
+    /// The object's colour followed over the video ([`Subpixel::refine_video`]): a keypoint
+    /// whose heatmap lost its object, or whose centroid's colour is further than this (RGB
+    /// levels) from its object's colour over the video (it sits on another ball), is searched
+    /// for by that colour. None: each frame on its own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub colour_tracking: Option<f32>,
 }
+
+/// A keypoint is searched for again only when it was refined in at least this many frames
+/// (its colour and ink are then known).
+const RECOVERY_MIN_FRAMES: usize = 10;
+
+/// A search for a lost keypoint succeeds when the ink of its object's colour around the
+/// centroid is at least this share of the median ink where it was refined: less is a ball
+/// leaving the picture or hidden, or nothing of that colour.
+const RECOVERY_MIN_INK: f32 = 0.5;
 
 impl Subpixel {
     /// The settings of the shipped Ball checkpoints with `image_to_keypoint` and
@@ -76,6 +106,9 @@ impl Subpixel {
             iterations: 3,
             image_to_keypoint,
             detector_to_keypoint,
+            ink_saturation: 0.0,
+            colour_dead_zone: 0.0,
+            colour_tracking: Some(20.0),
         }
     }
 
@@ -87,13 +120,18 @@ impl Subpixel {
             && self.colour_sigma.is_finite()
             && self.colour_sigma > 0.0
             && (1..=20).contains(&self.iterations)
+            && (0.0..=1.0).contains(&self.ink_saturation)
+            && (0.0..=255.0).contains(&self.colour_dead_zone)
+            && self
+                .colour_tracking
+                .is_none_or(|t| t.is_finite() && t > 0.0)
             && self.image_to_keypoint.is_valid()
             && self.detector_to_keypoint.is_valid();
         if ok {
             Ok(())
         } else {
             Err(format!(
-                "sub-pixel refinement needs a radius in (0, 0.25] of the frame, a colour sigma above 0, 1 to 20 iterations and maps with scales of 0.5 to 2 and offsets of at most 0.5, got {self:?}"
+                "sub-pixel refinement needs a radius in (0, 0.25] of the frame, a colour sigma above 0, 1 to 20 iterations, an ink saturation in [0, 1], a colour dead zone in [0, 255], a colour-tracking tolerance above 0 and maps with scales of 0.5 to 2 and offsets of at most 0.5, got {self:?}"
             ))
         }
     }
@@ -109,17 +147,157 @@ impl Subpixel {
         spread: &[f32],
         lost_spread: f32,
     ) -> Vec<[f32; 2]> {
-        detected
+        let centroids: Vec<Option<Centroid>> = detected
             .iter()
             .zip(spread)
             .map(|(&p, &s)| {
-                let centroid = (s <= lost_spread)
-                    .then(|| self.centroid(frame, p))
-                    .flatten();
-                match centroid {
-                    Some(c) => self.image_to_keypoint.apply(c),
-                    None => self.detector_to_keypoint.apply(p),
+                (s <= lost_spread)
+                    .then(|| self.centroid_of(frame, p))
+                    .flatten()
+            })
+            .collect();
+        self.mapped(detected, &centroids)
+    }
+
+    /// [`Subpixel::refine`] on every frame of a video, and, with
+    /// [`Subpixel::colour_tracking`], each keypoint's object followed by its colour: a lost
+    /// keypoint's heatmap lands somewhere else, and a keypoint between two close balls may be
+    /// refined onto the other one, but its object is mostly still there. The object's colour
+    /// over the video is the median colour of the keypoint's refined frames; in a frame where
+    /// the keypoint is lost, or its centroid's colour is further than the tolerance from that
+    /// colour, it is searched for by that colour from where it was in the frame before (or,
+    /// without one, from the line between the nearest frames where it was on its colour), and
+    /// the search is kept when its centroid is within the radius of the start and carries at
+    /// least half the ink the keypoint carried where it was refined. Returns the keypoints and
+    /// `recovered[t][k]`: whether keypoint `k` lost its object in frame `t` and was found
+    /// again there.
+    pub fn refine_video(
+        &self,
+        frames: &[RgbImage],
+        detected: &[Vec<[f32; 2]>],
+        spread: &[Vec<f32>],
+        lost_spread: f32,
+    ) -> (Vec<Vec<[f32; 2]>>, Vec<Vec<bool>>) {
+        let mut centroids: Vec<Vec<Option<Centroid>>> = frames
+            .iter()
+            .zip(detected.iter().zip(spread))
+            .map(|(frame, (kp, sp))| {
+                kp.iter()
+                    .zip(sp)
+                    .map(|(&p, &s)| {
+                        (s <= lost_spread)
+                            .then(|| self.centroid_of(frame, p))
+                            .flatten()
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut recovered: Vec<Vec<bool>> = spread.iter().map(|f| vec![false; f.len()]).collect();
+        if let Some(tolerance) = self.colour_tracking {
+            for k in 0..detected.first().map_or(0, Vec::len) {
+                let track = (k, tolerance);
+                self.follow(
+                    frames,
+                    spread,
+                    lost_spread,
+                    track,
+                    &mut centroids,
+                    &mut recovered,
+                );
+            }
+        }
+        let keypoints = detected
+            .iter()
+            .zip(&centroids)
+            .map(|(kp, c)| self.mapped(kp, c))
+            .collect();
+        (keypoints, recovered)
+    }
+
+    /// Follows keypoint `k`'s object by its colour (within `tolerance`) where it is lost or
+    /// on another colour (see [`Subpixel::refine_video`]).
+    fn follow(
+        &self,
+        frames: &[RgbImage],
+        spread: &[Vec<f32>],
+        lost_spread: f32,
+        (k, tolerance): (usize, f32),
+        centroids: &mut [Vec<Option<Centroid>>],
+        recovered: &mut [Vec<bool>],
+    ) {
+        let seen: Vec<(usize, Centroid)> = centroids
+            .iter()
+            .enumerate()
+            .filter_map(|(t, f)| f[k].map(|c| (t, c)))
+            .collect();
+        if seen.len() < RECOVERY_MIN_FRAMES {
+            return;
+        }
+        let median = |mut v: Vec<f32>| {
+            v.sort_by(f32::total_cmp);
+            v[v.len() / 2]
+        };
+        let colour: [f32; 3] =
+            std::array::from_fn(|c| median(seen.iter().map(|(_, s)| s.colour[c]).collect()));
+        let min_ink = RECOVERY_MIN_INK * median(seen.iter().map(|(_, s)| s.ink).collect());
+        let own = |c: &Centroid| colour_distance(c.colour, colour) <= tolerance;
+        // Where the keypoint was on its object's colour: the anchors of the searches.
+        let seen: Vec<(usize, Centroid)> = seen.into_iter().filter(|(_, c)| own(c)).collect();
+        if seen.is_empty() {
+            return;
+        }
+        for t in 0..frames.len() {
+            let lost = spread[t][k] > lost_spread;
+            if !lost && centroids[t][k].as_ref().is_some_and(own) {
+                continue;
+            }
+            let previous = t.checked_sub(1).and_then(|p| centroids[p][k]);
+            let start = match previous {
+                Some(c) => c.at,
+                None => {
+                    // The line between the nearest refined frames (held at the video's ends).
+                    let after = seen.partition_point(|(f, _)| *f < t);
+                    match (after.checked_sub(1).map(|i| seen[i]), seen.get(after)) {
+                        (Some((a, p)), Some(&(b, q))) => {
+                            let w = (t - a) as f32 / (b - a) as f32;
+                            [
+                                p.at[0] + w * (q.at[0] - p.at[0]),
+                                p.at[1] + w * (q.at[1] - p.at[1]),
+                            ]
+                        }
+                        (Some((_, p)), None) => p.at,
+                        (None, Some((_, q))) => q.at,
+                        (None, None) => continue,
+                    }
                 }
+            };
+            let (w, h) = (frames[t].width(), frames[t].height());
+            let px = [to_pixel(start[0], w), to_pixel(start[1], h)];
+            let radius = self.radius * w as f32;
+            let Some((c, ink)) = self.centroid_of_colour(&frames[t], px, colour) else {
+                continue;
+            };
+            let moved = ((c[0] - px[0]).powi(2) + (c[1] - px[1]).powi(2)).sqrt();
+            if moved <= radius && ink >= min_ink {
+                centroids[t][k] = Some(Centroid {
+                    at: [to_image(c[0], w), to_image(c[1], h)],
+                    colour,
+                    ink,
+                });
+                recovered[t][k] = lost;
+            }
+        }
+    }
+
+    /// Each keypoint in keypoint coordinates: its centroid through the image map where it has
+    /// one, else the detector's position through the detector's map.
+    fn mapped(&self, detected: &[[f32; 2]], centroids: &[Option<Centroid>]) -> Vec<[f32; 2]> {
+        detected
+            .iter()
+            .zip(centroids)
+            .map(|(&p, c)| match c {
+                Some(c) => self.image_to_keypoint.apply(c.at),
+                None => self.detector_to_keypoint.apply(p),
             })
             .collect()
     }
@@ -128,19 +306,74 @@ impl Subpixel {
     /// `p`, taken as a starting point in image coordinates; None when there is no ink or the
     /// centroid lies further than the radius from `p`.
     pub fn centroid(&self, frame: &RgbImage, p: [f32; 2]) -> Option<[f32; 2]> {
+        self.centroid_of(frame, p).map(|c| c.at)
+    }
+
+    /// The centroid `[col, row]` (pixel centres at integers) of the pixels within the radius
+    /// of `start` (pixel coordinates), weighted by their ink (saturated at
+    /// [`Subpixel::ink_saturation`] of the object's) and by `exp(-d^2 / sigma^2)` of their
+    /// colour's distance `d` to `colour` beyond the dead zone, `iterations` times from the
+    /// previous centroid; with the last iteration's total weight (the ink of that colour
+    /// there). None when no pixel weighs anything.
+    fn centroid_of_colour(
+        &self,
+        frame: &RgbImage,
+        start: [f32; 2],
+        colour: [f32; 3],
+    ) -> Option<([f32; 2], f32)> {
+        let radius = self.radius * frame.width() as f32;
+        let inv_sigma2 = 1.0 / (self.colour_sigma * self.colour_sigma);
+        let full = 765.0 - colour.iter().sum::<f32>();
+        let cap = if self.ink_saturation > 0.0 {
+            self.ink_saturation * full
+        } else {
+            f32::INFINITY
+        };
+        let mut at = start;
+        let mut total = 0.0f64;
+        for _ in 0..self.iterations {
+            let (mut sum, mut sx, mut sy) = (0.0f64, 0.0f64, 0.0f64);
+            for_pixels_within(frame, at, radius, |p, col, row| {
+                let d =
+                    (colour_distance(p.0.map(f32::from), colour) - self.colour_dead_zone).max(0.0);
+                let w = (ink(p).min(cap) * (-d * d * inv_sigma2).exp()) as f64;
+                sum += w;
+                sx += w * col as f64;
+                sy += w * row as f64;
+            });
+            if sum <= 0.0 {
+                return None;
+            }
+            at = [(sx / sum) as f32, (sy / sum) as f32];
+            total = sum;
+        }
+        Some((at, total as f32))
+    }
+
+    fn centroid_of(&self, frame: &RgbImage, p: [f32; 2]) -> Option<Centroid> {
         let (w, h) = (frame.width(), frame.height());
         let start = [to_pixel(p[0], w), to_pixel(p[1], h)];
         let radius = self.radius * w as f32;
-        let c = colour_centroid(
-            frame,
-            start,
-            radius,
-            self.colour_sigma,
-            self.iterations as usize,
-        )?;
+        let colour = object_colour(frame, start, radius)?;
+        let (c, ink) = self.centroid_of_colour(frame, start, colour)?;
         let moved = ((c[0] - start[0]).powi(2) + (c[1] - start[1]).powi(2)).sqrt();
-        (moved <= radius).then(|| [to_image(c[0], w), to_image(c[1], h)])
+        (moved <= radius).then(|| Centroid {
+            at: [to_image(c[0], w), to_image(c[1], h)],
+            colour,
+            ink,
+        })
     }
+}
+
+/// A colour centroid found in a frame.
+#[derive(Debug, Clone, Copy)]
+struct Centroid {
+    /// Image coordinates.
+    at: [f32; 2],
+    /// The object's colour (RGB levels).
+    colour: [f32; 3],
+    /// The colour-weighted ink around the centroid (see [`centroid_of_colour`]).
+    ink: f32,
 }
 
 /// Image coordinate ([-1, 1] edge to edge) of pixel coordinate `px` (pixel centres at
@@ -154,19 +387,23 @@ pub fn to_pixel(v: f32, size: u32) -> f32 {
     (v + 1.0) / 2.0 * size as f32 - 0.5
 }
 
-/// The centroid `[col, row]` (pixel centres at integers) of the ink around `start`: pixels
-/// within `radius` pixels, weighted by how far from white they are and by how close their
-/// colour is to that of the inkiest pixel within 3 pixels of `start`, `iterations` times from
-/// the previous centroid. None when there is no ink there.
-pub fn colour_centroid(
-    frame: &RgbImage,
-    start: [f32; 2],
-    radius: f32,
-    colour_sigma: f32,
-    iterations: usize,
-) -> Option<[f32; 2]> {
-    let ink = |p: &image::Rgb<u8>| (765.0 - p.0.iter().map(|&c| c as f32).sum::<f32>()).max(0.0);
-    // The object's colour: its inkiest pixel near the start (the keypoint sits on it).
+/// How far from white a pixel is (765 less its RGB sum).
+fn ink(p: &image::Rgb<u8>) -> f32 {
+    (765.0 - p.0.iter().map(|&c| c as f32).sum::<f32>()).max(0.0)
+}
+
+/// RGB distance of two colours (levels).
+fn colour_distance(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f32>()
+        .sqrt()
+}
+
+/// The colour of the object at `start` (pixel coordinates): its inkiest pixel within 3 pixels
+/// (the keypoint sits on it). None when there is no ink there.
+fn object_colour(frame: &RgbImage, start: [f32; 2], radius: f32) -> Option<[f32; 3]> {
     let mut best = (0.0f32, [0.0f32; 3]);
     for_pixels_within(frame, start, 3.0_f32.min(radius), |p, _, _| {
         let i = ink(p);
@@ -174,31 +411,7 @@ pub fn colour_centroid(
             best = (i, p.0.map(f32::from));
         }
     });
-    if best.0 <= 0.0 {
-        return None;
-    }
-    let colour = best.1;
-    let inv_sigma2 = 1.0 / (colour_sigma * colour_sigma);
-    let mut at = start;
-    for _ in 0..iterations {
-        let (mut sum, mut sx, mut sy) = (0.0f64, 0.0f64, 0.0f64);
-        for_pixels_within(frame, at, radius, |p, col, row| {
-            let d2: f32 =
-                p.0.iter()
-                    .zip(&colour)
-                    .map(|(&c, r)| (c as f32 - r).powi(2))
-                    .sum();
-            let w = (ink(p) * (-d2 * inv_sigma2).exp()) as f64;
-            sum += w;
-            sx += w * col as f64;
-            sy += w * row as f64;
-        });
-        if sum <= 0.0 {
-            return None;
-        }
-        at = [(sx / sum) as f32, (sy / sum) as f32];
-    }
-    Some(at)
+    (best.0 > 0.0).then_some(best.1)
 }
 
 /// Calls `f(pixel, col, row)` for every pixel of `frame` within `radius` of `centre`.
@@ -348,7 +561,101 @@ mod tests {
         let out = s.refine(&frame, &[[-0.6, 0.6], [0.5, -0.5]], &[0.2, 0.9], 0.45);
         assert_eq!(out[0], [0.5 * -0.6 + 0.1, 0.5 * 0.6 - 0.1]);
         assert_eq!(out[1], [0.5 * 0.5 + 0.1, 0.5 * -0.5 - 0.1]);
-        assert!(colour_centroid(&frame, [5.0, 100.0], 6.0, 40.0, 3).is_none());
+        assert!(s
+            .centroid(&frame, [to_image(5.0, 110), to_image(100.0, 110)])
+            .is_none());
+    }
+
+    /// Pixel distance of two points in image coordinates of a 110-pixel frame.
+    fn px_error(a: [f32; 2], b: [f32; 2]) -> f32 {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() * 55.0
+    }
+
+    #[test]
+    fn saturated_weights_steady_the_centroid_on_compressed_frames() {
+        // A JPEG round trip of 4:2:0 frames (what `--augment-codec` trains on) at the quality
+        // of an H.264 MP4 at ffmpeg's defaults: saturated weights against plain ink and colour
+        // weights (the shipped ones).
+        let view = View::new(110);
+        let plain = Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY);
+        let saturated = Subpixel {
+            ink_saturation: 0.5,
+            colour_dead_zone: 15.0,
+            ..plain
+        };
+        let how = crate::train::codec::Degradation {
+            quality: 50,
+            blur_sigma: 0.0,
+        };
+        let (mut e_saturated, mut e_plain) = (0.0f32, 0.0f32);
+        for i in 0..30 {
+            let p = [
+                (i as f64 * 7.37) % 100.0 - 50.0,
+                (i as f64 * 5.91) % 90.0 - 45.0,
+            ];
+            let frame = render_frame(&[[70.0, 70.0], [-70.0, -70.0], p], 6.0, view);
+            let frame = crate::train::codec::degrade(&frame, how);
+            let truth = image_of(view, p);
+            e_saturated += px_error(saturated.centroid(&frame, truth).unwrap(), truth).powi(2);
+            e_plain += px_error(plain.centroid(&frame, truth).unwrap(), truth).powi(2);
+        }
+        let (rms_saturated, rms_plain) = ((e_saturated / 30.0).sqrt(), (e_plain / 30.0).sqrt());
+        assert!(
+            rms_saturated < 0.8 * rms_plain,
+            "{rms_saturated} px rms against {rms_plain}"
+        );
+    }
+
+    #[test]
+    fn a_keypoint_follows_its_balls_colour_where_its_heatmap_fails() {
+        // Ball 0 (royal blue) moves right past ball 1 (tomato), which stays put; then leaves
+        // the picture. The detector loses ball 0 in frames 8-11 (its heatmap lands on ball 1)
+        // and puts it on ball 1 in frame 15 with a sharp heatmap.
+        let view = View::new(110);
+        let s = Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY);
+        let path = |t: usize| -> [f64; 2] {
+            if t >= 18 {
+                [200.0, 0.0]
+            } else {
+                [-40.0 + 3.0 * t as f64, 5.0]
+            }
+        };
+        let still = [20.0, -10.0];
+        let (mut frames, mut detected, mut spread) = (Vec::new(), Vec::new(), Vec::new());
+        for t in 0..20 {
+            frames.push(render_frame(&[path(t), still], 6.0, view));
+            let wrong = matches!(t, 8..=11 | 15) || t >= 18;
+            let k0 = if wrong {
+                image_of(view, still)
+            } else {
+                image_of(view, path(t))
+            };
+            detected.push(vec![k0, image_of(view, still)]);
+            let lost = matches!(t, 8..=11) || t >= 18;
+            spread.push(vec![if lost { 0.9 } else { 0.2 }, 0.2]);
+        }
+        let (kp, recovered) = s.refine_video(&frames, &detected, &spread, 0.45);
+        for t in 0..18 {
+            let err = px_error(kp[t][0], image_of(view, path(t)));
+            assert!(err < 0.2, "frame {t}: {err} px off");
+            assert_eq!(recovered[t][0], matches!(t, 8..=11), "frame {t}");
+            assert!(px_error(kp[t][1], image_of(view, still)) < 0.2);
+        }
+        // Gone from the picture: not found, so left lost (the detector's position).
+        for t in 18..20 {
+            assert!(!recovered[t][0]);
+            assert_eq!(kp[t][0], detected[t][0]);
+        }
+        // Frame by frame, the lost frames keep the detector's position and frame 15 sits on
+        // ball 1.
+        let alone = Subpixel {
+            colour_tracking: None,
+            ..s
+        };
+        let (kp, recovered) = alone.refine_video(&frames, &detected, &spread, 0.45);
+        assert!(recovered.iter().flatten().all(|r| !r));
+        assert_eq!(kp[9][0], detected[9][0]);
+        assert!(px_error(kp[15][0], image_of(view, still)) < 0.5);
     }
 
     #[test]
@@ -398,6 +705,14 @@ mod tests {
             },
             Subpixel {
                 iterations: 0,
+                ..good
+            },
+            Subpixel {
+                ink_saturation: 1.5,
+                ..good
+            },
+            Subpixel {
+                colour_tracking: Some(0.0),
                 ..good
             },
             Subpixel {

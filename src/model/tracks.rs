@@ -366,7 +366,9 @@ fn median_spread(spread: &[Vec<f32>], k: usize) -> f32 {
 }
 
 /// Detected keypoints with the frames where a keypoint lost its object (its heatmap spread
-/// above [`LOST_KEYPOINT_SPREAD`]) filled in, and which those are (`lost[t][k]`). A lost
+/// above [`LOST_KEYPOINT_SPREAD`], and not `recovered[t][k]` by its colour: see
+/// [`crate::model::perception::Detections::recovered`]) filled in, and which those are
+/// (`lost[t][k]`). A lost
 /// keypoint lands somewhere else and jumps back when its ball returns; a jump like that
 /// reads as a huge acceleration to the inference module and the dynamics. The filled
 /// position is linear in time between the nearest frames where the keypoint was found (held
@@ -375,8 +377,9 @@ fn median_spread(spread: &[Vec<f32>], k: usize) -> f32 {
 pub fn found_keypoints(
     mut keypoints: Vec<Vec<[f32; 2]>>,
     spread: &[Vec<f32>],
+    recovered: &[Vec<bool>],
 ) -> (Vec<Vec<[f32; 2]>>, Vec<Vec<bool>>) {
-    let lost = lost_keypoints(spread);
+    let lost = lost_keypoints(spread, recovered);
     for k in used_keypoints(spread) {
         let found: Vec<usize> = (0..keypoints.len()).filter(|&t| !lost[t][k]).collect();
         for t in (0..keypoints.len()).filter(|&t| lost[t][k]) {
@@ -398,12 +401,13 @@ pub fn found_keypoints(
 }
 
 /// `lost[t][k]`: whether keypoint `k` lost its object in frame `t` (its heatmap spread above
-/// [`LOST_KEYPOINT_SPREAD`]); an unused keypoint ([`used_keypoints`]) is never lost.
-pub fn lost_keypoints(spread: &[Vec<f32>]) -> Vec<Vec<bool>> {
+/// [`LOST_KEYPOINT_SPREAD`]) and was not found again by its colour (`recovered[t][k]`); an
+/// unused keypoint ([`used_keypoints`]) is never lost.
+pub fn lost_keypoints(spread: &[Vec<f32>], recovered: &[Vec<bool>]) -> Vec<Vec<bool>> {
     let mut lost: Vec<Vec<bool>> = spread.iter().map(|f| vec![false; f.len()]).collect();
     for k in used_keypoints(spread) {
-        for (frame, s) in lost.iter_mut().zip(spread) {
-            frame[k] = s[k] > LOST_KEYPOINT_SPREAD;
+        for ((frame, s), r) in lost.iter_mut().zip(spread).zip(recovered) {
+            frame[k] = s[k] > LOST_KEYPOINT_SPREAD && !r[k];
         }
     }
     lost
@@ -466,8 +470,11 @@ pub struct KeptKeypoints {
     pub ids: Vec<usize>,
 }
 
+/// A detection's keypoints, heatmap spreads and recovered flags, `[T][K]` each.
+type Detected = (Vec<Vec<[f32; 2]>>, Vec<Vec<f32>>, Vec<Vec<bool>>);
+
 /// Each frame's entries at `keep`, in order.
-fn pick<T: Copy>(frames: &[Vec<T>], keep: &[usize]) -> Vec<Vec<T>> {
+pub fn pick<T: Copy>(frames: &[Vec<T>], keep: &[usize]) -> Vec<Vec<T>> {
     frames
         .iter()
         .map(|f| keep.iter().map(|&k| f[k]).collect())
@@ -529,35 +536,51 @@ pub fn load_tracks_selecting(
     let mut tracks = Vec::with_capacity(entries.len());
     for ((entry, episode), key) in entries.iter().zip(&episodes).zip(&names) {
         let spread_key = format!("{key}/spread");
-        let (kp, spread): (Vec<Vec<[f32; 2]>>, Vec<Vec<f32>>) =
-            match (cached.get(key), cached.get(&spread_key)) {
-                (Some(t), Some(s)) => {
-                    let bad = |e: candle_core::Error| {
-                        Error::format(&cache, crate::error::candle_message(&e))
-                    };
-                    (
-                        t.to_vec3::<f32>()
-                            .map_err(bad)?
-                            .into_iter()
-                            .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect())
-                            .collect(),
-                        s.to_vec2::<f32>().map_err(bad)?,
-                    )
-                }
-                _ => {
-                    let video = Video::open(&entry.frames)?;
-                    let d = perception
-                        .model
-                        .detect(&video.frames, false, device, &mut |_| ())?;
-                    let t = frames_tensor(&d.keypoints, device)?.squeeze(0)?;
-                    let s = Tensor::new(d.spread.clone(), device)?;
-                    cached.insert(key.clone(), t);
-                    cached.insert(spread_key.clone(), s);
-                    fresh = true;
-                    (d.keypoints, d.spread)
-                }
-            };
-        let (kp, spread) = if drop_unused {
+        let recovered_key = format!("{key}/recovered");
+        let cached_entry = (
+            cached.get(key),
+            cached.get(&spread_key),
+            cached.get(&recovered_key),
+        );
+        let (kp, spread, recovered): Detected = match cached_entry {
+            (Some(t), Some(s), Some(r)) => {
+                let bad =
+                    |e: candle_core::Error| Error::format(&cache, crate::error::candle_message(&e));
+                (
+                    t.to_vec3::<f32>()
+                        .map_err(bad)?
+                        .into_iter()
+                        .map(|f| f.into_iter().map(|p| [p[0], p[1]]).collect())
+                        .collect(),
+                    s.to_vec2::<f32>().map_err(bad)?,
+                    r.to_vec2::<u8>()
+                        .map_err(bad)?
+                        .into_iter()
+                        .map(|f| f.into_iter().map(|v| v != 0).collect())
+                        .collect(),
+                )
+            }
+            _ => {
+                let video = Video::open(&entry.frames)?;
+                let d = perception
+                    .model
+                    .detect(&video.frames, false, device, &mut |_| ())?;
+                let t = frames_tensor(&d.keypoints, device)?.squeeze(0)?;
+                let s = Tensor::new(d.spread.clone(), device)?;
+                let flags: Vec<Vec<u8>> = d
+                    .recovered
+                    .iter()
+                    .map(|f| f.iter().map(|&r| r as u8).collect())
+                    .collect();
+                let r = Tensor::new(flags, device)?;
+                cached.insert(key.clone(), t);
+                cached.insert(spread_key.clone(), s);
+                cached.insert(recovered_key.clone(), r);
+                fresh = true;
+                (d.keypoints, d.spread, d.recovered)
+            }
+        };
+        let (kp, spread, recovered) = if drop_unused {
             let mut ids = keep_used(&kp, &spread).ids;
             // Scored against the truth, a graph has a node per ball. A ball the perception
             // misses leaves fewer keypoints with an object of their own than balls: the
@@ -585,11 +608,11 @@ pub fn load_tracks_selecting(
                 }
                 ids.sort_unstable();
             }
-            (pick(&kp, &ids), pick(&spread, &ids))
+            (pick(&kp, &ids), pick(&spread, &ids), pick(&recovered, &ids))
         } else {
-            (kp, spread)
+            (kp, spread, recovered)
         };
-        let (kp, lost) = found_keypoints(kp, &spread);
+        let (kp, lost) = found_keypoints(kp, &spread, &recovered);
         let name = entry.index.to_string();
         tracks.push(
             match episode {
@@ -623,7 +646,7 @@ pub fn load_tracks_selecting(
 }
 
 /// Bumped when what the cache holds changes meaning.
-const CACHE_FORMAT: &str = "keypoints v3";
+const CACHE_FORMAT: &str = "keypoints v4";
 
 /// A fingerprint of what detection reads of an episode: its ground-truth file's bytes and its
 /// frames (names, sizes and modification times of the frame files or of the video file).
@@ -735,7 +758,8 @@ mod tests {
                 ]
             })
             .collect();
-        let (filled, lost) = found_keypoints(keypoints.clone(), &spread);
+        let none = vec![vec![false; 3]; frames];
+        let (filled, lost) = found_keypoints(keypoints.clone(), &spread, &none);
         let marked: Vec<usize> = (0..frames).filter(|&t| lost[t][1]).collect();
         assert_eq!(marked, vec![2, 3, 7]);
         assert!(lost.iter().all(|f| !f[0] && !f[2]));
@@ -754,12 +778,22 @@ mod tests {
         let spread_start: Vec<Vec<f32>> = (0..frames)
             .map(|t| vec![if t < 2 { 0.9 } else { 0.3 }; 3])
             .collect();
-        let (filled, lost) = found_keypoints(keypoints.clone(), &spread_start);
+        let (filled, lost) = found_keypoints(keypoints.clone(), &spread_start, &none);
         assert!(lost[0][0] && lost[1][0] && !lost[2][0]);
         assert_eq!(filled[0][0], keypoints[2][0]);
+        // Found again by its colour (recovered): seen, not lost, kept where it was found.
+        let mut recovered = none.clone();
+        recovered[2][1] = true;
+        let (filled, lost) = found_keypoints(keypoints.clone(), &spread, &recovered);
+        assert!(!lost[2][1] && lost[3][1]);
+        assert_eq!(filled[2][1], keypoints[2][1]);
+        assert!(close(filled[3][1], [0.75, 0.4]), "{:?}", filled[3][1]);
         // Nothing lost: the detections as they are.
         let steady = vec![vec![0.25f32; 3]; frames];
-        assert_eq!(found_keypoints(keypoints.clone(), &steady).0, keypoints);
+        assert_eq!(
+            found_keypoints(keypoints.clone(), &steady, &none).0,
+            keypoints
+        );
     }
 
     /// Three balls drifting apart, 12 frames, no relations (built by hand: the model layer

@@ -267,7 +267,7 @@ pub fn log_keypoint_video(
         ]),
     )
     .map_err(rr)?;
-    let lost = lost_keypoints(&detections.spread);
+    let lost = lost_keypoints(&detections.spread, &detections.recovered);
     // Keypoints that find no object in this video (more keypoints than it has balls): drawn
     // faint and labelled, as graphs and `vcdn eval --extrapolate` leave them out.
     let spare = spare_keypoints(&detections.spread);
