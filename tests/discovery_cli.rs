@@ -470,7 +470,7 @@ fn eval_measures_edges_parameters_rollouts_and_extrapolation() {
             "ground-truth",
         ],
     ));
-    assert!(out.contains("keypoint MSE 0.00000"), "{out}");
+    assert!(out.contains("keypoint MSE 0.00e0"), "{out}");
 
     // A perception with fewer keypoints than the dynamics was trained on is refused; one
     // with more is taken, its keypoints without a ball of their own left out.

@@ -22,9 +22,9 @@ fn shipped(name: &str) -> Checkpoint {
 }
 
 /// On the five reference demos (the reference's own engine and renderer), from pixels: the
-/// README reports keypoint MSE 0.00002 over 500 frames (sub-pixel keypoints), edge accuracy
-/// 100% median and 96% mean at 100 observed frames, and a step-40 error of 0.043 against the
-/// baseline's 0.210.
+/// README reports keypoint MSE 0.0000042 over 500 frames (sub-pixel keypoints that follow
+/// their ball's colour; 0.0000011 over the first 100), edge accuracy 100% median and 98% mean
+/// at 100 observed frames, and a step-40 error of 0.039 against the baseline's 0.201.
 #[test]
 fn the_shipped_ball_checkpoint_on_the_reference_demos() {
     let Some(reference) = common::reference_dir("the shipped Ball checkpoint regression") else {
@@ -44,8 +44,8 @@ fn the_shipped_ball_checkpoint_on_the_reference_demos() {
         &mut || (),
     )
     .unwrap();
-    eprintln!("keypoint MSE, first 100 frames: {:.5}", keypoints.mean_mse);
-    assert!(keypoints.mean_mse <= 0.0001, "{}", keypoints.mean_mse);
+    eprintln!("keypoint MSE, first 100 frames: {:.2e}", keypoints.mean_mse);
+    assert!(keypoints.mean_mse <= 5e-6, "{}", keypoints.mean_mse);
 
     let cache = tempfile::tempdir().unwrap();
     let tracks = load_tracks(
@@ -81,8 +81,8 @@ fn the_shipped_ball_checkpoint_on_the_reference_demos() {
         at100.median, at100.mean
     );
     assert!(at100.median >= 0.9, "{at100:?}");
-    assert!(at100.mean >= 0.92, "{at100:?}");
-    assert!(model_40 <= 0.06, "{model_40}");
+    assert!(at100.mean >= 0.94, "{at100:?}");
+    assert!(model_40 <= 0.05, "{model_40}");
     assert!(model_40 <= 0.4 * baseline_40, "{model_40} vs {baseline_40}");
 }
 

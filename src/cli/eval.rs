@@ -331,7 +331,7 @@ fn perception(args: &EvalArgs, checkpoint: &Checkpoint) -> anyhow::Result<()> {
     println!("| episodes | frames each | keypoint MSE mean | median | max |");
     println!("|---|---|---|---|---|");
     println!(
-        "| {} | {} | {:.5} | {:.5} | {:.5} |",
+        "| {} | {} | {:.2e} | {:.2e} | {:.2e} |",
         report.episodes.len(),
         report.episodes.first().map_or(0, |e| e.frames),
         report.mean_mse,

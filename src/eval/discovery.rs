@@ -451,7 +451,7 @@ pub fn markdown(report: &DiscoveryReport) -> String {
         ));
     } else {
         s.push_str(&format!(
-            "{} episodes, {} keypoints, keypoint MSE {:.5}\n\n",
+            "{} episodes, {} keypoints, keypoint MSE {:.2e}\n\n",
             report.episodes, report.nodes, report.keypoint_mse_mean
         ));
         s.push_str("| observed frames | episodes | edge accuracy median | q1 | q3 | mean | mean confidence | ECE |\n|---|---|---|---|---|---|---|---|\n");
