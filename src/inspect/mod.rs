@@ -52,7 +52,7 @@ use crate::model::discovery::{
 };
 use crate::model::graph::Topology;
 use crate::model::perception::{Detections, PixelMap};
-use crate::model::tracks::{found_keypoints, keep_used, pick, Track};
+use crate::model::tracks::{distinct_keypoints, found_keypoints, pick, Track};
 use crate::sim::multibody::resimulate_with_edits;
 use crate::stats::ParamCalibration;
 
@@ -579,35 +579,36 @@ impl Inspection {
 
 /// The keypoint track of `source`'s frames detected by the perception, the frames where a
 /// keypoint lost its object filled in ([`found_keypoints`]), and with `drop_unused` the
-/// keypoints that find no object left out ([`keep_used`]): aligned to the balls (and their
-/// forces) of a Multi-Body truth, with the drags of a cloth episode, or bare.
+/// keypoints that find no object left out ([`distinct_keypoints`]): aligned to the balls
+/// (and their forces) of a Multi-Body truth, with the drags of a cloth episode, or bare.
 pub fn track_of(source: &Source, detections: &Detections, drop_unused: bool) -> Result<Track> {
     let k = detections.keypoints.first().map_or(0, Vec::len);
-    let (keypoints, spread, recovered) = if drop_unused {
-        let kept = keep_used(&detections.keypoints, &detections.spread);
-        if kept.ids.len() < 2 {
+    let kept = drop_unused
+        .then(|| distinct_keypoints(&detections.keypoints, &detections.spread))
+        .filter(|ids| {
             // Nothing to tell spare keypoints apart by (heatmaps that find no object at all,
             // as an untrained perception's): the graph takes every keypoint, as without spares.
-            eprintln!(
-                "{}: {} of the {k} keypoints find an object of their own; the graph takes all {k}",
-                source.name,
-                kept.ids.len()
-            );
-            (
-                detections.keypoints.clone(),
-                detections.spread.clone(),
-                detections.recovered.clone(),
-            )
-        } else {
-            let recovered = pick(&detections.recovered, &kept.ids);
-            (kept.keypoints, kept.spread, recovered)
-        }
-    } else {
-        (
+            let enough = ids.len() >= 2;
+            if !enough {
+                eprintln!(
+                    "{}: {} of the {k} keypoints find an object of their own; the graph takes all {k}",
+                    source.name,
+                    ids.len()
+                );
+            }
+            enough
+        });
+    let (keypoints, spread, recovered) = match &kept {
+        Some(ids) => (
+            pick(&detections.keypoints, ids),
+            pick(&detections.spread, ids),
+            pick(&detections.recovered, ids),
+        ),
+        None => (
             detections.keypoints.clone(),
             detections.spread.clone(),
             detections.recovered.clone(),
-        )
+        ),
     };
     let found = keypoints.first().map_or(0, Vec::len);
     let (keypoints, lost) = found_keypoints(keypoints, &spread, &recovered);

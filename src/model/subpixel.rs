@@ -147,7 +147,20 @@ impl Subpixel {
         spread: &[f32],
         lost_spread: f32,
     ) -> Vec<[f32; 2]> {
-        let centroids: Vec<Option<Centroid>> = detected
+        let centroids = self.frame_centroids(frame, detected, spread, lost_spread);
+        self.mapped(detected, &centroids)
+    }
+
+    /// Each keypoint's colour centroid in one frame where its heatmap found its object
+    /// (`spread[k]` at most `lost_spread`) and the centroid lies within the radius.
+    fn frame_centroids(
+        &self,
+        frame: &RgbImage,
+        detected: &[[f32; 2]],
+        spread: &[f32],
+        lost_spread: f32,
+    ) -> Vec<Option<Centroid>> {
+        detected
             .iter()
             .zip(spread)
             .map(|(&p, &s)| {
@@ -155,8 +168,7 @@ impl Subpixel {
                     .then(|| self.centroid_of(frame, p))
                     .flatten()
             })
-            .collect();
-        self.mapped(detected, &centroids)
+            .collect()
     }
 
     /// [`Subpixel::refine`] on every frame of a video, and, with
@@ -181,26 +193,16 @@ impl Subpixel {
         let mut centroids: Vec<Vec<Option<Centroid>>> = frames
             .iter()
             .zip(detected.iter().zip(spread))
-            .map(|(frame, (kp, sp))| {
-                kp.iter()
-                    .zip(sp)
-                    .map(|(&p, &s)| {
-                        (s <= lost_spread)
-                            .then(|| self.centroid_of(frame, p))
-                            .flatten()
-                    })
-                    .collect()
-            })
+            .map(|(frame, (kp, sp))| self.frame_centroids(frame, kp, sp, lost_spread))
             .collect();
         let mut recovered: Vec<Vec<bool>> = spread.iter().map(|f| vec![false; f.len()]).collect();
         if let Some(tolerance) = self.colour_tracking {
             for k in 0..detected.first().map_or(0, Vec::len) {
-                let track = (k, tolerance);
                 self.follow(
                     frames,
                     spread,
                     lost_spread,
-                    track,
+                    (k, tolerance),
                     &mut centroids,
                     &mut recovered,
                 );

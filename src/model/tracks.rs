@@ -581,7 +581,7 @@ pub fn load_tracks_selecting(
             }
         };
         let (kp, spread, recovered) = if drop_unused {
-            let mut ids = keep_used(&kp, &spread).ids;
+            let mut ids = distinct_keypoints(&kp, &spread);
             // Scored against the truth, a graph has a node per ball. A ball the perception
             // misses leaves fewer keypoints with an object of their own than balls: the
             // sharpest of the others stand in (mostly a second keypoint on another ball), so
