@@ -129,6 +129,8 @@ fn calibrate_fits_subpixel_keypoints_that_every_command_uses() {
     }
     // Each keypoint follows its ball's colour over the video where its heatmap fails.
     assert_eq!(s["colour_tracking"].as_f64(), Some(20.0), "{s}");
+    // The temporal fit stays off unless a checkpoint sets it (it cost the graphs accuracy).
+    assert!(s.get("temporal_fit").is_none(), "{s}");
     let record = &c["perception"]["subpixel_calibration"];
     assert!(
         record["rmse_refined"].as_f64().unwrap() < 0.5 * record["rmse_detected"].as_f64().unwrap(),

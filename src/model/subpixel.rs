@@ -85,6 +85,12 @@ pub struct Subpixel {
     /// for by that colour. None: each frame on its own.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub colour_tracking: Option<f32>,
+    /// Each refined keypoint replaced by a least-squares quadratic in time through its
+    /// centroids in up to this many consecutive refined frames on either side
+    /// ([`Subpixel::refine_video`]): a ball moves smoothly over a few frames, a video codec's
+    /// noise on its centroid does not. None: each centroid as found.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temporal_fit: Option<u32>,
 }
 
 /// A keypoint is searched for again only when it was refined in at least this many frames
@@ -95,6 +101,14 @@ const RECOVERY_MIN_FRAMES: usize = 10;
 /// centroid is at least this share of the median ink where it was refined: less is a ball
 /// leaving the picture or hidden, or nothing of that colour.
 const RECOVERY_MIN_INK: f32 = 0.5;
+
+/// The widest [`Subpixel::temporal_fit`] (frames on either side): beyond this a quadratic no
+/// longer follows a ball that bounces.
+const MAX_TEMPORAL_FIT: u32 = 10;
+
+/// A temporal fit needs at least this many centroids (a quadratic through three only passes
+/// through them).
+const TEMPORAL_FIT_MIN_FRAMES: usize = 4;
 
 impl Subpixel {
     /// The settings of the shipped Ball checkpoints with `image_to_keypoint` and
@@ -109,6 +123,7 @@ impl Subpixel {
             ink_saturation: 0.0,
             colour_dead_zone: 0.0,
             colour_tracking: Some(20.0),
+            temporal_fit: None,
         }
     }
 
@@ -125,13 +140,16 @@ impl Subpixel {
             && self
                 .colour_tracking
                 .is_none_or(|t| t.is_finite() && t > 0.0)
+            && self
+                .temporal_fit
+                .is_none_or(|h| (1..=MAX_TEMPORAL_FIT).contains(&h))
             && self.image_to_keypoint.is_valid()
             && self.detector_to_keypoint.is_valid();
         if ok {
             Ok(())
         } else {
             Err(format!(
-                "sub-pixel refinement needs a radius in (0, 0.25] of the frame, a colour sigma above 0, 1 to 20 iterations, an ink saturation in [0, 1], a colour dead zone in [0, 255], a colour-tracking tolerance above 0 and maps with scales of 0.5 to 2 and offsets of at most 0.5, got {self:?}"
+                "sub-pixel refinement needs a radius in (0, 0.25] of the frame, a colour sigma above 0, 1 to 20 iterations, an ink saturation in [0, 1], a colour dead zone in [0, 255], a colour-tracking tolerance above 0, a temporal fit over 1 to {MAX_TEMPORAL_FIT} frames on either side and maps with scales of 0.5 to 2 and offsets of at most 0.5, got {self:?}"
             ))
         }
     }
@@ -180,9 +198,10 @@ impl Subpixel {
     /// colour, it is searched for by that colour from where it was in the frame before (or,
     /// without one, from the line between the nearest frames where it was on its colour), and
     /// the search is kept when its centroid is within the radius of the start and carries at
-    /// least half the ink the keypoint carried where it was refined. Returns the keypoints and
-    /// `recovered[t][k]`: whether keypoint `k` lost its object in frame `t` and was found
-    /// again there.
+    /// least half the ink the keypoint carried where it was refined. With
+    /// [`Subpixel::temporal_fit`], each centroid (refined or found again) is then replaced by
+    /// its local fit in time. Returns the keypoints and `recovered[t][k]`: whether keypoint
+    /// `k` lost its object in frame `t` and was found again there.
     pub fn refine_video(
         &self,
         frames: &[RgbImage],
@@ -206,6 +225,11 @@ impl Subpixel {
                     &mut centroids,
                     &mut recovered,
                 );
+            }
+        }
+        if let Some(half) = self.temporal_fit {
+            for k in 0..detected.first().map_or(0, Vec::len) {
+                fit_in_time(&mut centroids, k, half as usize);
             }
         }
         let keypoints = detected
@@ -376,6 +400,75 @@ struct Centroid {
     colour: [f32; 3],
     /// The colour-weighted ink around the centroid (see [`centroid_of_colour`]).
     ink: f32,
+}
+
+/// Replaces keypoint `k`'s centroid in every frame by the value there of the least-squares
+/// quadratic in time through its centroids in the run of consecutive frames with one, at most
+/// `half` frames on either side (a frame without a centroid ends the run: the ball was
+/// lost or hidden there, and what is on the other side may be another object). Runs shorter
+/// than [`TEMPORAL_FIT_MIN_FRAMES`] are kept as found. The fit reads only found centroids.
+fn fit_in_time(centroids: &mut [Vec<Option<Centroid>>], k: usize, half: usize) {
+    let found: Vec<Option<[f32; 2]>> = centroids.iter().map(|f| f[k].map(|c| c.at)).collect();
+    for t in 0..found.len() {
+        if found[t].is_none() {
+            continue;
+        }
+        let mut lo = t;
+        while lo > 0 && found[lo - 1].is_some() && t - lo < half {
+            lo -= 1;
+        }
+        let mut hi = t;
+        while hi + 1 < found.len() && found[hi + 1].is_some() && hi - t < half {
+            hi += 1;
+        }
+        if hi + 1 - lo < TEMPORAL_FIT_MIN_FRAMES {
+            continue;
+        }
+        let run: Vec<(f64, [f32; 2])> = (lo..=hi)
+            .filter_map(|s| found[s].map(|p| (s as f64 - t as f64, p)))
+            .collect();
+        if let Some(c) = centroids[t][k].as_mut() {
+            c.at = std::array::from_fn(|axis| {
+                let points: Vec<(f64, f64)> =
+                    run.iter().map(|(dt, p)| (*dt, p[axis] as f64)).collect();
+                quadratic_at_zero(&points).map_or(c.at[axis], |v| v as f32)
+            });
+        }
+    }
+}
+
+/// The value at 0 of the least-squares quadratic through `points` (time, value); None when
+/// the times do not determine one (fewer than three distinct).
+fn quadratic_at_zero(points: &[(f64, f64)]) -> Option<f64> {
+    // Normal equations: sum over points of t^(i+j) times the coefficients (c0, c1, c2)
+    // equals the sum of t^i y; c0 by Cramer's rule.
+    let mut s = [0.0f64; 5];
+    let mut r = [0.0f64; 3];
+    for &(t, y) in points {
+        let mut p = 1.0;
+        for (i, si) in s.iter_mut().enumerate() {
+            *si += p;
+            if i < 3 {
+                r[i] += p * y;
+            }
+            p *= t;
+        }
+    }
+    let det3 = |m: [[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let a = [[s[0], s[1], s[2]], [s[1], s[2], s[3]], [s[2], s[3], s[4]]];
+    let d = det3(a);
+    if d.abs() <= 1e-9 * s[0].powi(3).max(1.0) {
+        return None;
+    }
+    let mut a0 = a;
+    for (row, ri) in a0.iter_mut().zip(r) {
+        row[0] = ri;
+    }
+    Some(det3(a0) / d)
 }
 
 /// Image coordinate ([-1, 1] edge to edge) of pixel coordinate `px` (pixel centres at
@@ -661,6 +754,105 @@ mod tests {
     }
 
     #[test]
+    fn a_quadratic_is_its_own_fit_and_noise_is_averaged_out() {
+        let q = |t: f64| 0.3 - 0.02 * t + 0.004 * t * t;
+        let exact: Vec<(f64, f64)> = (-3..=2).map(|t| (t as f64, q(t as f64))).collect();
+        assert!((quadratic_at_zero(&exact).unwrap() - 0.3).abs() < 1e-12);
+        // Alternating noise of 0.01 on 7 points: the fit at 0 is off by 5/21 of it.
+        let noisy: Vec<(f64, f64)> = (-3..=3)
+            .map(|t| {
+                (
+                    t as f64,
+                    q(t as f64) + if t % 2 == 0 { 0.01 } else { -0.01 },
+                )
+            })
+            .collect();
+        assert!((quadratic_at_zero(&noisy).unwrap() - 0.3).abs() < 0.003);
+        // Two distinct times do not determine a quadratic.
+        assert!(quadratic_at_zero(&[(0.0, 1.0), (1.0, 2.0), (1.0, 2.5)]).is_none());
+    }
+
+    #[test]
+    fn the_temporal_fit_stays_within_runs_of_found_frames() {
+        let centroid = |x: f32| {
+            Some(Centroid {
+                at: [x, -x],
+                colour: [0.0; 3],
+                ink: 1.0,
+            })
+        };
+        // Frames 0-5 on a line with noise, frame 6 lost, frames 7-9 far away (another object
+        // after the gap), frame 10 lost, frames 11-12 a run of two.
+        let noise = [0.02, -0.02, 0.02, -0.02, 0.02, -0.02];
+        let mut frames: Vec<Vec<Option<Centroid>>> = (0..6)
+            .map(|t| vec![centroid(0.1 * t as f32 + noise[t])])
+            .collect();
+        frames.push(vec![None]);
+        frames.extend((7..10).map(|t| vec![centroid(5.0 + 0.1 * t as f32)]));
+        frames.push(vec![None]);
+        frames.extend((11..13).map(|t| vec![centroid(0.1 * t as f32)]));
+        let before = frames.clone();
+        fit_in_time(&mut frames, 0, 3);
+        for t in 0..6 {
+            let x = frames[t][0].unwrap().at;
+            let err = (x[0] - 0.1 * t as f32).abs();
+            // A tenth of the noise inside the run, 0.6 of it at its ends (four frames there).
+            let share = if t == 0 || t == 5 { 0.65 } else { 0.15 };
+            assert!(err < share * noise[t].abs(), "frame {t}: {x:?}");
+            assert_eq!(x[1], -x[0]);
+        }
+        // Runs of three and two are kept as found, the lost frames stay lost.
+        for t in 6..13 {
+            assert_eq!(
+                frames[t][0].map(|c| c.at),
+                before[t][0].map(|c| c.at),
+                "{t}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_temporal_fit_takes_a_codecs_noise_off_a_moving_ball() {
+        // A ball on a parabola, each frame's pixels shaken by up to 12 levels (the codec).
+        let view = View::new(110);
+        let path = |t: usize| -> [f64; 2] {
+            let t = t as f64;
+            [-30.0 + 2.5 * t, 20.0 - 0.9 * t + 0.06 * t * t]
+        };
+        let (mut frames, mut detected, mut spread) = (Vec::new(), Vec::new(), Vec::new());
+        let mut state = 12345u32;
+        for t in 0..24 {
+            let mut frame = render_frame(&[path(t), [70.0, 70.0]], 6.0, view);
+            for p in frame.pixels_mut() {
+                for c in p.0.iter_mut() {
+                    state = state.wrapping_mul(1664525).wrapping_add(1013904223);
+                    let n = (state >> 24) as i32 % 25 - 12;
+                    *c = (*c as i32 + n).clamp(0, 255) as u8;
+                }
+            }
+            frames.push(frame);
+            detected.push(vec![image_of(view, path(t))]);
+            spread.push(vec![0.2]);
+        }
+        let rms = |s: &Subpixel| {
+            let (kp, _) = s.refine_video(&frames, &detected, &spread, 0.45);
+            let sum: f32 = (0..24)
+                .map(|t| px_error(kp[t][0], image_of(view, path(t))).powi(2))
+                .sum();
+            (sum / 24.0).sqrt()
+        };
+        let s = Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY);
+        let (plain, fitted) = (
+            rms(&s),
+            rms(&Subpixel {
+                temporal_fit: Some(3),
+                ..s
+            }),
+        );
+        assert!(fitted < 0.8 * plain, "{fitted} px rms against {plain}");
+    }
+
+    #[test]
     fn the_fit_recovers_the_renderers_camera() {
         // Rendered balls against their normalised world positions: the map is the camera's.
         let view = View::new(110);
@@ -715,6 +907,14 @@ mod tests {
             },
             Subpixel {
                 colour_tracking: Some(0.0),
+                ..good
+            },
+            Subpixel {
+                temporal_fit: Some(0),
+                ..good
+            },
+            Subpixel {
+                temporal_fit: Some(MAX_TEMPORAL_FIT + 1),
                 ..good
             },
             Subpixel {
