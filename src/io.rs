@@ -153,6 +153,15 @@ pub fn check_memory(bytes: f64, what: &str) -> Result<()> {
     }
 }
 
+/// Encodes an RGB image as JPEG at `quality` (1-100) in memory.
+pub fn encode_jpeg(img: &RgbImage, quality: u8) -> Vec<u8> {
+    let mut bytes = Vec::with_capacity(img.len() / 8);
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, quality)
+        .encode_image(img)
+        .expect("JPEG encoding of a non-empty RGB image into memory cannot fail");
+    bytes
+}
+
 /// Encodes an RGB image as PNG in memory (fast compression: frames are written by the
 /// thousand).
 pub fn encode_png(img: &RgbImage) -> Vec<u8> {

@@ -201,13 +201,13 @@ fn keypoint_recordings_log_the_frame_files_not_decoded_pixels() {
 }
 
 #[test]
-fn a_video_file_goes_in_as_a_video_asset_with_frame_references() {
+fn a_video_files_frames_go_in_as_images_under_the_heatmaps() {
     if std::process::Command::new("ffmpeg")
         .arg("-version")
         .output()
         .is_err()
     {
-        eprintln!("NOTICE: skipping the video-asset check: ffmpeg is not installed");
+        eprintln!("NOTICE: skipping the video-file check: ffmpeg is not installed");
         return;
     }
     let dir = tempfile::tempdir().unwrap();
@@ -241,13 +241,12 @@ fn a_video_file_goes_in_as_a_video_asset_with_frame_references() {
         &["keypoints", "--video", "v.mp4", "--save", "v.rrd"],
     ));
     let layouts = read_layouts(&dir.path().join("v.rrd"));
+    // Not a video asset: the viewer draws a video frame black under the heatmaps' layer.
     let frame = &layouts.components["/world/frame"];
-    assert!(frame.contains("AssetVideo:blob"), "{frame:?}");
-    assert!(frame.contains("VideoFrameReference:timestamp"), "{frame:?}");
-    let mp4 = std::fs::metadata(dir.path().join("v.mp4")).unwrap().len();
+    assert!(frame.contains("EncodedImage:blob"), "{frame:?}");
+    assert!(!frame.contains("AssetVideo:blob"), "{frame:?}");
+    assert!(layouts.components["/world/heatmaps"].contains("EncodedImage:draw_order"));
+    // JPEG frames: well under the raw frames' bytes (110 x 110 x 3 each).
     let rrd = std::fs::metadata(dir.path().join("v.rrd")).unwrap().len();
-    assert!(
-        rrd < mp4 + 30 * 20_000,
-        "{rrd} bytes for a {mp4}-byte video"
-    );
+    assert!(rrd < 30 * 20_000, "{rrd} bytes for 30 frames");
 }

@@ -8,7 +8,7 @@ use rerun::RecordingStream;
 use super::{paths, style};
 use crate::data::video::{Video, VideoKind};
 use crate::error::{Error, Result};
-use crate::io::encode_png;
+use crate::io::{encode_jpeg, encode_png};
 use crate::model::perception::{Detections, PixelMap};
 use crate::model::tracks::{lost_keypoints, spare_keypoints};
 
@@ -165,50 +165,34 @@ pub fn log_rgba(rec: &RecordingStream, path: &str, img: &RgbaImage) -> Result<()
     .map_err(rr)
 }
 
-/// How the frames of a video go into a recording: as the video file itself (a Rerun video
-/// asset that the viewer decodes, with one frame reference per frame), as the frame files'
-/// own bytes, or PNG-encoded where neither applies (a GIF's frames).
+/// JPEG quality of a video file's frames logged as images ([`FrameLog::Jpeg`]).
+const FRAME_JPEG_QUALITY: u8 = 90;
+
+/// How the frames of a video go into a recording: as the frame files' own bytes, PNG-encoded
+/// (a GIF's frames), or JPEG-encoded (a video file's frames). A video file does not go in as
+/// a Rerun video asset with frame references, though that would be leaner: the Rerun 0.36
+/// viewer draws a video frame black under a transparent image, and the heatmaps lie over the
+/// frame. A JPEG frame at quality 90 is under 2 levels off the decoded one on average (a
+/// 500-frame reference demo as H.264 MP4 records in 3.5 MB with JPEG frames, 3.2 MB as an
+/// asset).
 enum FrameLog {
-    Asset(Vec<i64>),
     Files,
     Encoded,
+    Jpeg,
 }
 
 impl FrameLog {
-    /// The leanest way to log `video`'s frames. A video file is logged as an asset only if
-    /// Rerun's demuxer reads it and finds as many frames as ffmpeg decoded (otherwise frame
-    /// references would point at other frames than the keypoints were detected on).
-    fn choose(rec: &RecordingStream, video: &Video) -> Result<Self> {
-        Ok(match video.kind {
+    fn of(video: &Video) -> Self {
+        match video.kind {
             VideoKind::FrameFolder => FrameLog::Files,
             VideoKind::Gif => FrameLog::Encoded,
-            VideoKind::Ffmpeg => {
-                let asset = rerun::AssetVideo::from_file_path(&video.path)
-                    .map_err(|e| Error::io(&video.path, e))?;
-                match asset.read_frame_timestamps_nanos() {
-                    Ok(ts) if ts.len() == video.len() => {
-                        rec.log_static(paths::FRAME, &asset).map_err(rr)?;
-                        FrameLog::Asset(ts)
-                    }
-                    _ => FrameLog::Encoded,
-                }
-            }
-        })
+            VideoKind::Ffmpeg => FrameLog::Jpeg,
+        }
     }
 
     /// Logs frame `t` at the current time.
     fn log(&self, rec: &RecordingStream, video: &Video, t: usize) -> Result<()> {
         let image = match self {
-            FrameLog::Asset(ts) => {
-                return rec
-                    .log(
-                        paths::FRAME,
-                        &rerun::VideoFrameReference::new(
-                            rerun::components::VideoTimestamp::from_nanos(ts[t]),
-                        ),
-                    )
-                    .map_err(rr);
-            }
             FrameLog::Files => {
                 let file = std::path::Path::new(&video.frame_names[t]);
                 let bytes = std::fs::read(file).map_err(|e| Error::io(file, e))?;
@@ -217,6 +201,10 @@ impl FrameLog {
             FrameLog::Encoded => {
                 rerun::EncodedImage::from_file_contents(encode_png(&video.frames[t]))
             }
+            FrameLog::Jpeg => rerun::EncodedImage::from_file_contents(encode_jpeg(
+                &video.frames[t],
+                FRAME_JPEG_QUALITY,
+            )),
         };
         rec.log(paths::FRAME, &image).map_err(rr)
     }
@@ -253,7 +241,7 @@ pub fn log_keypoint_video(
     on_frame: &mut dyn FnMut(),
 ) -> Result<()> {
     let radius = (map.width.max(map.height) as f32 / 64.0).max(1.0);
-    let frames = FrameLog::choose(rec, video)?;
+    let frames = FrameLog::of(video);
     // Heatmaps go in as PNG at half the frame's resolution (at least the model's map size),
     // stretched over the frame by a transform: the viewer magnifies encoded images by nearest
     // neighbour, so they are smoothed here to a size where its blocks are not seen.
@@ -317,6 +305,35 @@ pub fn log_keypoint_video(
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    #[test]
+    fn a_video_files_frames_go_in_as_jpeg_close_to_the_decoded_frame() {
+        let view = crate::sim::render::View::new(110);
+        let frame = crate::sim::render::render_frame(&[[0.0, 0.0], [30.0, -20.0]], 6.0, view);
+        let video = Video {
+            path: "v.mp4".into(),
+            kind: VideoKind::Ffmpeg,
+            frames: vec![frame.clone()],
+            frame_names: vec!["v.mp4#0".into()],
+        };
+        assert!(matches!(FrameLog::of(&video), FrameLog::Jpeg));
+        let bytes = encode_jpeg(&frame, FRAME_JPEG_QUALITY);
+        assert_eq!(&bytes[..2], &[0xFF, 0xD8]);
+        let back = image::load_from_memory(&bytes).unwrap().to_rgb8();
+        let diff: f64 = frame
+            .as_raw()
+            .iter()
+            .zip(back.as_raw())
+            .map(|(a, b)| (*a as f64 - *b as f64).abs())
+            .sum::<f64>()
+            / frame.as_raw().len() as f64;
+        assert!(diff < 2.0, "{diff} levels off on average");
+        assert!(
+            bytes.len() < frame.as_raw().len() / 4,
+            "{} bytes",
+            bytes.len()
+        );
+    }
 
     #[test]
     fn spare_keypoints_heatmaps_are_faded_and_lose_to_used_ones() -> Result<()> {
