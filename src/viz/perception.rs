@@ -165,49 +165,30 @@ pub fn log_rgba(rec: &RecordingStream, path: &str, img: &RgbaImage) -> Result<()
     .map_err(rr)
 }
 
-/// JPEG quality of a video file's frames logged as images ([`FrameLog::Jpeg`]).
+/// JPEG quality of a video file's frames logged as images ([`log_frame`]).
 const FRAME_JPEG_QUALITY: u8 = 90;
 
-/// How the frames of a video go into a recording: as the frame files' own bytes, PNG-encoded
-/// (a GIF's frames), or JPEG-encoded (a video file's frames). A video file does not go in as
-/// a Rerun video asset with frame references, though that would be leaner: the Rerun 0.36
-/// viewer draws a video frame black under a transparent image, and the heatmaps lie over the
-/// frame. A JPEG frame at quality 90 is under 2 levels off the decoded one on average (a
+/// Logs frame `t` of `video` at the current time: a frame folder's frames as their files' own
+/// bytes, a GIF's PNG-encoded, a video file's (ffmpeg) JPEG-encoded. A video file does not go
+/// in as a Rerun video asset with frame references, though that would be leaner: the Rerun
+/// 0.36 viewer draws a video frame black under a transparent image, and the heatmaps lie over
+/// the frame. A JPEG frame at quality 90 is under 2 levels off the decoded one on average (a
 /// 500-frame reference demo as H.264 MP4 records in 3.5 MB with JPEG frames, 3.2 MB as an
 /// asset).
-enum FrameLog {
-    Files,
-    Encoded,
-    Jpeg,
-}
-
-impl FrameLog {
-    fn of(video: &Video) -> Self {
-        match video.kind {
-            VideoKind::FrameFolder => FrameLog::Files,
-            VideoKind::Gif => FrameLog::Encoded,
-            VideoKind::Ffmpeg => FrameLog::Jpeg,
+fn log_frame(rec: &RecordingStream, video: &Video, t: usize) -> Result<()> {
+    let image = match video.kind {
+        VideoKind::FrameFolder => {
+            let file = std::path::Path::new(&video.frame_names[t]);
+            let bytes = std::fs::read(file).map_err(|e| Error::io(file, e))?;
+            rerun::EncodedImage::from_file_contents(bytes)
         }
-    }
-
-    /// Logs frame `t` at the current time.
-    fn log(&self, rec: &RecordingStream, video: &Video, t: usize) -> Result<()> {
-        let image = match self {
-            FrameLog::Files => {
-                let file = std::path::Path::new(&video.frame_names[t]);
-                let bytes = std::fs::read(file).map_err(|e| Error::io(file, e))?;
-                rerun::EncodedImage::from_file_contents(bytes)
-            }
-            FrameLog::Encoded => {
-                rerun::EncodedImage::from_file_contents(encode_png(&video.frames[t]))
-            }
-            FrameLog::Jpeg => rerun::EncodedImage::from_file_contents(encode_jpeg(
-                &video.frames[t],
-                FRAME_JPEG_QUALITY,
-            )),
-        };
-        rec.log(paths::FRAME, &image).map_err(rr)
-    }
+        VideoKind::Gif => rerun::EncodedImage::from_file_contents(encode_png(&video.frames[t])),
+        VideoKind::Ffmpeg => rerun::EncodedImage::from_file_contents(encode_jpeg(
+            &video.frames[t],
+            FRAME_JPEG_QUALITY,
+        )),
+    };
+    rec.log(paths::FRAME, &image).map_err(rr)
 }
 
 /// PNG bytes of an RGBA image.
@@ -241,7 +222,6 @@ pub fn log_keypoint_video(
     on_frame: &mut dyn FnMut(),
 ) -> Result<()> {
     let radius = (map.width.max(map.height) as f32 / 64.0).max(1.0);
-    let frames = FrameLog::of(video);
     // Heatmaps go in as PNG at half the frame's resolution (at least the model's map size),
     // stretched over the frame by a transform: the viewer magnifies encoded images by nearest
     // neighbour, so they are smoothed here to a size where its blocks are not seen.
@@ -263,7 +243,7 @@ pub fn log_keypoint_video(
     for t in 0..video.len() {
         crate::interrupt::check()?;
         rec.set_time_sequence(paths::TIMELINE_FRAME, t as i64);
-        frames.log(rec, video, t)?;
+        log_frame(rec, video, t)?;
         history.push(
             detections.keypoints[t]
                 .iter()
@@ -307,16 +287,9 @@ mod tests {
     use candle_core::Device;
 
     #[test]
-    fn a_video_files_frames_go_in_as_jpeg_close_to_the_decoded_frame() {
+    fn a_video_files_frames_as_jpeg_stay_close_to_the_decoded_frame() {
         let view = crate::sim::render::View::new(110);
         let frame = crate::sim::render::render_frame(&[[0.0, 0.0], [30.0, -20.0]], 6.0, view);
-        let video = Video {
-            path: "v.mp4".into(),
-            kind: VideoKind::Ffmpeg,
-            frames: vec![frame.clone()],
-            frame_names: vec!["v.mp4#0".into()],
-        };
-        assert!(matches!(FrameLog::of(&video), FrameLog::Jpeg));
         let bytes = encode_jpeg(&frame, FRAME_JPEG_QUALITY);
         assert_eq!(&bytes[..2], &[0xFF, 0xD8]);
         let back = image::load_from_memory(&bytes).unwrap().to_rgb8();
