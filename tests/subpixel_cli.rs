@@ -179,6 +179,27 @@ fn calibrate_fits_subpixel_keypoints_that_every_command_uses() {
         json(&dir.join("ckpt/config.json"))["perception"]["subpixel"],
         *s
     );
+    // Fitting again fits the maps and keeps the perception's own refinement settings.
+    let mut c = json(&dir.join("ckpt/config.json"));
+    c["perception"]["subpixel"]["colour_dead_zone"] = serde_json::json!(15.0);
+    c["perception"]["subpixel"]["steady_colour"] = serde_json::json!(true);
+    std::fs::write(
+        dir.join("ckpt/config.json"),
+        serde_json::to_string_pretty(&c).unwrap(),
+    )
+    .unwrap();
+    ok(&calibrate(&["--subpixel", "fit"]));
+    let refitted = &json(&dir.join("ckpt/config.json"))["perception"]["subpixel"];
+    assert_eq!(
+        refitted["colour_dead_zone"].as_f64(),
+        Some(15.0),
+        "{refitted}"
+    );
+    assert_eq!(
+        refitted["steady_colour"].as_bool(),
+        Some(true),
+        "{refitted}"
+    );
     ok(&calibrate(&["--subpixel", "off"]));
     let c = json(&dir.join("ckpt/config.json"));
     assert!(c["perception"].get("subpixel").is_none(), "{c}");

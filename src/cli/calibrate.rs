@@ -68,7 +68,9 @@ pub struct CalibrateArgs {
     pub marginal: Option<u32>,
     /// `fit`: first fit the perception's sub-pixel refinement on the same episodes (each
     /// keypoint moved to its ball's colour centroid and mapped into the dynamics'
-    /// coordinates), then the posterior on the refined keypoints; `off`: detect without one.
+    /// coordinates: the maps are fitted, the perception's other refinement settings kept,
+    /// the Ball's where it has none), then the posterior on the refined keypoints; `off`:
+    /// detect without one.
     /// Default: the checkpoint's setting. Written into the checkpoint's perception section.
     /// Only for the checkpoint's own perception.
     #[arg(long, value_enum)]
@@ -161,7 +163,12 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
             SubpixelAction::Off => p.with_subpixel(None),
             SubpixelAction::Fit => {
                 let bar = progress(entries.len() as u64, "sub-pixel fit");
-                let settings = Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY);
+                // Only the maps are fitted: the centroids are found with the checkpoint's own
+                // settings (its colour weights, tracking), the Ball's where it has none.
+                let settings = p
+                    .model
+                    .subpixel
+                    .unwrap_or(Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY));
                 let fit = fit_subpixel(&p, settings, &entries, &device, &mut || bar.inc(1))?;
                 bar.finish_and_clear();
                 println!(

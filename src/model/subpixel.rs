@@ -91,6 +91,15 @@ pub struct Subpixel {
     /// noise on its centroid does not. None: each centroid as found.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub temporal_fit: Option<u32>,
+    /// With [`Subpixel::colour_tracking`], every centroid of a keypoint on its object weighed
+    /// by the object's colour over the video (the median) rather than by the colour of its
+    /// frame's inkiest pixel under the keypoint: that one pixel carries a video codec's
+    /// chroma noise, which then moves the weights of the whole disk from frame to frame.
+    /// False: each frame's own colour (the shipped Ball checkpoints: on their validation
+    /// episodes it cut the keypoint error from H.264 MP4 by 5% and the graphs lost three
+    /// pairs of 500; see docs/training-notes.md).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub steady_colour: bool,
 }
 
 /// A keypoint is searched for again only when it was refined in at least this many frames
@@ -124,6 +133,7 @@ impl Subpixel {
             colour_dead_zone: 0.0,
             colour_tracking: Some(20.0),
             temporal_fit: None,
+            steady_colour: false,
         }
     }
 
@@ -143,13 +153,14 @@ impl Subpixel {
             && self
                 .temporal_fit
                 .is_none_or(|h| (1..=MAX_TEMPORAL_FIT).contains(&h))
+            && (!self.steady_colour || self.colour_tracking.is_some())
             && self.image_to_keypoint.is_valid()
             && self.detector_to_keypoint.is_valid();
         if ok {
             Ok(())
         } else {
             Err(format!(
-                "sub-pixel refinement needs a radius in (0, 0.25] of the frame, a colour sigma above 0, 1 to 20 iterations, an ink saturation in [0, 1], a colour dead zone in [0, 255], a colour-tracking tolerance above 0, a temporal fit over 1 to {MAX_TEMPORAL_FIT} frames on either side and maps with scales of 0.5 to 2 and offsets of at most 0.5, got {self:?}"
+                "sub-pixel refinement needs a radius in (0, 0.25] of the frame, a colour sigma above 0, 1 to 20 iterations, an ink saturation in [0, 1], a colour dead zone in [0, 255], a colour-tracking tolerance above 0, a temporal fit over 1 to {MAX_TEMPORAL_FIT} frames on either side, colour tracking for a steady colour and maps with scales of 0.5 to 2 and offsets of at most 0.5, got {self:?}"
             ))
         }
     }
@@ -268,9 +279,17 @@ impl Subpixel {
         let min_ink = RECOVERY_MIN_INK * median(seen.iter().map(|(_, s)| s.ink).collect());
         let own = |c: &Centroid| colour_distance(c.colour, colour) <= tolerance;
         // Where the keypoint was on its object's colour: the anchors of the searches.
-        let seen: Vec<(usize, Centroid)> = seen.into_iter().filter(|(_, c)| own(c)).collect();
+        let mut seen: Vec<(usize, Centroid)> = seen.into_iter().filter(|(_, c)| own(c)).collect();
         if seen.is_empty() {
             return;
+        }
+        if self.steady_colour {
+            for (t, c) in seen.iter_mut() {
+                if let Some(steady) = self.centroid_near(&frames[*t], c.at, colour) {
+                    *c = steady;
+                    centroids[*t][k] = Some(steady);
+                }
+            }
         }
         for t in 0..frames.len() {
             let lost = spread[t][k] > lost_spread;
@@ -297,19 +316,11 @@ impl Subpixel {
                     }
                 }
             };
-            let (w, h) = (frames[t].width(), frames[t].height());
-            let px = [to_pixel(start[0], w), to_pixel(start[1], h)];
-            let radius = self.radius * w as f32;
-            let Some((c, ink)) = self.centroid_of_colour(&frames[t], px, colour) else {
+            let Some(found) = self.centroid_near(&frames[t], start, colour) else {
                 continue;
             };
-            let moved = ((c[0] - px[0]).powi(2) + (c[1] - px[1]).powi(2)).sqrt();
-            if moved <= radius && ink >= min_ink {
-                centroids[t][k] = Some(Centroid {
-                    at: [to_image(c[0], w), to_image(c[1], h)],
-                    colour,
-                    ink,
-                });
+            if found.ink >= min_ink {
+                centroids[t][k] = Some(found);
                 recovered[t][k] = lost;
             }
         }
@@ -376,14 +387,28 @@ impl Subpixel {
         Some((at, total as f32))
     }
 
+    /// The centroid under the detector's keypoint `p` (image coordinates), of the colour of
+    /// the inkiest pixel there.
     fn centroid_of(&self, frame: &RgbImage, p: [f32; 2]) -> Option<Centroid> {
         let (w, h) = (frame.width(), frame.height());
         let start = [to_pixel(p[0], w), to_pixel(p[1], h)];
-        let radius = self.radius * w as f32;
-        let colour = object_colour(frame, start, radius)?;
-        let (c, ink) = self.centroid_of_colour(frame, start, colour)?;
-        let moved = ((c[0] - start[0]).powi(2) + (c[1] - start[1]).powi(2)).sqrt();
-        (moved <= radius).then(|| Centroid {
+        let colour = object_colour(frame, start, self.radius * w as f32)?;
+        self.centroid_near(frame, p, colour)
+    }
+
+    /// The centroid of `colour` from `start` (image coordinates), kept when it lies within
+    /// the radius of the start.
+    fn centroid_near(
+        &self,
+        frame: &RgbImage,
+        start: [f32; 2],
+        colour: [f32; 3],
+    ) -> Option<Centroid> {
+        let (w, h) = (frame.width(), frame.height());
+        let px = [to_pixel(start[0], w), to_pixel(start[1], h)];
+        let (c, ink) = self.centroid_of_colour(frame, px, colour)?;
+        let moved = ((c[0] - px[0]).powi(2) + (c[1] - px[1]).powi(2)).sqrt();
+        (moved <= self.radius * w as f32).then(|| Centroid {
             at: [to_image(c[0], w), to_image(c[1], h)],
             colour,
             ink,
@@ -852,6 +877,54 @@ mod tests {
         assert!(fitted < 0.8 * plain, "{fitted} px rms against {plain}");
     }
 
+    /// RMS pixel error of `s`'s refined keypoint on a ball crossing the frame, every frame a
+    /// JPEG round trip at 4:2:0 (an H.264 MP4's chroma noise and blur) at `quality`.
+    fn rms_on_compressed_frames(s: &Subpixel, quality: u8) -> f32 {
+        let view = View::new(110);
+        let how = crate::train::codec::Degradation {
+            quality,
+            blur_sigma: 0.0,
+        };
+        let path = |t: usize| -> [f64; 2] { [-45.0 + 3.7 * t as f64, 30.0 - 2.3 * t as f64] };
+        let (mut frames, mut detected, mut spread) = (Vec::new(), Vec::new(), Vec::new());
+        for t in 0..24 {
+            let frame = render_frame(&[[70.0, 70.0], [-70.0, -70.0], path(t)], 6.0, view);
+            frames.push(crate::train::codec::degrade(&frame, how));
+            detected.push(vec![image_of(view, path(t))]);
+            spread.push(vec![0.2]);
+        }
+        let (kp, _) = s.refine_video(&frames, &detected, &spread, 0.45);
+        let sum: f32 = (0..24)
+            .map(|t| px_error(kp[t][0], image_of(view, path(t))).powi(2))
+            .sum();
+        (sum / 24.0).sqrt()
+    }
+
+    #[test]
+    fn the_balls_colour_over_the_video_steadies_its_centroid_on_compressed_frames() {
+        // The centroid weighed by the ball's median colour against the colour of each
+        // frame's inkiest pixel under the keypoint.
+        let s = Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY);
+        let frame_colour = rms_on_compressed_frames(
+            &Subpixel {
+                steady_colour: false,
+                ..s
+            },
+            50,
+        );
+        let steady = rms_on_compressed_frames(
+            &Subpixel {
+                steady_colour: true,
+                ..s
+            },
+            50,
+        );
+        assert!(
+            steady < 0.9 * frame_colour,
+            "{steady} px rms against {frame_colour}"
+        );
+    }
+
     #[test]
     fn the_fit_recovers_the_renderers_camera() {
         // Rendered balls against their normalised world positions: the map is the camera's.
@@ -907,6 +980,11 @@ mod tests {
             },
             Subpixel {
                 colour_tracking: Some(0.0),
+                ..good
+            },
+            Subpixel {
+                colour_tracking: None,
+                steady_colour: true,
                 ..good
             },
             Subpixel {
