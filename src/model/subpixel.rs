@@ -139,29 +139,59 @@ impl Subpixel {
 
     /// Checks that the settings can work.
     pub fn validate(&self) -> Result<(), String> {
-        let ok = self.radius.is_finite()
-            && self.radius > 0.0
-            && self.radius <= 0.25
-            && self.colour_sigma.is_finite()
-            && self.colour_sigma > 0.0
-            && (1..=20).contains(&self.iterations)
-            && (0.0..=1.0).contains(&self.ink_saturation)
-            && (0.0..=255.0).contains(&self.colour_dead_zone)
-            && self
-                .colour_tracking
-                .is_none_or(|t| t.is_finite() && t > 0.0)
-            && self
-                .temporal_fit
-                .is_none_or(|h| (1..=MAX_TEMPORAL_FIT).contains(&h))
-            && (!self.steady_colour || self.colour_tracking.is_some())
-            && self.image_to_keypoint.is_valid()
-            && self.detector_to_keypoint.is_valid();
-        if ok {
-            Ok(())
-        } else {
-            Err(format!(
-                "sub-pixel refinement needs a radius in (0, 0.25] of the frame, a colour sigma above 0, 1 to 20 iterations, an ink saturation in [0, 1], a colour dead zone in [0, 255], a colour-tracking tolerance above 0, a temporal fit over 1 to {MAX_TEMPORAL_FIT} frames on either side, colour tracking for a steady colour and maps with scales of 0.5 to 2 and offsets of at most 0.5, got {self:?}"
-            ))
+        let checks = [
+            (
+                self.radius.is_finite() && self.radius > 0.0 && self.radius <= 0.25,
+                format!("a radius in (0, 0.25] of the frame, got {}", self.radius),
+            ),
+            (
+                self.colour_sigma.is_finite() && self.colour_sigma > 0.0,
+                format!("a colour sigma above 0, got {}", self.colour_sigma),
+            ),
+            (
+                (1..=20).contains(&self.iterations),
+                format!("1 to 20 iterations, got {}", self.iterations),
+            ),
+            (
+                (0.0..=1.0).contains(&self.ink_saturation),
+                format!("an ink saturation in [0, 1], got {}", self.ink_saturation),
+            ),
+            (
+                (0.0..=255.0).contains(&self.colour_dead_zone),
+                format!("a colour dead zone in [0, 255], got {}", self.colour_dead_zone),
+            ),
+            (
+                self.colour_tracking
+                    .is_none_or(|t| t.is_finite() && t > 0.0),
+                format!(
+                    "a colour-tracking tolerance above 0, got {:?}",
+                    self.colour_tracking
+                ),
+            ),
+            (
+                self.temporal_fit
+                    .is_none_or(|h| (1..=MAX_TEMPORAL_FIT).contains(&h)),
+                format!(
+                    "a temporal fit over 1 to {MAX_TEMPORAL_FIT} frames on either side, got {:?}",
+                    self.temporal_fit
+                ),
+            ),
+            (
+                !self.steady_colour || self.colour_tracking.is_some(),
+                "colour tracking for a steady colour (the colour over the video is the tracked one)"
+                    .to_string(),
+            ),
+            (
+                self.image_to_keypoint.is_valid() && self.detector_to_keypoint.is_valid(),
+                format!(
+                    "maps with scales of 0.5 to 2 and offsets of at most 0.5, got {:?} and {:?}",
+                    self.image_to_keypoint, self.detector_to_keypoint
+                ),
+            ),
+        ];
+        match checks.into_iter().find(|(ok, _)| !ok) {
+            None => Ok(()),
+            Some((_, need)) => Err(format!("sub-pixel refinement needs {need}")),
         }
     }
 
@@ -1004,6 +1034,24 @@ mod tests {
             },
         ] {
             assert!(bad.validate().is_err(), "{bad:?}");
+            assert!(!bad.validate().unwrap_err().contains('\n'));
         }
+        // The error names the setting that fails, not every requirement.
+        let e = Subpixel {
+            colour_tracking: None,
+            steady_colour: true,
+            ..good
+        }
+        .validate()
+        .unwrap_err();
+        assert!(e.contains("colour tracking for a steady colour"), "{e}");
+        assert!(!e.contains("radius"), "{e}");
+        let e = Subpixel {
+            iterations: 50,
+            ..good
+        }
+        .validate()
+        .unwrap_err();
+        assert_eq!(e, "sub-pixel refinement needs 1 to 20 iterations, got 50");
     }
 }
