@@ -6,12 +6,12 @@ use std::path::PathBuf;
 use anyhow::{bail, Context as _};
 use candle_core::Device;
 use clap::Args;
-use indicatif::ProgressBar;
 
 use super::super::common::{
     agree, agree_optional, perception_source, ranges, record_resumed_stage, recorded_command,
-    resumed_data_change, tracks_with_progress, training_progress, KeypointsFrom, RecordingArgs,
+    resumed_data_change, tracks_with_progress, KeypointsFrom, RecordingArgs,
 };
+use super::Progress;
 use crate::data::dataset::Dataset;
 use crate::model::checkpoint::Checkpoint;
 use crate::model::discovery::{CausalConfig, Variant};
@@ -159,59 +159,26 @@ pub struct TrainDynamicsArgs {
     pub recording: RecordingArgs,
 }
 
-struct Observer {
-    bar: ProgressBar,
-    rec: Option<Recording>,
-    error: Option<anyhow::Error>,
-}
+/// Shows the dynamics training's loss, validation likelihood and edge accuracy.
+struct Observer(Progress);
 
 impl DynamicsObserver for Observer {
     fn on_step(&mut self, step: usize, total: usize, loss: f64) {
-        self.bar.set_length(total as u64);
-        self.bar.set_position(step as u64);
-        self.bar.set_message(format!("loss {loss:.3}"));
-        if self.bar.is_hidden() && (step.is_multiple_of(50) || step == total) {
-            let eta = self.bar.eta().as_secs();
-            eprintln!(
-                "step {step}/{total}: loss {loss:.4} (ETA {}h{:02}m)",
-                eta / 3600,
-                eta / 60 % 60
-            );
-        }
-        if let Some(rec) = &self.rec {
-            rec.rec.set_time_sequence(paths::TIMELINE_STEP, step as i64);
-            if let Err(e) = rec
-                .rec
-                .log(paths::TRAIN_LOSS, &rerun::Scalars::single(loss))
-            {
-                self.error.get_or_insert(e.into());
-            }
-        }
+        self.0.step(step, total, loss, 3);
     }
 
     fn on_validation(&mut self, step: usize, nll: f64, edge_accuracy: Option<f64>) {
-        let line = format!(
+        self.0.println(&format!(
             "step {step}: validation NLL {nll:.4}, edge accuracy {}",
             edge_accuracy.map_or("-".into(), |a| format!("{:.1}%", 100.0 * a))
-        );
-        // A hidden bar (no terminal) drops println: write the line to stderr instead.
-        if self.bar.is_hidden() {
-            eprintln!("{line}");
-        } else {
-            self.bar.println(line);
-        }
-        if let Some(rec) = &self.rec {
-            rec.rec.set_time_sequence(paths::TIMELINE_STEP, step as i64);
-            let mut r = rec.rec.log(paths::VALID_NLL, &rerun::Scalars::single(nll));
-            if let (Ok(()), Some(a)) = (&r, edge_accuracy) {
-                r = rec
-                    .rec
-                    .log(paths::VALID_EDGE_ACCURACY, &rerun::Scalars::single(a));
+        ));
+        self.0.record(step, |rec| {
+            rec.log(paths::VALID_NLL, &rerun::Scalars::single(nll))?;
+            if let Some(a) = edge_accuracy {
+                rec.log(paths::VALID_EDGE_ACCURACY, &rerun::Scalars::single(a))?;
             }
-            if let Err(e) = r {
-                self.error.get_or_insert(e.into());
-            }
-        }
+            Ok(())
+        });
     }
 }
 
@@ -312,19 +279,9 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
         )?),
         None => None,
     };
-    let mut observer = Observer {
-        bar: training_progress(run.options.steps, run.adam.step),
-        rec,
-        error: None,
-    };
+    let mut observer = Observer(Progress::new(run.options.steps, run.adam.step, rec));
     let summary = run.train(&train, &valid, &mut observer, &device)?;
-    observer.bar.finish_and_clear();
-    if let Some(e) = observer.error.take() {
-        return Err(e.context("training finished, but the recording failed"));
-    }
-    if let Some(rec) = observer.rec.take() {
-        rec.finish()?;
-    }
+    observer.0.finish()?;
     let names = run
         .relation_names
         .as_ref()

@@ -5,12 +5,12 @@ use std::path::PathBuf;
 use anyhow::{bail, Context as _};
 use candle_core::{Device, IndexOp};
 use clap::Args;
-use indicatif::ProgressBar;
 
 use super::super::common::{
     agree, agree_optional, ranges, record_resumed_stage, recorded_command, resumed_data_change,
-    training_progress, RecordingArgs,
+    RecordingArgs,
 };
+use super::Progress;
 use crate::data::dataset::Dataset;
 use crate::model::perception::{
     PerceptionConfig, Transporter, MAX_IMAGE_SIZE, MAX_KEYPOINTS, MAX_NF,
@@ -119,98 +119,61 @@ pub struct TrainPerceptionArgs {
     pub recording: RecordingArgs,
 }
 
+/// Shows the perception training's loss and validation loss, and in the recording a fixed
+/// validation pair with its reconstruction and keypoint heatmaps.
 struct Observer {
-    bar: ProgressBar,
-    rec: Option<Recording>,
+    progress: Progress,
     sample: Option<(candle_core::Tensor, candle_core::Tensor)>,
-    error: Option<anyhow::Error>,
 }
 
-impl Observer {
-    fn log_validation(
-        &mut self,
-        step: usize,
-        valid_loss: f64,
-        model: &Transporter,
-    ) -> anyhow::Result<()> {
-        let Some(rec) = &self.rec else { return Ok(()) };
-        let rec = &rec.rec;
-        rec.set_time_sequence(paths::TIMELINE_STEP, step as i64);
-        rec.log(paths::VALID_LOSS, &rerun::Scalars::single(valid_loss))?;
-        if let Some((s, t)) = &self.sample {
-            let out = model.reconstruct(s, t, false)?;
-            let size = model.config.image_size as u32;
-            let kp = out.target_keypoints.i(0)?;
-            let heat = model.gaussian_heatmaps(&kp.unsqueeze(0)?)?.i(0)?;
+/// Logs the validation loss and `sample`'s reconstruction by `model` into `rec`.
+fn log_validation(
+    rec: &rerun::RecordingStream,
+    valid_loss: f64,
+    sample: &Option<(candle_core::Tensor, candle_core::Tensor)>,
+    model: &Transporter,
+) -> anyhow::Result<()> {
+    rec.log(paths::VALID_LOSS, &rerun::Scalars::single(valid_loss))?;
+    if let Some((s, t)) = sample {
+        let out = model.reconstruct(s, t, false)?;
+        let size = model.config.image_size as u32;
+        let kp = out.target_keypoints.i(0)?;
+        let heat = model.gaussian_heatmaps(&kp.unsqueeze(0)?)?.i(0)?;
+        for (name, image) in [
+            ("source", s),
+            ("target", t),
+            ("reconstruction", &out.output),
+        ] {
             viz::perception::log_rgb(
                 rec,
-                &format!("{}/source", paths::TRAIN_SAMPLE),
-                &viz::perception::model_image_to_rgb(&s.i(0)?)?,
-            )?;
-            viz::perception::log_rgb(
-                rec,
-                &format!("{}/target", paths::TRAIN_SAMPLE),
-                &viz::perception::model_image_to_rgb(&t.i(0)?)?,
-            )?;
-            viz::perception::log_rgb(
-                rec,
-                &format!("{}/reconstruction", paths::TRAIN_SAMPLE),
-                &viz::perception::model_image_to_rgb(&out.output.i(0)?)?,
-            )?;
-            viz::perception::log_rgba(
-                rec,
-                &format!("{}/heatmaps", paths::TRAIN_SAMPLE),
-                &viz::perception::heatmap_image(&heat, size)?,
+                &format!("{}/{name}", paths::TRAIN_SAMPLE),
+                &viz::perception::model_image_to_rgb(&image.i(0)?)?,
             )?;
         }
-        Ok(())
+        viz::perception::log_rgba(
+            rec,
+            &format!("{}/heatmaps", paths::TRAIN_SAMPLE),
+            &viz::perception::heatmap_image(&heat, size)?,
+        )?;
     }
+    Ok(())
 }
 
 impl TrainObserver for Observer {
     fn on_step(&mut self, step: usize, total: usize, loss: f64) {
-        self.bar.set_length(total as u64);
-        self.bar.set_position(step as u64);
-        self.bar.set_message(format!("loss {loss:.4}"));
-        // Without a terminal (a background run writing a log) the bar is hidden: print a line now and then.
-        if self.bar.is_hidden() && (step.is_multiple_of(50) || step == total) {
-            let eta = self.bar.eta().as_secs();
-            eprintln!(
-                "step {step}/{total}: loss {loss:.5} (ETA {}h{:02}m)",
-                eta / 3600,
-                eta / 60 % 60
-            );
-        }
-        if let Some(rec) = &self.rec {
-            rec.rec.set_time_sequence(paths::TIMELINE_STEP, step as i64);
-            if let Err(e) = rec
-                .rec
-                .log(paths::TRAIN_LOSS, &rerun::Scalars::single(loss))
-            {
-                self.error.get_or_insert(e.into());
-            }
-        }
+        self.progress.step(step, total, loss, 4);
     }
 
     fn on_validation(&mut self, step: usize, valid_loss: f64, model: &Transporter) {
-        let line = format!("step {step}: validation loss {valid_loss:.5}");
-        // A hidden bar (no terminal) drops println: write the line to stderr instead.
-        if self.bar.is_hidden() {
-            eprintln!("{line}");
-        } else {
-            self.bar.println(line);
-        }
-        if let Err(e) = self.log_validation(step, valid_loss, model) {
-            self.error.get_or_insert(e);
-        }
+        self.progress
+            .println(&format!("step {step}: validation loss {valid_loss:.5}"));
+        let sample = &self.sample;
+        self.progress
+            .record(step, |rec| log_validation(rec, valid_loss, sample, model));
     }
 
     fn on_note(&mut self, line: &str) {
-        if self.bar.is_hidden() {
-            eprintln!("{line}");
-        } else {
-            self.bar.println(line);
-        }
+        self.progress.println(line);
     }
 }
 
@@ -336,19 +299,11 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         None => None,
     };
     let mut observer = Observer {
-        bar: training_progress(run.options.steps, run.adam.step),
-        rec,
+        progress: Progress::new(run.options.steps, run.adam.step, rec),
         sample,
-        error: None,
     };
     let summary = run.train(&train, &valid, &mut observer, &device)?;
-    observer.bar.finish_and_clear();
-    if let Some(e) = observer.error.take() {
-        return Err(e.context("training finished, but the recording failed"));
-    }
-    if let Some(rec) = observer.rec.take() {
-        rec.finish()?;
-    }
+    observer.progress.finish()?;
     eprintln!(
         "{} at step {} of {}: train loss {:.5}, validation loss {}, {:.0} s of training; checkpoint in {}",
         if summary.interrupted { "stopped" } else { "finished" },
