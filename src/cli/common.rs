@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use rerun::RecordingStream;
 
 use crate::data::dataset::{list_episodes, Dataset, EpisodeEntry};
 use crate::inspect::graph::NamedPair;
@@ -13,7 +14,8 @@ use crate::inspect::source::{SimulationSpec, Source, SourceSpec, World};
 use crate::inspect::{Branch, InspectOptions, Inspection, Models};
 use crate::model::checkpoint::{load_perception, Checkpoint, LoadedPerception, PERCEPTION_FILE};
 use crate::model::tracks::{load_tracks_selecting, Track};
-use crate::viz::recording::Sink;
+use crate::viz::paths;
+use crate::viz::recording::{Recording, Sink};
 
 /// Where to send a Rerun recording; the flags of `rerun::clap::RerunArgs`, except that
 /// `--save` writes atomically (a temporary file renamed into place when complete).
@@ -64,14 +66,83 @@ pub fn progress(len: u64, what: &str) -> ProgressBar {
     bar
 }
 
-/// The progress bar of a training run at step `done` of `total`: a resumed run's bar starts
-/// at its step, so that the ETA is the rate of this run's steps (the bar counting the resumed
-/// steps as done in no time had every ETA of a resumed run at zero).
-pub fn training_progress(total: usize, done: usize) -> ProgressBar {
-    let bar = progress(total as u64, "training");
-    bar.set_position(done as u64);
-    bar.reset_eta();
-    bar
+/// What a training shows as it runs, the same for every module: a progress bar (where there is
+/// no terminal, a background run writing a log, a line every 50 steps instead), lines above
+/// it, and the curves in the Rerun recording. A failing recording does not stop the training:
+/// its first error is kept and fails the run once the checkpoint is written.
+pub struct TrainingProgress {
+    bar: ProgressBar,
+    rec: Option<Recording>,
+    error: Option<anyhow::Error>,
+}
+
+impl TrainingProgress {
+    /// For a run of `total` steps with `done` done, recording into `rec`. A resumed run's bar
+    /// starts at its step, so that the ETA is the rate of this run's steps (the bar counting
+    /// the resumed steps as done in no time had every ETA of a resumed run at zero).
+    pub fn new(total: usize, done: usize, rec: Option<Recording>) -> Self {
+        let bar = progress(total as u64, "training");
+        bar.set_position(done as u64);
+        bar.reset_eta();
+        TrainingProgress {
+            bar,
+            rec,
+            error: None,
+        }
+    }
+
+    /// Training step `step` of `total` with loss `loss` (shown with `digits` decimals).
+    pub fn step(&mut self, step: usize, total: usize, loss: f64, digits: usize) {
+        self.bar.set_length(total as u64);
+        self.bar.set_position(step as u64);
+        self.bar.set_message(format!("loss {loss:.digits$}"));
+        if self.bar.is_hidden() && (step.is_multiple_of(50) || step == total) {
+            let eta = self.bar.eta().as_secs();
+            eprintln!(
+                "step {step}/{total}: loss {loss:.0$} (ETA {1}h{2:02}m)",
+                digits + 1,
+                eta / 3600,
+                eta / 60 % 60
+            );
+        }
+        self.record(step, |rec| {
+            Ok(rec.log(paths::TRAIN_LOSS, &rerun::Scalars::single(loss))?)
+        });
+    }
+
+    /// A line above the bar (on stderr where the bar is hidden: a hidden bar drops it).
+    pub fn println(&self, line: &str) {
+        if self.bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            self.bar.println(line);
+        }
+    }
+
+    /// Logs into the recording (if any) at training step `step`, keeping the first error.
+    pub fn record(
+        &mut self,
+        step: usize,
+        log: impl FnOnce(&RecordingStream) -> anyhow::Result<()>,
+    ) {
+        let Some(rec) = &self.rec else { return };
+        rec.rec.set_time_sequence(paths::TIMELINE_STEP, step as i64);
+        if let Err(e) = log(&rec.rec) {
+            self.error.get_or_insert(e);
+        }
+    }
+
+    /// Clears the bar and closes the recording; the recording's first error fails the run.
+    pub fn finish(self) -> anyhow::Result<()> {
+        self.bar.finish_and_clear();
+        if let Some(e) = self.error {
+            return Err(e.context("training finished, but the recording failed"));
+        }
+        if let Some(rec) = self.rec {
+            rec.finish()?;
+        }
+        Ok(())
+    }
 }
 
 /// `--checkpoint PATH`, or the shipped Ball checkpoint built into the binary.

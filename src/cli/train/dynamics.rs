@@ -9,9 +9,8 @@ use clap::Args;
 
 use super::super::common::{
     agree, agree_optional, perception_source, ranges, record_resumed_stage, recorded_command,
-    resumed_data_change, tracks_with_progress, KeypointsFrom, RecordingArgs,
+    resumed_data_change, tracks_with_progress, KeypointsFrom, RecordingArgs, TrainingProgress,
 };
-use super::Progress;
 use crate::data::dataset::Dataset;
 use crate::model::checkpoint::Checkpoint;
 use crate::model::discovery::{CausalConfig, Variant};
@@ -160,7 +159,7 @@ pub struct TrainDynamicsArgs {
 }
 
 /// Shows the dynamics training's loss, validation likelihood and edge accuracy.
-struct Observer(Progress);
+struct Observer(TrainingProgress);
 
 impl DynamicsObserver for Observer {
     fn on_step(&mut self, step: usize, total: usize, loss: f64) {
@@ -279,7 +278,7 @@ pub fn run(args: TrainDynamicsArgs) -> anyhow::Result<()> {
         )?),
         None => None,
     };
-    let mut observer = Observer(Progress::new(run.options.steps, run.adam.step, rec));
+    let mut observer = Observer(TrainingProgress::new(run.options.steps, run.adam.step, rec));
     let summary = run.train(&train, &valid, &mut observer, &device)?;
     observer.0.finish()?;
     let names = run

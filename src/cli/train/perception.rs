@@ -8,9 +8,8 @@ use clap::Args;
 
 use super::super::common::{
     agree, agree_optional, ranges, record_resumed_stage, recorded_command, resumed_data_change,
-    RecordingArgs,
+    RecordingArgs, TrainingProgress,
 };
-use super::Progress;
 use crate::data::dataset::Dataset;
 use crate::model::perception::{
     PerceptionConfig, Transporter, MAX_IMAGE_SIZE, MAX_KEYPOINTS, MAX_NF,
@@ -122,7 +121,7 @@ pub struct TrainPerceptionArgs {
 /// Shows the perception training's loss and validation loss, and in the recording a fixed
 /// validation pair with its reconstruction and keypoint heatmaps.
 struct Observer {
-    progress: Progress,
+    progress: TrainingProgress,
     sample: Option<(candle_core::Tensor, candle_core::Tensor)>,
 }
 
@@ -299,7 +298,7 @@ pub fn run(args: TrainPerceptionArgs) -> anyhow::Result<()> {
         None => None,
     };
     let mut observer = Observer {
-        progress: Progress::new(run.options.steps, run.adam.step, rec),
+        progress: TrainingProgress::new(run.options.steps, run.adam.step, rec),
         sample,
     };
     let summary = run.train(&train, &valid, &mut observer, &device)?;
