@@ -874,7 +874,7 @@ mod tests {
             let t = t as f64;
             [-30.0 + 2.5 * t, 20.0 - 0.9 * t + 0.06 * t * t]
         };
-        let (mut frames, mut detected, mut spread) = (Vec::new(), Vec::new(), Vec::new());
+        let mut frames = Vec::new();
         let mut state = 12345u32;
         for t in 0..24 {
             let mut frame = render_frame(&[path(t), [70.0, 70.0]], 6.0, view);
@@ -886,16 +886,8 @@ mod tests {
                 }
             }
             frames.push(frame);
-            detected.push(vec![image_of(view, path(t))]);
-            spread.push(vec![0.2]);
         }
-        let rms = |s: &Subpixel| {
-            let (kp, _) = s.refine_video(&frames, &detected, &spread, 0.45);
-            let sum: f32 = (0..24)
-                .map(|t| px_error(kp[t][0], image_of(view, path(t))).powi(2))
-                .sum();
-            (sum / 24.0).sqrt()
-        };
+        let rms = |s: &Subpixel| refined_rms(s, &frames, path);
         let s = Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY);
         let (plain, fitted) = (
             rms(&s),
@@ -907,47 +899,54 @@ mod tests {
         assert!(fitted < 0.8 * plain, "{fitted} px rms against {plain}");
     }
 
-    /// RMS pixel error of `s`'s refined keypoint on a ball crossing the frame, every frame a
-    /// JPEG round trip at 4:2:0 (an H.264 MP4's chroma noise and blur) at `quality`.
-    fn rms_on_compressed_frames(s: &Subpixel, quality: u8) -> f32 {
-        let view = View::new(110);
-        let how = crate::train::codec::Degradation {
-            quality,
-            blur_sigma: 0.0,
-        };
-        let path = |t: usize| -> [f64; 2] { [-45.0 + 3.7 * t as f64, 30.0 - 2.3 * t as f64] };
-        let (mut frames, mut detected, mut spread) = (Vec::new(), Vec::new(), Vec::new());
-        for t in 0..24 {
-            let frame = render_frame(&[[70.0, 70.0], [-70.0, -70.0], path(t)], 6.0, view);
-            frames.push(crate::train::codec::degrade(&frame, how));
-            detected.push(vec![image_of(view, path(t))]);
-            spread.push(vec![0.2]);
-        }
-        let (kp, _) = s.refine_video(&frames, &detected, &spread, 0.45);
-        let sum: f32 = (0..24)
+    /// RMS pixel error of `s`'s refined keypoint over `frames`, which show a ball at
+    /// `path(t)` with the detector's keypoint on it and a sharp heatmap.
+    fn refined_rms(s: &Subpixel, frames: &[RgbImage], path: impl Fn(usize) -> [f64; 2]) -> f32 {
+        let view = View::new(frames[0].width());
+        let detected: Vec<Vec<[f32; 2]>> = (0..frames.len())
+            .map(|t| vec![image_of(view, path(t))])
+            .collect();
+        let spread = vec![vec![0.2]; frames.len()];
+        let (kp, _) = s.refine_video(frames, &detected, &spread, 0.45);
+        let sum: f32 = (0..frames.len())
             .map(|t| px_error(kp[t][0], image_of(view, path(t))).powi(2))
             .sum();
-        (sum / 24.0).sqrt()
+        (sum / frames.len() as f32).sqrt()
     }
 
     #[test]
     fn the_balls_colour_over_the_video_steadies_its_centroid_on_compressed_frames() {
-        // The centroid weighed by the ball's median colour against the colour of each
-        // frame's inkiest pixel under the keypoint.
+        // A ball crossing the frame, every frame a JPEG round trip at 4:2:0 (an H.264 MP4's
+        // chroma noise and blur): the centroid weighed by the ball's median colour against
+        // the colour of each frame's inkiest pixel under the keypoint.
+        let view = View::new(110);
+        let how = crate::train::codec::Degradation {
+            quality: 50,
+            blur_sigma: 0.0,
+        };
+        let path = |t: usize| -> [f64; 2] { [-45.0 + 3.7 * t as f64, 30.0 - 2.3 * t as f64] };
+        let frames: Vec<RgbImage> = (0..24)
+            .map(|t| {
+                let frame = render_frame(&[[70.0, 70.0], [-70.0, -70.0], path(t)], 6.0, view);
+                crate::train::codec::degrade(&frame, how)
+            })
+            .collect();
         let s = Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY);
-        let frame_colour = rms_on_compressed_frames(
+        let frame_colour = refined_rms(
             &Subpixel {
                 steady_colour: false,
                 ..s
             },
-            50,
+            &frames,
+            path,
         );
-        let steady = rms_on_compressed_frames(
+        let steady = refined_rms(
             &Subpixel {
                 steady_colour: true,
                 ..s
             },
-            50,
+            &frames,
+            path,
         );
         assert!(
             steady < 0.9 * frame_colour,

@@ -50,17 +50,12 @@ impl Degradation {
 /// The frame as a lossy video codec would give it back (see the module doc).
 pub fn degrade(frame: &RgbImage, how: Degradation) -> RgbImage {
     let subsampled = subsample_chroma(frame);
-    let mut jpeg = Vec::new();
-    let encoded = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, how.quality)
-        .encode_image(&subsampled);
-    // Encoding an in-memory RGB image cannot fail for valid sizes; if it ever did, the
-    // chroma loss alone is still a degradation worth training on.
-    let mut out = match encoded
-        .ok()
-        .and_then(|_| image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg).ok())
-    {
-        Some(decoded) => decoded.to_rgb8(),
-        None => subsampled,
+    let jpeg = crate::io::encode_jpeg(&subsampled, how.quality);
+    // Decoding what was just encoded cannot fail; if it ever did, the chroma loss alone is
+    // still a degradation worth training on.
+    let mut out = match image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg) {
+        Ok(decoded) => decoded.to_rgb8(),
+        Err(_) => subsampled,
     };
     if how.blur_sigma > 0.0 {
         out = image::imageops::blur(&out, how.blur_sigma);
