@@ -217,13 +217,15 @@ fn keypoints_that_find_no_ball_are_dropped_for_fewer_balls() {
 
 /// `checkpoints/ball-multi`: a perception with 8 keypoints for videos of 3 to 8 balls beside
 /// the Ball dynamics. On a 6-ball and on a 3-ball video `vcdn infer` gives a graph of the
-/// balls, the keypoints without a ball of their own left out.
+/// balls, the keypoints without a ball of their own left out; on an 8-ball video, where its
+/// heatmaps put two keypoints on one ball and none on another, a graph of all eight (the
+/// doubled keypoint moved onto the missed ball: `cover_missed`).
 #[test]
 fn the_multi_count_checkpoint_gives_a_graph_of_the_balls_in_view() {
     let dir = tempfile::tempdir().unwrap();
     let ckpt = Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/ball-multi");
     let ckpt = ckpt.to_str().unwrap();
-    for (balls, seed) in [(6usize, "64"), (3, "65")] {
+    for (balls, seed) in [(6usize, "64"), (3, "65"), (8, "66")] {
         let out = format!("b{balls}");
         common::ok(&common::run_in(
             dir.path(),

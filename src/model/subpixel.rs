@@ -100,6 +100,14 @@ pub struct Subpixel {
     /// pairs of 500; see docs/training-notes.md).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub steady_colour: bool,
+    /// With [`Subpixel::colour_tracking`], a keypoint that doubles up on another keypoint's
+    /// object is moved onto an object no keypoint covers, when the frames show one
+    /// ([`Subpixel::refine_video`]): a perception with as many keypoints as the video has
+    /// balls can put two on one ball and none on another (the 8-keypoint Ball perception in
+    /// videos of eight balls), and the missed ball is still plain to see. False: keypoints
+    /// stay where their heatmaps put them.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub cover_missed: bool,
 }
 
 /// A keypoint is searched for again only when it was refined in at least this many frames
@@ -110,6 +118,16 @@ const RECOVERY_MIN_FRAMES: usize = 10;
 /// centroid is at least this share of the median ink where it was refined: less is a ball
 /// leaving the picture or hidden, or nothing of that colour.
 const RECOVERY_MIN_INK: f32 = 0.5;
+
+/// Two keypoints whose mean distance over a video (image coordinates) is below this follow
+/// one object ([`Subpixel::cover_missed`]); the same rule as
+/// [`crate::model::tracks::DUPLICATE_KEYPOINT_DISTANCE`] at graph time.
+const DUPLICATE_DISTANCE: f32 = 0.1;
+
+/// An object no keypoint covers counts only when it is found in at least this share of the
+/// frames ([`Subpixel::cover_missed`]): less is a ball passing the edge of the picture, or
+/// two keypoints' balls overlapping.
+const MISSED_MIN_SHARE: f32 = 0.5;
 
 /// The widest [`Subpixel::temporal_fit`] (frames on either side): beyond this a quadratic no
 /// longer follows a ball that bounces.
@@ -134,6 +152,7 @@ impl Subpixel {
             colour_tracking: Some(20.0),
             temporal_fit: None,
             steady_colour: false,
+            cover_missed: false,
         }
     }
 
@@ -179,6 +198,11 @@ impl Subpixel {
             (
                 !self.steady_colour || self.colour_tracking.is_some(),
                 "colour tracking for a steady colour (the colour over the video is the tracked one)"
+                    .to_string(),
+            ),
+            (
+                !self.cover_missed || self.colour_tracking.is_some(),
+                "colour tracking to cover missed objects (a moved keypoint follows its new object's colour)"
                     .to_string(),
             ),
             (
@@ -267,6 +291,16 @@ impl Subpixel {
                     &mut recovered,
                 );
             }
+            if self.cover_missed {
+                self.cover_missed_objects(
+                    frames,
+                    detected,
+                    spread,
+                    (lost_spread, tolerance),
+                    &mut centroids,
+                    &mut recovered,
+                );
+            }
         }
         if let Some(half) = self.temporal_fit {
             for k in 0..detected.first().map_or(0, Vec::len) {
@@ -279,6 +313,138 @@ impl Subpixel {
             .map(|(kp, c)| self.mapped(kp, c))
             .collect();
         (keypoints, recovered)
+    }
+
+    /// Moves each keypoint that doubles up on another keypoint's object onto an object no
+    /// keypoint covers ([`Subpixel::cover_missed`]). A keypoint doubles up when its heatmap
+    /// finds an object (median spread at most `lost_spread`) and its mean distance over the
+    /// video to a sharper such keypoint is below [`DUPLICATE_DISTANCE`]. In every frame the
+    /// inkiest pixel farther than the radius from every covering keypoint seeds a centroid;
+    /// an object found that way with a covered object's ink (at least [`RECOVERY_MIN_INK`] of
+    /// their median) and one colour (within `tolerance` of the median over those frames), in
+    /// at least [`MISSED_MIN_SHARE`] of the frames, becomes the keypoint's. It is then
+    /// followed by its colour where the seed missed it ([`Subpixel::follow`]), and where it is
+    /// not found at all the keypoint is held on the line between the nearest frames where it
+    /// was, not left on the other object.
+    fn cover_missed_objects(
+        &self,
+        frames: &[RgbImage],
+        detected: &[Vec<[f32; 2]>],
+        spread: &[Vec<f32>],
+        (lost_spread, tolerance): (f32, f32),
+        centroids: &mut [Vec<Option<Centroid>>],
+        recovered: &mut [Vec<bool>],
+    ) {
+        let (frame_count, n) = (frames.len(), detected.first().map_or(0, Vec::len));
+        if frame_count == 0 {
+            return;
+        }
+        let at = |c: &[Vec<Option<Centroid>>], t: usize, k: usize| {
+            c[t][k].map_or(detected[t][k], |c| c.at)
+        };
+        let median_spread = |k: usize| median(spread.iter().map(|f| f[k]).collect());
+        let mut used: Vec<usize> = (0..n)
+            .filter(|&k| median_spread(k) <= lost_spread)
+            .collect();
+        used.sort_by(|&a, &b| {
+            median_spread(a)
+                .total_cmp(&median_spread(b))
+                .then(a.cmp(&b))
+        });
+        let mut covering: Vec<usize> = Vec::with_capacity(used.len());
+        let mut doubles = Vec::new();
+        for k in used {
+            let apart = |j: usize| {
+                (0..frame_count)
+                    .map(|t| distance(at(centroids, t, j), at(centroids, t, k)))
+                    .sum::<f32>()
+                    / frame_count as f32
+                    >= DUPLICATE_DISTANCE
+            };
+            if covering.iter().all(|&j| apart(j)) {
+                covering.push(k);
+            } else {
+                doubles.push(k);
+            }
+        }
+        let covered_ink: Vec<f32> = covering
+            .iter()
+            .flat_map(|&k| centroids.iter().filter_map(move |f| f[k].map(|c| c.ink)))
+            .collect();
+        if doubles.is_empty() || covered_ink.is_empty() {
+            return;
+        }
+        let min_ink = RECOVERY_MIN_INK * median(covered_ink);
+        let enough = |count: usize| {
+            count >= RECOVERY_MIN_FRAMES && count as f32 >= MISSED_MIN_SHARE * frame_count as f32
+        };
+        for k in doubles {
+            let found: Vec<Option<Centroid>> = (0..frame_count)
+                .map(|t| {
+                    let others: Vec<[f32; 2]> =
+                        covering.iter().map(|&j| at(centroids, t, j)).collect();
+                    self.uncovered_object(&frames[t], &others)
+                        .filter(|c| c.ink >= min_ink)
+                })
+                .collect();
+            let seen: Vec<Centroid> = found.iter().flatten().copied().collect();
+            if !enough(seen.len()) {
+                continue;
+            }
+            let colour: [f32; 3] =
+                std::array::from_fn(|c| median(seen.iter().map(|s| s.colour[c]).collect()));
+            let own = |c: &Centroid| colour_distance(c.colour, colour) <= tolerance;
+            let found: Vec<Option<Centroid>> = found.into_iter().map(|c| c.filter(own)).collect();
+            if !enough(found.iter().flatten().count()) {
+                continue;
+            }
+            for (t, c) in found.into_iter().enumerate() {
+                centroids[t][k] = c;
+                recovered[t][k] = false;
+            }
+            self.follow(
+                frames,
+                spread,
+                lost_spread,
+                (k, tolerance),
+                centroids,
+                recovered,
+            );
+            hold_between(centroids, k, own);
+            covering.push(k);
+        }
+    }
+
+    /// The centroid of the object under the inkiest pixel of `frame` farther than the radius
+    /// from every point of `covered` (image coordinates), kept when it lies at least
+    /// [`DUPLICATE_DISTANCE`] from each of them.
+    fn uncovered_object(&self, frame: &RgbImage, covered: &[[f32; 2]]) -> Option<Centroid> {
+        let (w, h) = (frame.width(), frame.height());
+        let radius = self.radius * w as f32;
+        let centres: Vec<[f32; 2]> = covered
+            .iter()
+            .map(|p| [to_pixel(p[0], w), to_pixel(p[1], h)])
+            .collect();
+        let mut best = (0.0f32, [0.0f32; 2]);
+        for (col, row, p) in frame.enumerate_pixels() {
+            let i = ink(p);
+            let (x, y) = (col as f32, row as f32);
+            if i > best.0
+                && centres
+                    .iter()
+                    .all(|c| (c[0] - x).powi(2) + (c[1] - y).powi(2) > radius * radius)
+            {
+                best = (i, [to_image(x, w), to_image(y, h)]);
+            }
+        }
+        if best.0 <= 0.0 {
+            return None;
+        }
+        self.centroid_of(frame, best.1).filter(|c| {
+            covered
+                .iter()
+                .all(|&p| distance(p, c.at) >= DUPLICATE_DISTANCE)
+        })
     }
 
     /// Follows keypoint `k`'s object by its colour (within `tolerance`) where it is lost or
@@ -300,10 +466,6 @@ impl Subpixel {
         if seen.len() < RECOVERY_MIN_FRAMES {
             return;
         }
-        let median = |mut v: Vec<f32>| {
-            v.sort_by(f32::total_cmp);
-            v[v.len() / 2]
-        };
         let colour: [f32; 3] =
             std::array::from_fn(|c| median(seen.iter().map(|(_, s)| s.colour[c]).collect()));
         let min_ink = RECOVERY_MIN_INK * median(seen.iter().map(|(_, s)| s.ink).collect());
@@ -549,6 +711,52 @@ fn colour_distance(a: [f32; 3], b: [f32; 3]) -> f32 {
         .map(|(x, y)| (x - y).powi(2))
         .sum::<f32>()
         .sqrt()
+}
+
+/// Euclidean distance of two points.
+fn distance(a: [f32; 2], b: [f32; 2]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+/// The median of `v` (its upper middle value); `v` must not be empty.
+fn median(mut v: Vec<f32>) -> f32 {
+    v.sort_by(f32::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Keypoint `k`'s centroids in frames where it has none on its object (`own`) set on the
+/// line between the nearest frames where it has (held at the first or last of them).
+fn hold_between(
+    centroids: &mut [Vec<Option<Centroid>>],
+    k: usize,
+    own: impl Fn(&Centroid) -> bool,
+) {
+    let on: Vec<(usize, Centroid)> = centroids
+        .iter()
+        .enumerate()
+        .filter_map(|(t, f)| f[k].filter(&own).map(|c| (t, c)))
+        .collect();
+    for (t, frame) in centroids.iter_mut().enumerate() {
+        if frame[k].as_ref().is_some_and(&own) {
+            continue;
+        }
+        let after = on.partition_point(|(f, _)| *f < t);
+        frame[k] = match (after.checked_sub(1).map(|i| on[i]), on.get(after)) {
+            (Some((a, p)), Some(&(b, q))) => {
+                let w = (t - a) as f32 / (b - a) as f32;
+                Some(Centroid {
+                    at: [
+                        p.at[0] + w * (q.at[0] - p.at[0]),
+                        p.at[1] + w * (q.at[1] - p.at[1]),
+                    ],
+                    ..p
+                })
+            }
+            (Some((_, p)), None) => Some(p),
+            (None, Some(&(_, q))) => Some(q),
+            (None, None) => None,
+        };
+    }
 }
 
 /// The colour of the object at `start` (pixel coordinates): its inkiest pixel within 3 pixels
@@ -809,6 +1017,58 @@ mod tests {
     }
 
     #[test]
+    fn a_keypoint_doubling_up_moves_to_the_ball_no_keypoint_covers() {
+        // Keypoints 0 and 2 both sit on ball 0; ball 2 has none. Ball 2 leaves the picture
+        // from frame 24 on.
+        let view = View::new(110);
+        let s = Subpixel {
+            cover_missed: true,
+            ..Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY)
+        };
+        let ball0 = |t: usize| [-40.0 + 2.0 * t as f64, 5.0];
+        let ball1 = [20.0, -30.0];
+        let ball2 = |t: usize| -> [f64; 2] {
+            if t >= 24 {
+                [200.0, 0.0]
+            } else {
+                [30.0 - 1.5 * t as f64, 40.0 - t as f64]
+            }
+        };
+        let (mut frames, mut detected, mut spread) = (Vec::new(), Vec::new(), Vec::new());
+        for t in 0..30 {
+            frames.push(render_frame(&[ball0(t), ball1, ball2(t)], 6.0, view));
+            let on0 = image_of(view, ball0(t));
+            detected.push(vec![on0, image_of(view, ball1), [on0[0] + 0.01, on0[1]]]);
+            spread.push(vec![0.2, 0.2, 0.25]);
+        }
+        let (kp, _) = s.refine_video(&frames, &detected, &spread, 0.45);
+        for (t, f) in kp.iter().enumerate().take(24) {
+            assert!(px_error(f[2], image_of(view, ball2(t))) < 0.2, "frame {t}");
+            assert!(px_error(f[0], image_of(view, ball0(t))) < 0.2, "frame {t}");
+            assert!(px_error(f[1], image_of(view, ball1)) < 0.2, "frame {t}");
+        }
+        // Gone from the picture: held where it was last found, not put back on ball 0.
+        for (t, f) in kp.iter().enumerate().skip(24) {
+            assert_eq!(f[2], kp[23][2], "frame {t}");
+        }
+        // Without the option the keypoint stays on ball 0.
+        let stay = Subpixel {
+            cover_missed: false,
+            ..s
+        };
+        let (kp, _) = stay.refine_video(&frames, &detected, &spread, 0.45);
+        assert!(px_error(kp[10][2], image_of(view, ball0(10))) < 0.2);
+        // With nothing uncovered to go to, the keypoints stay as they are.
+        let two: Vec<RgbImage> = (0..30)
+            .map(|t| render_frame(&[ball0(t), ball1], 6.0, view))
+            .collect();
+        assert_eq!(
+            s.refine_video(&two, &detected, &spread, 0.45),
+            stay.refine_video(&two, &detected, &spread, 0.45)
+        );
+    }
+
+    #[test]
     fn a_quadratic_is_its_own_fit_and_noise_is_averaged_out() {
         let q = |t: f64| 0.3 - 0.02 * t + 0.004 * t * t;
         let exact: Vec<(f64, f64)> = (-3..=2).map(|t| (t as f64, q(t as f64))).collect();
@@ -1014,6 +1274,11 @@ mod tests {
             Subpixel {
                 colour_tracking: None,
                 steady_colour: true,
+                ..good
+            },
+            Subpixel {
+                colour_tracking: None,
+                cover_missed: true,
                 ..good
             },
             Subpixel {
