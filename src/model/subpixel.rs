@@ -489,24 +489,12 @@ impl Subpixel {
                 continue;
             }
             let previous = t.checked_sub(1).and_then(|p| centroids[p][k]);
-            let start = match previous {
-                Some(c) => c.at,
-                None => {
-                    // The line between the nearest refined frames (held at the video's ends).
-                    let after = seen.partition_point(|(f, _)| *f < t);
-                    match (after.checked_sub(1).map(|i| seen[i]), seen.get(after)) {
-                        (Some((a, p)), Some(&(b, q))) => {
-                            let w = (t - a) as f32 / (b - a) as f32;
-                            [
-                                p.at[0] + w * (q.at[0] - p.at[0]),
-                                p.at[1] + w * (q.at[1] - p.at[1]),
-                            ]
-                        }
-                        (Some((_, p)), None) => p.at,
-                        (None, Some((_, q))) => q.at,
-                        (None, None) => continue,
-                    }
-                }
+            // Without a previous frame: the line between the nearest refined frames.
+            let Some(start) = previous
+                .map(|c| c.at)
+                .or_else(|| between(&seen, t).map(|c| c.at))
+            else {
+                continue;
             };
             let Some(found) = self.centroid_near(&frames[t], start, colour) else {
                 continue;
@@ -725,7 +713,7 @@ fn median(mut v: Vec<f32>) -> f32 {
 }
 
 /// Keypoint `k`'s centroids in frames where it has none on its object (`own`) set on the
-/// line between the nearest frames where it has (held at the first or last of them).
+/// line between the nearest frames where it has ([`between`]).
 fn hold_between(
     centroids: &mut [Vec<Option<Centroid>>],
     k: usize,
@@ -737,25 +725,31 @@ fn hold_between(
         .filter_map(|(t, f)| f[k].filter(&own).map(|c| (t, c)))
         .collect();
     for (t, frame) in centroids.iter_mut().enumerate() {
-        if frame[k].as_ref().is_some_and(&own) {
-            continue;
+        if !frame[k].as_ref().is_some_and(&own) {
+            frame[k] = between(&on, t);
         }
-        let after = on.partition_point(|(f, _)| *f < t);
-        frame[k] = match (after.checked_sub(1).map(|i| on[i]), on.get(after)) {
-            (Some((a, p)), Some(&(b, q))) => {
-                let w = (t - a) as f32 / (b - a) as f32;
-                Some(Centroid {
-                    at: [
-                        p.at[0] + w * (q.at[0] - p.at[0]),
-                        p.at[1] + w * (q.at[1] - p.at[1]),
-                    ],
-                    ..p
-                })
-            }
-            (Some((_, p)), None) => Some(p),
-            (None, Some(&(_, q))) => Some(q),
-            (None, None) => None,
-        };
+    }
+}
+
+/// The centroid at frame `t` on the line between the nearest frames of `found` (frame,
+/// centroid; in order of frames) before and after it, held at the first or last of them, with
+/// the other fields of the one before (or after, at the start). None when `found` is empty.
+fn between(found: &[(usize, Centroid)], t: usize) -> Option<Centroid> {
+    let after = found.partition_point(|(f, _)| *f < t);
+    match (after.checked_sub(1).map(|i| found[i]), found.get(after)) {
+        (Some((a, p)), Some(&(b, q))) => {
+            let w = (t - a) as f32 / (b - a) as f32;
+            Some(Centroid {
+                at: [
+                    p.at[0] + w * (q.at[0] - p.at[0]),
+                    p.at[1] + w * (q.at[1] - p.at[1]),
+                ],
+                ..p
+            })
+        }
+        (Some((_, p)), None) => Some(p),
+        (None, Some(&(_, q))) => Some(q),
+        (None, None) => None,
     }
 }
 
