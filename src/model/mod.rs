@@ -26,5 +26,6 @@ mod inference_fused;
 pub mod perception;
 pub mod refine;
 pub mod resample;
+pub mod spares;
 pub mod subpixel;
 pub mod tracks;

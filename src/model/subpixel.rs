@@ -15,6 +15,8 @@
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
+use super::spares;
+
 /// `keypoint = scale * input + offset`, per axis (x, y).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AxisMap {
@@ -118,11 +120,6 @@ const RECOVERY_MIN_FRAMES: usize = 10;
 /// centroid is at least this share of the median ink where it was refined: less is a ball
 /// leaving the picture or hidden, or nothing of that colour.
 const RECOVERY_MIN_INK: f32 = 0.5;
-
-/// Two keypoints whose mean distance over a video (image coordinates) is below this follow
-/// one object ([`Subpixel::cover_missed`]); the same rule as
-/// [`crate::model::tracks::DUPLICATE_KEYPOINT_DISTANCE`] at graph time.
-const DUPLICATE_DISTANCE: f32 = 0.1;
 
 /// An object no keypoint covers counts only when it is found in at least this share of the
 /// frames ([`Subpixel::cover_missed`]): less is a ball passing the edge of the picture, or
@@ -318,7 +315,7 @@ impl Subpixel {
     /// Moves each keypoint that doubles up on another keypoint's object onto an object no
     /// keypoint covers ([`Subpixel::cover_missed`]). A keypoint doubles up when its heatmap
     /// finds an object (median spread at most `lost_spread`) and its mean distance over the
-    /// video to a sharper such keypoint is below [`DUPLICATE_DISTANCE`]. In every frame the
+    /// video to a sharper such keypoint is below [`spares::DUPLICATE_KEYPOINT_DISTANCE`]. In every frame the
     /// inkiest pixel farther than the radius from every covering keypoint seeds a centroid;
     /// an object found that way with a covered object's ink (at least [`RECOVERY_MIN_INK`] of
     /// their median) and one colour (within `tolerance` of the median over those frames), in
@@ -342,31 +339,18 @@ impl Subpixel {
         let at = |c: &[Vec<Option<Centroid>>], t: usize, k: usize| {
             c[t][k].map_or(detected[t][k], |c| c.at)
         };
-        let median_spread = |k: usize| median(spread.iter().map(|f| f[k]).collect());
-        let mut used: Vec<usize> = (0..n)
-            .filter(|&k| median_spread(k) <= lost_spread)
+        let positions: Vec<Vec<[f32; 2]>> = (0..frame_count)
+            .map(|t| (0..n).map(|k| at(centroids, t, k)).collect())
             .collect();
-        used.sort_by(|&a, &b| {
-            median_spread(a)
-                .total_cmp(&median_spread(b))
-                .then(a.cmp(&b))
+        let mut covering = spares::distinct(&positions, spread, lost_spread);
+        let mut doubles: Vec<usize> = spares::used(spread, lost_spread)
+            .into_iter()
+            .filter(|k| !covering.contains(k))
+            .collect();
+        doubles.sort_by(|&a, &b| {
+            let median = |k| spares::median_spread(spread, k);
+            median(a).total_cmp(&median(b)).then(a.cmp(&b))
         });
-        let mut covering: Vec<usize> = Vec::with_capacity(used.len());
-        let mut doubles = Vec::new();
-        for k in used {
-            let apart = |j: usize| {
-                (0..frame_count)
-                    .map(|t| distance(at(centroids, t, j), at(centroids, t, k)))
-                    .sum::<f32>()
-                    / frame_count as f32
-                    >= DUPLICATE_DISTANCE
-            };
-            if covering.iter().all(|&j| apart(j)) {
-                covering.push(k);
-            } else {
-                doubles.push(k);
-            }
-        }
         let covered_ink: Vec<f32> = covering
             .iter()
             .flat_map(|&k| centroids.iter().filter_map(move |f| f[k].map(|c| c.ink)))
@@ -417,7 +401,7 @@ impl Subpixel {
 
     /// The centroid of the object under the inkiest pixel of `frame` farther than the radius
     /// from every point of `covered` (image coordinates), kept when it lies at least
-    /// [`DUPLICATE_DISTANCE`] from each of them.
+    /// [`spares::DUPLICATE_KEYPOINT_DISTANCE`] from each of them.
     fn uncovered_object(&self, frame: &RgbImage, covered: &[[f32; 2]]) -> Option<Centroid> {
         let (w, h) = (frame.width(), frame.height());
         let radius = self.radius * w as f32;
@@ -443,7 +427,7 @@ impl Subpixel {
         self.centroid_of(frame, best.1).filter(|c| {
             covered
                 .iter()
-                .all(|&p| distance(p, c.at) >= DUPLICATE_DISTANCE)
+                .all(|&p| distance(p, c.at) >= spares::DUPLICATE_KEYPOINT_DISTANCE)
         })
     }
 

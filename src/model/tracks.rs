@@ -15,6 +15,7 @@ use candle_core::{Device, Tensor};
 
 use super::checkpoint::{fnv1a, read_safetensors, safetensors_bytes, LoadedPerception};
 use super::perception::{LOST_KEYPOINT_SPREAD, UNUSED_KEYPOINT_SPREAD};
+use super::spares::{self, median_spread};
 use crate::data::cloth::{is_cloth_episode, ClothEpisode, VIEW_HALF};
 use crate::data::dataset::EpisodeEntry;
 use crate::data::episode::Episode;
@@ -343,10 +344,7 @@ pub fn load_tracks(
 /// over the frames is at most [`UNUSED_KEYPOINT_SPREAD`] (in order). A video with fewer
 /// objects than the perception has keypoints leaves the others unused.
 pub fn used_keypoints(spread: &[Vec<f32>]) -> Vec<usize> {
-    let n = spread.first().map_or(0, Vec::len);
-    (0..n)
-        .filter(|&k| median_spread(spread, k) <= UNUSED_KEYPOINT_SPREAD)
-        .collect()
+    spares::used(spread, UNUSED_KEYPOINT_SPREAD)
 }
 
 /// Which keypoints of a detection find no object (`!used`, see [`used_keypoints`]), one flag
@@ -356,13 +354,6 @@ pub fn spare_keypoints(spread: &[Vec<f32>]) -> Vec<bool> {
     (0..spread.first().map_or(0, Vec::len))
         .map(|k| !used.contains(&k))
         .collect()
-}
-
-/// Keypoint `k`'s median heatmap spread over the frames (infinite without frames).
-fn median_spread(spread: &[Vec<f32>], k: usize) -> f32 {
-    let mut v: Vec<f32> = spread.iter().map(|f| f[k]).collect();
-    v.sort_by(f32::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(f32::INFINITY)
 }
 
 /// Detected keypoints with the frames where a keypoint lost its object (its heatmap spread
@@ -413,37 +404,11 @@ pub fn lost_keypoints(spread: &[Vec<f32>], recovered: &[Vec<bool>]) -> Vec<Vec<b
     lost
 }
 
-/// Two used keypoints whose mean distance over the frames is below this (normalised units)
-/// follow the same object: distinct balls (radius 0.075) cannot overlap for long, and a rod
-/// keeps its pair at least 0.375 apart (the simulator's closest start).
-pub const DUPLICATE_KEYPOINT_DISTANCE: f32 = 0.1;
-
 /// The used keypoints ([`used_keypoints`]) less duplicates: of keypoints that follow the same
-/// object (mean distance below [`DUPLICATE_KEYPOINT_DISTANCE`]) the one with the sharpest
-/// heatmap (least median spread) is kept. In order.
+/// object (mean distance below [`spares::DUPLICATE_KEYPOINT_DISTANCE`]) the one with the
+/// sharpest heatmap (least median spread) is kept. In order.
 pub fn distinct_keypoints(keypoints: &[Vec<[f32; 2]>], spread: &[Vec<f32>]) -> Vec<usize> {
-    let median = |k: usize| median_spread(spread, k);
-    let mut used = used_keypoints(spread);
-    used.sort_by(|&a, &b| median(a).total_cmp(&median(b)).then(a.cmp(&b)));
-    let frames = keypoints.len().max(1) as f32;
-    let mean_distance = |a: usize, b: usize| {
-        keypoints
-            .iter()
-            .map(|f| ((f[a][0] - f[b][0]).powi(2) + (f[a][1] - f[b][1]).powi(2)).sqrt())
-            .sum::<f32>()
-            / frames
-    };
-    let mut kept: Vec<usize> = Vec::with_capacity(used.len());
-    for k in used {
-        if kept
-            .iter()
-            .all(|&j| mean_distance(j, k) >= DUPLICATE_KEYPOINT_DISTANCE)
-        {
-            kept.push(k);
-        }
-    }
-    kept.sort_unstable();
-    kept
+    spares::distinct(keypoints, spread, UNUSED_KEYPOINT_SPREAD)
 }
 
 /// The detections `keypoints[t][k]` and `spread[t][k]` of the keypoints that find an object
