@@ -120,7 +120,11 @@ fn true_position_episodes<'a>(
         .find(|e| e["data"].as_str().is_some_and(|d| d.ends_with(name)))
     {
         Some(set) => &set["report"],
-        None if report["keypoints"].as_str() == Some("ground truth") => &report["report"],
+        None if report["keypoints"].as_str() == Some("ground truth")
+            && report["data"].as_str().is_some_and(|d| d.ends_with(name)) =>
+        {
+            &report["report"]
+        }
         None => bail!("the report has no results of {name} from the true positions"),
     };
     section["per_episode"]
