@@ -4,8 +4,9 @@
 //! and length), and the balls' displacement from the recorded motion is printed: RMS and
 //! largest over the observed frames (world units). A wrong pair that barely moves the balls is
 //! one no method could get right from these frames; one that moves them far is the model's
-//! error. For scale, the same is printed for the recorded relations with ball 0 started
-//! `NUDGE` world units to the right (how much the motion amplifies a tiny difference).
+//! error. For scale, the median RMS displacement of the recorded relations with ball 0 started
+//! `NUDGE` world units to the right is printed last (how much the motion amplifies a tiny
+//! difference).
 //!
 //! ```sh
 //! vcdn eval --checkpoint checkpoints/ball-multi --data data/ball_b8_88 --frames 100 \
@@ -60,7 +61,10 @@ fn main() -> anyhow::Result<()> {
             continue;
         };
         let mut scene = world.scene.clone();
-        scene.positions[0].x += nudge;
+        let Some(first) = scene.positions.first_mut() else {
+            continue;
+        };
+        first.x += nudge;
         nudged.push(displacement(world, &scene, &world.episode.relations, frames)?.0);
         for pair in result["pairs"].as_array().into_iter().flatten() {
             let field = |k: &str| pair[k].as_str().ok_or_else(|| anyhow!("a pair has no {k}"));
@@ -77,7 +81,13 @@ fn main() -> anyhow::Result<()> {
             let (i, j) = (node("i")?, node("j")?);
             let kind = RelationKind::from_name(inferred)?;
             let mut relations = world.episode.relations.clone();
-            relations[pair_index(i, j)] = Relation {
+            let Some(slot) = (i > j)
+                .then(|| relations.get_mut(pair_index(i, j)))
+                .flatten()
+            else {
+                bail!("episode {index} has no pair {i}-{j}");
+            };
+            *slot = Relation {
                 i,
                 j,
                 kind,
