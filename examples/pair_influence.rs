@@ -25,7 +25,8 @@ use vcdn::data::dataset::list_episodes;
 use vcdn::data::episode::Episode;
 use vcdn::data::relation::{pair_index, Relation, RelationKind};
 use vcdn::eval::counterfactual::{known_worlds, KnownWorld};
-use vcdn::sim::multibody::{resimulate_edited, Scene};
+use vcdn::sim::multibody::{resimulate_edited, MultiBodyConfig, Scene};
+use vcdn::stats::quartiles;
 
 /// Keypoint units to world units (the dynamics' coordinates are world / 80).
 const WORLD_PER_KEYPOINT: f64 = 80.0;
@@ -66,6 +67,7 @@ fn main() -> anyhow::Result<()> {
         };
         first.x += nudge;
         nudged.push(displacement(world, &scene, &world.episode.relations, frames)?.0);
+        let windows = Windows::new(world, frames)?;
         for pair in result["pairs"].as_array().into_iter().flatten() {
             let field = |k: &str| pair[k].as_str().ok_or_else(|| anyhow!("a pair has no {k}"));
             let (truth, inferred) = (field("truth")?, field("inferred")?);
@@ -97,12 +99,12 @@ fn main() -> anyhow::Result<()> {
                 },
             };
             let (rms, max) = displacement(world, &world.scene, &relations, frames)?;
-            let local = local_displacement(world, &relations, frames)?;
+            let local = windows.displacement(world, &relations)?;
             println!("{index} {i} {j} {truth} {inferred} {rms:.3} {max:.3} {local:.4}");
         }
     }
-    nudged.sort_by(f64::total_cmp);
-    if let Some(median) = nudged.get(nudged.len() / 2) {
+    if !nudged.is_empty() {
+        let median = quartiles(&nudged)[1];
         println!(
             "# ball 0 started {nudge} world units over, recorded relations: median RMS displacement {median:.3} over {} episodes",
             nudged.len()
@@ -149,49 +151,64 @@ fn episode_index(v: &Value) -> anyhow::Result<usize> {
         .ok_or_else(|| anyhow!("an episode without an index"))
 }
 
-/// What the refinement's scored windows could see of `relations` against the recorded ones:
-/// from the recorded state at every second frame, both simulated for [`WINDOW`] steps with the
-/// recorded forces, and the RMS distance of their balls at the window's end (world units).
-fn local_displacement(
-    world: &KnownWorld,
-    relations: &[Relation],
-    frames: usize,
-) -> anyhow::Result<f64> {
-    let episode = &world.episode;
-    let mut config = world.config.clone();
-    config.num_frames = WINDOW + 1;
-    let (mut sum, mut count) = (0.0, 0usize);
-    for t in (1..frames.min(episode.num_frames()).saturating_sub(WINDOW)).step_by(2) {
-        let start = |relations: &[Relation]| Scene {
-            positions: episode.states[t]
-                .iter()
-                .map(|s| DVec2::new(s[0], s[1]))
-                .collect(),
-            impulses: episode.states[t]
+/// The refinement's scored windows over the first `frames` frames of `world`'s episode: from
+/// the recorded state at every second frame, [`WINDOW`] steps simulated with the recorded
+/// forces, once under the recorded relations (the reference each edit is compared with).
+struct Windows {
+    config: MultiBodyConfig,
+    starts: Vec<usize>,
+    recorded: Vec<Episode>,
+}
+
+impl Windows {
+    fn new(world: &KnownWorld, frames: usize) -> anyhow::Result<Self> {
+        let mut config = world.config.clone();
+        config.num_frames = WINDOW + 1;
+        let last = frames
+            .min(world.episode.num_frames())
+            .saturating_sub(WINDOW);
+        let starts: Vec<usize> = (1..last).step_by(2).collect();
+        let recorded = starts
+            .iter()
+            .map(|&t| Self::simulate(&config, world, t, &world.episode.relations))
+            .collect::<anyhow::Result<_>>()?;
+        Ok(Windows {
+            config,
+            starts,
+            recorded,
+        })
+    }
+
+    /// The window from frame `t` under `relations`.
+    fn simulate(
+        config: &MultiBodyConfig,
+        world: &KnownWorld,
+        t: usize,
+        relations: &[Relation],
+    ) -> anyhow::Result<Episode> {
+        let state = &world.episode.states[t];
+        let scene = Scene {
+            positions: state.iter().map(|s| DVec2::new(s[0], s[1])).collect(),
+            impulses: state
                 .iter()
                 .map(|s| DVec2::new(s[2], s[3]) * config.mass)
                 .collect(),
             relations: relations.to_vec(),
         };
-        let forces = episode.actions[t - 1..].to_vec();
-        let recorded = resimulate_edited(
-            &config,
-            &start(&episode.relations),
-            &forces,
-            0,
-            &episode.relations,
-        )?;
-        let edited = resimulate_edited(&config, &start(relations), &forces, 0, relations)?;
-        for (p, q) in edited
-            .positions(WINDOW)
-            .iter()
-            .zip(recorded.positions(WINDOW))
-        {
-            sum += (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2);
-            count += 1;
-        }
+        let forces = world.episode.actions[t - 1..].to_vec();
+        Ok(resimulate_edited(config, &scene, &forces, 0, relations)?)
     }
-    Ok((sum / count.max(1) as f64).sqrt())
+
+    /// What the windows could see of `relations` against the recorded ones: the RMS distance
+    /// of the balls at the windows' ends (world units).
+    fn displacement(&self, world: &KnownWorld, relations: &[Relation]) -> anyhow::Result<f64> {
+        let mut distances = Vec::new();
+        for (&t, recorded) in self.starts.iter().zip(&self.recorded) {
+            let edited = Self::simulate(&self.config, world, t, relations)?;
+            distances.extend(ball_distances(&edited, recorded, WINDOW..WINDOW + 1));
+        }
+        Ok(rms(&distances))
+    }
 }
 
 /// RMS and largest distance (world units) over `frames` frames between the balls of
@@ -204,15 +221,26 @@ fn displacement(
 ) -> anyhow::Result<(f64, f64)> {
     let mut config = world.config.clone();
     config.num_frames = frames.min(world.episode.num_frames());
-    let again: Episode = resimulate_edited(&config, scene, &world.episode.actions, 0, relations)?;
-    let (mut sum, mut count, mut max) = (0.0, 0usize, 0.0f64);
-    for t in 0..config.num_frames {
-        for (p, q) in again.positions(t).iter().zip(world.episode.positions(t)) {
-            let d = (p[0] - q[0]).hypot(p[1] - q[1]);
-            sum += d * d;
-            count += 1;
-            max = max.max(d);
-        }
-    }
-    Ok(((sum / count.max(1) as f64).sqrt(), max))
+    let again = resimulate_edited(&config, scene, &world.episode.actions, 0, relations)?;
+    let distances = ball_distances(&again, &world.episode, 0..config.num_frames);
+    Ok((
+        rms(&distances),
+        distances.iter().copied().fold(0.0, f64::max),
+    ))
+}
+
+/// The distance of every ball of `a` from the same ball of `b`, frame by frame over `frames`.
+fn ball_distances(a: &Episode, b: &Episode, frames: std::ops::Range<usize>) -> Vec<f64> {
+    frames
+        .flat_map(|t| {
+            a.positions(t)
+                .into_iter()
+                .zip(b.positions(t))
+                .map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1]))
+        })
+        .collect()
+}
+
+fn rms(v: &[f64]) -> f64 {
+    (v.iter().map(|d| d * d).sum::<f64>() / v.len().max(1) as f64).sqrt()
 }
