@@ -467,62 +467,71 @@ impl Conv {
     }
 }
 
-impl CustomOp2 for Conv {
-    fn name(&self) -> &'static str {
-        "fast-conv2d"
-    }
+/// The candle op impls of a convolution kind: `(x, w)` as a `CustomOp2` named `$name`,
+/// `(x, w, b)` as a `CustomOp3` named `$name-bias`, both computed by the kind's own `fwd`
+/// and differentiated by its `grads` (the forward and transposed convolutions share them).
+macro_rules! conv_ops {
+    ($kind:ty, $name:literal) => {
+        impl CustomOp2 for $kind {
+            fn name(&self) -> &'static str {
+                $name
+            }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        self.fwd((s1, l1), (s2, l2), None, None)
-    }
+            fn cpu_fwd(
+                &self,
+                s1: &CpuStorage,
+                l1: &Layout,
+                s2: &CpuStorage,
+                l2: &Layout,
+            ) -> Result<(CpuStorage, Shape)> {
+                self.fwd((s1, l1), (s2, l2), None, None)
+            }
 
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _res: &Tensor,
-        dy: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw, _) = self.grads(x, w, dy, false)?;
-        Ok((dx, Some(dw)))
-    }
+            fn bwd(
+                &self,
+                x: &Tensor,
+                w: &Tensor,
+                _res: &Tensor,
+                dy: &Tensor,
+            ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+                let (dx, dw, _) = self.grads(x, w, dy, false)?;
+                Ok((dx, Some(dw)))
+            }
+        }
+
+        impl CustomOp3 for $kind {
+            fn name(&self) -> &'static str {
+                concat!($name, "-bias")
+            }
+
+            fn cpu_fwd(
+                &self,
+                s1: &CpuStorage,
+                l1: &Layout,
+                s2: &CpuStorage,
+                l2: &Layout,
+                s3: &CpuStorage,
+                l3: &Layout,
+            ) -> Result<(CpuStorage, Shape)> {
+                self.fwd((s1, l1), (s2, l2), Some((s3, l3)), None)
+            }
+
+            fn bwd(
+                &self,
+                x: &Tensor,
+                w: &Tensor,
+                _b: &Tensor,
+                _res: &Tensor,
+                dy: &Tensor,
+            ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+                let (dx, dw, db) = self.grads(x, w, dy, true)?;
+                Ok((dx, Some(dw), db))
+            }
+        }
+    };
 }
 
-impl CustomOp3 for Conv {
-    fn name(&self) -> &'static str {
-        "fast-conv2d-bias"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        self.fwd((s1, l1), (s2, l2), Some((s3, l3)), None)
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _b: &Tensor,
-        _res: &Tensor,
-        dy: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw, db) = self.grads(x, w, dy, true)?;
-        Ok((dx, Some(dw), db))
-    }
-}
+conv_ops!(Conv, "fast-conv2d");
 
 /// Transposed convolution forward op; `(x, w)` or `(x, w, b)`. `out_pad` is only non-zero when
 /// the op computes a convolution's input gradient.
@@ -594,62 +603,7 @@ impl ConvT {
     }
 }
 
-impl CustomOp2 for ConvT {
-    fn name(&self) -> &'static str {
-        "fast-conv-transpose2d"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        self.fwd((s1, l1), (s2, l2), None, None)
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _res: &Tensor,
-        dy: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw, _) = self.grads(x, w, dy, false)?;
-        Ok((dx, Some(dw)))
-    }
-}
-
-impl CustomOp3 for ConvT {
-    fn name(&self) -> &'static str {
-        "fast-conv-transpose2d-bias"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        self.fwd((s1, l1), (s2, l2), Some((s3, l3)), None)
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _b: &Tensor,
-        _res: &Tensor,
-        dy: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw, db) = self.grads(x, w, dy, true)?;
-        Ok((dx, Some(dw), db))
-    }
-}
+conv_ops!(ConvT, "fast-conv-transpose2d");
 
 /// Weight gradient `(z, dy) -> dW: [Co, Cz, KH, KW]` of the convolution `z -> y` (no backward).
 #[derive(Clone, Copy, Debug)]
