@@ -13,6 +13,7 @@
 //! detector's position, mapped by a second fitted map, so that all keypoints share one frame.
 
 use image::RgbImage;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::spares;
@@ -110,6 +111,15 @@ pub struct Subpixel {
     /// stay where their heatmaps put them.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub cover_missed: bool,
+    /// Each centroid (refined or found again) replaced by the centre of the disc that fits
+    /// the pixels around it best in the least-squares sense ([`Subpixel::refine_video`]): a
+    /// disc of the object's colour over the video and of its radius over the video (both
+    /// medians), with an antialiased rim, on white. A centroid weighs the noise of every
+    /// pixel inside the disc; the fit reads the position from the rim alone, where it is, so
+    /// a video codec's noise moves it about half as much (docs/training-notes.md). False:
+    /// the centroids as found.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub disc_fit: bool,
 }
 
 /// A keypoint is searched for again only when it was refined in at least this many frames
@@ -134,6 +144,32 @@ const MAX_TEMPORAL_FIT: u32 = 10;
 /// through them).
 const TEMPORAL_FIT_MIN_FRAMES: usize = 4;
 
+/// A keypoint's disc radius ([`Subpixel::disc_fit`]) is measured only in frames where no other
+/// keypoint lies within this many refinement radii: a neighbour's rim would widen it.
+const DISC_ISOLATION: f32 = 2.5;
+
+/// At most this many frames measure a keypoint's disc radius.
+const DISC_RADIUS_FRAMES: usize = 40;
+
+/// The radius a disc's free-radius fit starts from, as a share of the refinement radius (the
+/// Ball's 4.2 pixels of 6).
+const DISC_START_RADIUS: f32 = 0.7;
+
+/// A disc fit is kept when its centre lies within this many disc radii of the centroid.
+const DISC_MAX_MOVE: f32 = 0.5;
+
+/// Width (pixels) of a fitted disc's rim: the logistic `1 / (1 + exp(-(r - d) / w))` at
+/// distance `d` from the centre follows the coverage of a pixel by an antialiased disc (a
+/// ramp about one pixel wide) closely enough for its centre, and is smooth for Gauss-Newton.
+const DISC_RIM_WIDTH: f32 = 0.35;
+
+/// Gauss-Newton iterations of a disc fit (it converges in three or four from a centroid).
+const DISC_FIT_ITERATIONS: usize = 8;
+
+/// A disc fit has converged when a step moves its centre and radius by less than this
+/// (pixels): far below a codec's noise on them (a tenth of a pixel).
+const DISC_FIT_TOLERANCE: f64 = 1e-3;
+
 impl Subpixel {
     /// The settings of the shipped Ball checkpoints with `image_to_keypoint` and
     /// `detector_to_keypoint` to be fitted.
@@ -150,6 +186,7 @@ impl Subpixel {
             temporal_fit: None,
             steady_colour: false,
             cover_missed: false,
+            disc_fit: false,
         }
     }
 
@@ -298,6 +335,9 @@ impl Subpixel {
                     &mut recovered,
                 );
             }
+        }
+        if self.disc_fit {
+            self.fit_discs(frames, &mut centroids);
         }
         if let Some(half) = self.temporal_fit {
             for k in 0..detected.first().map_or(0, Vec::len) {
@@ -486,6 +526,91 @@ impl Subpixel {
             if found.ink >= min_ink {
                 centroids[t][k] = Some(found);
                 recovered[t][k] = lost;
+            }
+        }
+    }
+
+    /// Replaces every centroid by the centre of its best-fitting disc ([`Subpixel::disc_fit`]).
+    /// A keypoint's disc has its object's colour over the video (the median of its centroids'
+    /// colours) and its radius over the video: the median of free-radius fits in up to
+    /// [`DISC_RADIUS_FRAMES`] frames where no other keypoint's centroid lies within
+    /// [`DISC_ISOLATION`] radii. Pixels nearer another keypoint's centroid than the disc's
+    /// centre, or on that keypoint's disc, are left out of the fit. A fit that fails, or
+    /// moves further than [`DISC_MAX_MOVE`] radii from the centroid (it slid onto something
+    /// else), keeps the centroid; so does a keypoint refined in fewer than
+    /// [`RECOVERY_MIN_FRAMES`] frames or never alone.
+    fn fit_discs(&self, frames: &[RgbImage], centroids: &mut [Vec<Option<Centroid>>]) {
+        let Some(first) = frames.first() else {
+            return;
+        };
+        let (w, h) = (first.width(), first.height());
+        let window = self.radius * w as f32;
+        let pixel = |c: &Centroid| [to_pixel(c.at[0], w), to_pixel(c.at[1], h)];
+        // Every keypoint's centroid in pixels, as found: the neighbours each fit keeps out.
+        let found: Vec<Vec<Option<[f32; 2]>>> = centroids
+            .iter()
+            .map(|f| f.iter().map(|c| c.as_ref().map(pixel)).collect())
+            .collect();
+        let others = |t: usize, k: usize| -> Vec<[f32; 2]> {
+            found[t]
+                .iter()
+                .enumerate()
+                .filter(|&(j, _)| j != k)
+                .filter_map(|(_, p)| *p)
+                .collect()
+        };
+        for k in 0..found.first().map_or(0, Vec::len) {
+            let seen: Vec<usize> = (0..frames.len())
+                .filter(|&t| found[t][k].is_some())
+                .collect();
+            if seen.len() < RECOVERY_MIN_FRAMES {
+                continue;
+            }
+            let colour: [f32; 3] = std::array::from_fn(|c| {
+                median(
+                    seen.iter()
+                        .filter_map(|&t| centroids[t][k].map(|s| s.colour[c]))
+                        .collect(),
+                )
+            });
+            let alone: Vec<usize> = seen
+                .iter()
+                .copied()
+                .filter(|&t| {
+                    let p = found[t][k].expect("seen");
+                    others(t, k)
+                        .iter()
+                        .all(|o| distance(*o, p) > DISC_ISOLATION * window)
+                })
+                .collect();
+            let stride = alone.len().div_ceil(DISC_RADIUS_FRAMES).max(1);
+            let radii: Vec<f32> = alone
+                .iter()
+                .step_by(stride)
+                .filter_map(|&t| {
+                    let p = found[t][k].expect("seen");
+                    fit_disc(&frames[t], p, DISC_START_RADIUS * window, colour, &[], true)
+                        .map(|(_, r)| r)
+                })
+                .filter(|r| (0.2 * window..=window).contains(r))
+                .collect();
+            if radii.is_empty() {
+                continue;
+            }
+            let radius = median(radii);
+            // The frames' fits are independent of each other: in parallel.
+            let fitted: Vec<(usize, [f32; 2])> = seen
+                .par_iter()
+                .filter_map(|&t| {
+                    let p = found[t][k].expect("seen");
+                    let (c, _) = fit_disc(&frames[t], p, radius, colour, &others(t, k), false)?;
+                    (distance(c, p) <= DISC_MAX_MOVE * radius).then_some((t, c))
+                })
+                .collect();
+            for (t, c) in fitted {
+                if let Some(centroid) = centroids[t][k].as_mut() {
+                    centroid.at = [to_image(c[0], w), to_image(c[1], h)];
+                }
             }
         }
     }
@@ -694,6 +819,120 @@ fn distance(a: [f32; 2], b: [f32; 2]) -> f32 {
 fn median(mut v: Vec<f32>) -> f32 {
     v.sort_by(f32::total_cmp);
     v[v.len() / 2]
+}
+
+/// The least-squares fit of a disc of `colour` on white with an antialiased rim
+/// ([`DISC_RIM_WIDTH`]) to the pixels of `frame` within its radius plus 2.5 pixels, by
+/// Gauss-Newton from centre `start` (pixel coordinates) and `radius`: the centre, and with
+/// `free_radius` the radius too (else it stays `radius`). Pixels nearer a point of `others`
+/// (pixel coordinates: the centres of other objects) than the disc's centre, or within
+/// `radius` plus a pixel of one, belong to that object and are left out. None when too few
+/// pixels remain, the equations are singular, or the fit does not converge.
+fn fit_disc(
+    frame: &RgbImage,
+    start: [f32; 2],
+    radius: f32,
+    colour: [f32; 3],
+    others: &[[f32; 2]],
+    free_radius: bool,
+) -> Option<([f32; 2], f32)> {
+    // Only objects near enough to own a pixel of the fit's window matter: the window reaches
+    // 2.5 pixels past the rim, and each iteration moves the centre by at most sqrt(2) pixels
+    // and the radius by at most one.
+    let iterations = DISC_FIT_ITERATIONS as f32;
+    let widest = radius + iterations + 2.5;
+    let reach = 2.0 * widest + radius + 1.0 + std::f32::consts::SQRT_2 * iterations;
+    let others: Vec<[f32; 2]> = others
+        .iter()
+        .copied()
+        .filter(|o| distance(*o, start) <= reach)
+        .collect();
+    let contrast = colour.map(|c| (c - 255.0) as f64);
+    // The channels share the disc's cover: their Jacobians are the cover's gradient times
+    // each channel's contrast, so the normal equations sum the contrasts' squares once.
+    let contrast2: f64 = contrast.iter().map(|k| k * k).sum();
+    let own = (radius as f64 + 1.0).powi(2);
+    let (mut c, mut r) = ([start[0] as f64, start[1] as f64], radius as f64);
+    let width = DISC_RIM_WIDTH as f64;
+    let params = if free_radius { 3 } else { 2 };
+    for _ in 0..DISC_FIT_ITERATIONS {
+        let mut jtj = [[0.0f64; 3]; 3];
+        let mut jtr = [0.0f64; 3];
+        let mut pixels = 0usize;
+        let centre = [c[0] as f32, c[1] as f32];
+        for_pixels_within(frame, centre, r as f32 + 2.5, |p, col, row| {
+            let (x, y) = (col as f64, row as f64);
+            let (dx, dy) = (x - c[0], y - c[1]);
+            let d2 = dx * dx + dy * dy;
+            let theirs = others.iter().any(|o| {
+                let e2 = (x - o[0] as f64).powi(2) + (y - o[1] as f64).powi(2);
+                e2 <= d2 || e2 <= own
+            });
+            if theirs {
+                return;
+            }
+            let d = d2.sqrt().max(1e-6);
+            let cover = 1.0 / (1.0 + (-(r - d) / width).exp());
+            let slope = cover * (1.0 - cover) / width;
+            // d cover / d (cx, cy, r).
+            let grad = [slope * dx / d, slope * dy / d, slope];
+            // Sum over channels of contrast x residual (pixel less white less cover x contrast).
+            let weighted: f64 = contrast
+                .iter()
+                .zip(p.0)
+                .map(|(k, v)| k * (v as f64 - 255.0 - cover * k))
+                .sum();
+            for a in 0..params {
+                jtr[a] += grad[a] * weighted;
+                for b in 0..params {
+                    jtj[a][b] += grad[a] * grad[b] * contrast2;
+                }
+            }
+            pixels += 1;
+        });
+        if pixels < 8 {
+            return None;
+        }
+        let step = solve(&jtj, &jtr, params)?;
+        let step = step.map(|s| s.clamp(-1.0, 1.0));
+        c = [c[0] + step[0], c[1] + step[1]];
+        r += step[2];
+        if !(c[0].is_finite() && c[1].is_finite() && r > 0.5) {
+            return None;
+        }
+        if step.iter().all(|s| s.abs() < DISC_FIT_TOLERANCE) {
+            return Some(([c[0] as f32, c[1] as f32], r as f32));
+        }
+    }
+    Some(([c[0] as f32, c[1] as f32], r as f32))
+}
+
+/// The solution of the first `n` (2 or 3) normal equations `a x = b` by Cramer's rule; the
+/// rest of `x` is 0. None when they are singular.
+fn solve(a: &[[f64; 3]; 3], b: &[f64; 3], n: usize) -> Option<[f64; 3]> {
+    let det = |m: [[f64; 3]; 3]| {
+        if n == 2 {
+            m[0][0] * m[1][1] - m[0][1] * m[1][0]
+        } else {
+            m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+                - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+                + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+        }
+    };
+    let d = det(*a);
+    let scale = (0..n).map(|i| a[i][i]).product::<f64>();
+    if !(d.is_finite() && d.abs() > 1e-12 * scale.abs().max(1e-300)) {
+        return None;
+    }
+    let mut x = [0.0f64; 3];
+    for (i, xi) in x.iter_mut().enumerate().take(n) {
+        let mut m = *a;
+        for (row, bi) in m.iter_mut().zip(b) {
+            row[i] = *bi;
+        }
+        *xi = det(m) / d;
+    }
+    Some(x)
 }
 
 /// Keypoint `k`'s centroids in frames where it has none on its object (`own`) set on the
@@ -1190,6 +1429,70 @@ mod tests {
             steady < 0.9 * frame_colour,
             "{steady} px rms against {frame_colour}"
         );
+    }
+
+    #[test]
+    fn a_disc_fit_takes_half_a_codecs_noise_off_a_ball() {
+        // A ball crossing the frame, clean and with every frame a JPEG round trip at 4:2:0
+        // (an H.264 MP4's chroma noise and blur): the fitted disc against the centroid.
+        let view = View::new(110);
+        let path = |t: usize| -> [f64; 2] { [-45.0 + 3.7 * t as f64, 30.0 - 2.3 * t as f64] };
+        let clean: Vec<RgbImage> = (0..24)
+            .map(|t| render_frame(&[[70.0, 70.0], [-70.0, -70.0], path(t)], 6.0, view))
+            .collect();
+        let how = crate::train::codec::Degradation {
+            quality: 50,
+            blur_sigma: 0.0,
+        };
+        let coded: Vec<RgbImage> = clean
+            .iter()
+            .map(|f| crate::train::codec::degrade(f, how))
+            .collect();
+        let s = Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY);
+        let fit = Subpixel {
+            disc_fit: true,
+            ..s
+        };
+        let (plain, fitted) = (
+            refined_rms(&s, &coded, path),
+            refined_rms(&fit, &coded, path),
+        );
+        assert!(fitted < 0.75 * plain, "{fitted} px rms against {plain}");
+        let (plain, fitted) = (
+            refined_rms(&s, &clean, path),
+            refined_rms(&fit, &clean, path),
+        );
+        assert!(
+            fitted < 0.05 && fitted < plain,
+            "{fitted} px rms against {plain}"
+        );
+    }
+
+    #[test]
+    fn a_disc_fit_leaves_a_touching_neighbour_out() {
+        // Ball 0 (royal blue) passes ball 1 (tomato), the disks touching in the middle frames
+        // (12.5 world units apart, 12 is touching).
+        let view = View::new(110);
+        let path = |t: usize| -> [f64; 2] { [-30.0 + 2.0 * t as f64, 0.0] };
+        let still = [0.3, 12.5];
+        let frames: Vec<RgbImage> = (0..30)
+            .map(|t| render_frame(&[path(t), still], 6.0, view))
+            .collect();
+        let detected: Vec<Vec<[f32; 2]>> = (0..30)
+            .map(|t| vec![image_of(view, path(t)), image_of(view, still)])
+            .collect();
+        let spread = vec![vec![0.2, 0.2]; 30];
+        let s = Subpixel {
+            disc_fit: true,
+            ..Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY)
+        };
+        let (kp, _) = s.refine_video(&frames, &detected, &spread, 0.45);
+        for (t, frame) in kp.iter().enumerate() {
+            let err = px_error(frame[0], image_of(view, path(t)));
+            assert!(err < 0.2, "frame {t}: ball 0 {err} px off");
+            let err = px_error(frame[1], image_of(view, still));
+            assert!(err < 0.2, "frame {t}: ball 1 {err} px off");
+        }
     }
 
     #[test]
