@@ -22,8 +22,9 @@ fn shipped(name: &str) -> Checkpoint {
 }
 
 /// On the five reference demos (the reference's own engine and renderer), from pixels: the
-/// README reports keypoint MSE 0.0000042 over 500 frames (sub-pixel keypoints that follow
-/// their ball's colour; 0.0000011 over the first 100), edge accuracy 100% median and 98% mean
+/// README reports keypoint MSE 0.0000014 over 500 frames (sub-pixel keypoints that follow
+/// their ball's colour, fitted by a disc; 0.00000035 over the first 100, 0.0000011 with
+/// centroids, which the bound below refuses), edge accuracy 100% median and 98% mean
 /// at 100 observed frames, and a step-40 error of 0.039 against the baseline's 0.201.
 #[test]
 fn the_shipped_ball_checkpoint_on_the_reference_demos() {
@@ -45,7 +46,7 @@ fn the_shipped_ball_checkpoint_on_the_reference_demos() {
     )
     .unwrap();
     eprintln!("keypoint MSE, first 100 frames: {:.2e}", keypoints.mean_mse);
-    assert!(keypoints.mean_mse <= 5e-6, "{}", keypoints.mean_mse);
+    assert!(keypoints.mean_mse <= 8e-7, "{}", keypoints.mean_mse);
 
     let cache = tempfile::tempdir().unwrap();
     let tracks = load_tracks(
