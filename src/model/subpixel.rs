@@ -768,11 +768,6 @@ fn quadratic_at_zero(points: &[(f64, f64)]) -> Option<f64> {
             p *= t;
         }
     }
-    let det3 = |m: [[f64; 3]; 3]| {
-        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
-            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
-    };
     let a = [[s[0], s[1], s[2]], [s[1], s[2], s[3]], [s[2], s[3], s[4]]];
     let d = det3(a);
     if d.abs() <= 1e-9 * s[0].powi(3).max(1.0) {
@@ -827,7 +822,8 @@ fn median(mut v: Vec<f32>) -> f32 {
 /// `free_radius` the radius too (else it stays `radius`). Pixels nearer a point of `others`
 /// (pixel coordinates: the centres of other objects) than the disc's centre, or within
 /// `radius` plus a pixel of one, belong to that object and are left out. None when too few
-/// pixels remain, the equations are singular, or the fit does not converge.
+/// pixels remain, the equations are singular, or the fit leaves the finite or shrinks below
+/// half a pixel; after [`DISC_FIT_ITERATIONS`] without converging, the last estimate.
 fn fit_disc(
     frame: &RgbImage,
     start: [f32; 2],
@@ -907,6 +903,13 @@ fn fit_disc(
     Some(([c[0] as f32, c[1] as f32], r as f32))
 }
 
+/// The determinant of a 3 x 3 matrix.
+fn det3(m: [[f64; 3]; 3]) -> f64 {
+    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+}
+
 /// The solution of the first `n` (2 or 3) normal equations `a x = b` by Cramer's rule; the
 /// rest of `x` is 0. None when they are singular.
 fn solve(a: &[[f64; 3]; 3], b: &[f64; 3], n: usize) -> Option<[f64; 3]> {
@@ -914,9 +917,7 @@ fn solve(a: &[[f64; 3]; 3], b: &[f64; 3], n: usize) -> Option<[f64; 3]> {
         if n == 2 {
             m[0][0] * m[1][1] - m[0][1] * m[1][0]
         } else {
-            m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
-                - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-                + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+            det3(m)
         }
     };
     let d = det(*a);
