@@ -38,7 +38,7 @@
 //! loop is written in assembly, as LLVM spilled an accumulator every tap from the same loop
 //! in intrinsics); layers with fewer outputs trade rows for chunks (`conv_blocking`). Only
 //! the last chunk of a row is stored under a mask. `CorrAcc` holds `MR` outputs by `NT` taps of
-//! vector accumulators and streams over the chunks of a band of rows (AVX-512 4 x 5, AVX2
+//! vector accumulators and streams over the chunks of a band of rows (AVX-512 4 x 6, AVX2
 //! 2 x 6), keeping the band's gradient rows in L1 while it walks the taps. A scalar path
 //! computes the same sums for other CPUs and for comparison. Outputs are written without a
 //! zero fill first (`filled`).
@@ -86,11 +86,11 @@ pub(crate) struct Planes<'a> {
 }
 
 /// Vector width of an instruction set and the register blocking of `tap_corr` (`MR` outputs
-/// x `NT` taps: AVX-512 4 x 5 = 20 accumulators, 4 gradient vectors and one input vector in
+/// x `NT` taps: AVX-512 4 x 6 = 24 accumulators, 4 gradient vectors and one input vector in
 /// 32 registers, AVX2 2 x 6 = 12 + 2 + 1 in 16, without spills).
 fn shape(isa: Isa) -> (usize, usize, usize) {
     match isa {
-        Isa::Avx512 => (16, 4, 5),
+        Isa::Avx512 => (16, 4, 6),
         Isa::Avx2 | Isa::Scalar => (8, 2, 6),
     }
 }
@@ -537,9 +537,9 @@ impl CorrAcc {
                                 #[cfg(target_arch = "x86_64")]
                                 Isa::Avx512 => x86::corr_avx512(
                                     padded,
-                                    offs.try_into().expect("5 taps"),
+                                    offs.try_into().expect("6 taps"),
                                     &rows,
-                                    band,
+                                    (y0, y1),
                                     ow,
                                     a,
                                 ),
@@ -686,7 +686,7 @@ mod x86 {
 
     use std::arch::x86_64::*;
 
-    use super::{Chunk, Padded, Tile};
+    use super::{Padded, Tile};
 
     /// # Safety
     /// AVX-512F must be available; `dst` points at `valid <= 8` output planes of `plane`
@@ -886,20 +886,20 @@ mod x86 {
     }
 
     /// # Safety
-    /// AVX-512F must be available; `rows` point at 4 output-gradient planes that the chunks
-    /// index (rows of `ow`); `acc` holds `4 * 5 * 16` floats; the taps' reads lie inside
+    /// AVX-512F must be available; `rows` point at 4 output-gradient planes of rows of `ow`;
+    /// `acc` holds `4 * 6 * 16` floats; the taps' reads over the rows `y0..y1` lie inside
     /// `input`.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn corr_avx512(
         input: &Padded,
-        offs: &[usize; 5],
+        offs: &[usize; 6],
         rows: &[*const f32; 4],
-        band: &[Chunk],
+        (y0, y1): (usize, usize),
         ow: usize,
         acc: &mut [f32],
     ) {
         const MR: usize = 4;
-        const NT: usize = 5;
+        const NT: usize = 6;
         const L: usize = 16;
         let ap = acc.as_mut_ptr();
         let mut a = [[_mm512_setzero_ps(); NT]; MR];
@@ -909,20 +909,36 @@ mod x86 {
             }
         }
         let base = input.data.as_ptr();
-        for &c in band {
-            let mask: __mmask16 = ((1u32 << c.len) - 1) as u16;
-            let at = c.y * ow + c.x0;
-            let g0 = _mm512_maskz_loadu_ps(mask, rows[0].add(at));
-            let g1 = _mm512_maskz_loadu_ps(mask, rows[1].add(at));
-            let g2 = _mm512_maskz_loadu_ps(mask, rows[2].add(at));
-            let g3 = _mm512_maskz_loadu_ps(mask, rows[3].add(at));
-            let src = base.add(c.y * input.stride + c.x0);
-            for t in 0..NT {
-                let xv = _mm512_loadu_ps(src.add(offs[t]));
-                a[0][t] = _mm512_fmadd_ps(g0, xv, a[0][t]);
-                a[1][t] = _mm512_fmadd_ps(g1, xv, a[1][t]);
-                a[2][t] = _mm512_fmadd_ps(g2, xv, a[2][t]);
-                a[3][t] = _mm512_fmadd_ps(g3, xv, a[3][t]);
+        // One chunk's 24 FMAs: 4 gradient vectors and 6 input vectors, 2.4 FMAs per load (a
+        // macro, not a closure, so that it is compiled with this function's target features).
+        macro_rules! step {
+            ($src:expr, $g:expr) => {{
+                let (src, g): (*const f32, [__m512; MR]) = ($src, $g);
+                for t in 0..NT {
+                    let xv = _mm512_loadu_ps(src.add(offs[t]));
+                    for m in 0..MR {
+                        a[m][t] = _mm512_fmadd_ps(g[m], xv, a[m][t]);
+                    }
+                }
+            }};
+        }
+        // Running pointers along each row, as in `corr_avx2` (no chunk list to read, no index
+        // arithmetic per chunk); only a row's last, short chunk is loaded under a mask.
+        let (full, tail) = (ow / L, ow % L);
+        let tail_mask: __mmask16 = ((1u32 << tail) - 1) as u16;
+        for y in y0..y1 {
+            let mut gp: [*const f32; MR] = std::array::from_fn(|m| rows[m].add(y * ow));
+            let mut src = base.add(y * input.stride);
+            for _ in 0..full {
+                step!(src, std::array::from_fn(|m| _mm512_loadu_ps(gp[m])));
+                gp = gp.map(|p| p.add(L));
+                src = src.add(L);
+            }
+            if tail > 0 {
+                step!(
+                    src,
+                    std::array::from_fn(|m| _mm512_maskz_loadu_ps(tail_mask, gp[m]))
+                );
             }
         }
         for m in 0..MR {
