@@ -48,13 +48,15 @@ fn axis_taps(src: u32, dst: u32) -> Vec<AxisTaps> {
         .collect()
 }
 
-/// `v.clamp(0, 255).round()` (half away from zero, as `f32::round`) as a byte, without the
-/// libm call: for `v >= 0`, `v - v.trunc()` is exact, so comparing it with 0.5 rounds ties up.
+/// `v.clamp(0, 255).round()` (half away from zero, as `f32::round`) as a byte, without libm:
+/// for `0 <= v <= 255` the cast truncates (one `cvttss2si`; `f32::trunc` is a libm call on
+/// baseline x86-64, 1% of `vcdn keypoints`), and `v - whole` is exact, so comparing it with
+/// 0.5 rounds ties up. NaN gives 0, as the cast does.
 #[inline]
 fn round_byte(v: f32) -> u8 {
     let v = v.clamp(0.0, 255.0);
-    let whole = v.trunc();
-    (whole as u8) + u8::from(v - whole >= 0.5)
+    let whole = v as u8;
+    whole + u8::from(v - whole as f32 >= 0.5)
 }
 
 /// `frame` resized to `size x size` as planar bytes `[3][size][size]` (R, G, B planes); a
@@ -132,7 +134,18 @@ mod tests {
     #[test]
     fn rounds_half_away_from_zero() {
         for v in [
-            -3.0f32, 0.0, 0.49999997, 0.5, 1.5, 2.5, 2.4999998, 254.5, 254.49998, 255.0, 300.0,
+            -3.0f32,
+            0.0,
+            0.49999997,
+            0.5,
+            1.5,
+            2.5,
+            2.4999998,
+            254.5,
+            254.49998,
+            255.0,
+            300.0,
+            f32::NAN,
         ] {
             assert_eq!(round_byte(v), v.clamp(0.0, 255.0).round() as u8, "{v}");
         }
