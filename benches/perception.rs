@@ -3,8 +3,8 @@
 fn main() -> anyhow::Result<()> {
     let m = vcdn::bench::machine();
     println!(
-        "CPU: {}, SIMD path: {}, {} threads",
-        m.cpu, m.simd, m.threads
+        "CPU: {}, SIMD path: {}, {} threads, FMA peak {:.0} GFLOP/s",
+        m.cpu, m.simd, m.threads, m.fma_peak_gflops
     );
     for r in vcdn::bench::perception_bench(5)? {
         println!(

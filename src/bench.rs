@@ -146,9 +146,14 @@ pub struct Machine {
     pub simd: &'static str,
     /// Worker threads.
     pub threads: usize,
+    /// The arithmetic ceiling of that path on those threads: GFLOP/s of independent
+    /// register-only FMAs ([`vcdn_kernels::fma_peak_gflops`], best of 5), the roof every
+    /// GFLOP/s figure is read against.
+    pub fma_peak_gflops: f64,
 }
 
-/// The CPU, SIMD path and thread count of this process.
+/// The CPU, SIMD path, thread count and FMA peak of this process (the peak takes about
+/// 0.1 s to measure).
 pub fn machine() -> Machine {
     // Virtual machines often report a generic model name ("Intel(R) Xeon(R) Processor"):
     // family and model numbers tell the generations apart.
@@ -166,10 +171,12 @@ pub fn machine() -> Machine {
         (Some(name), _, _) => name,
         _ => std::env::consts::ARCH.to_string(),
     };
+    let threads = rayon::current_num_threads();
     Machine {
         cpu,
         simd: vcdn_kernels::isa().name(),
-        threads: rayon::current_num_threads(),
+        threads,
+        fma_peak_gflops: vcdn_kernels::fma_peak_gflops(vcdn_kernels::isa(), threads, 5),
     }
 }
 

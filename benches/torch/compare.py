@@ -25,12 +25,13 @@ def key(r):
     return (r["what"], r["batch"])
 
 
-def table(title, vcdn, torch, gflop, peak):
+def table(title, vcdn, torch, gflop, peak, fma_peak):
     torch = {key(r): r["ms"] for r in torch}
     print(f"\n### {title}\n")
     print("| measure | batch | vcdn ms | PyTorch ms | vcdn speed vs PyTorch "
-          "| vcdn GFLOP/s | PyTorch GFLOP/s | vcdn % of GEMM peak |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| vcdn GFLOP/s | PyTorch GFLOP/s | vcdn % of GEMM peak "
+          "| % of FMA peak, vcdn / PyTorch |")
+    print("|---|---|---|---|---|---|---|---|---|")
     ratios = []
     for r in vcdn:
         t = torch.get(key(r))
@@ -45,6 +46,9 @@ def table(title, vcdn, torch, gflop, peak):
             f"{g * 1e3 / r['ms']:.0f}" if g else "-",
             f"{g * 1e3 / t:.0f}" if g and t else "-",
             f"{100 * g * 1e3 / r['ms'] / peak:.0f}%" if g and peak else "-",
+            (f"{100 * g * 1e3 / r['ms'] / fma_peak:.0f}% / "
+             + (f"{100 * g * 1e3 / t / fma_peak:.0f}%" if t else "-"))
+            if g and fma_peak else "-",
         ]
         print("| " + " | ".join(cells) + " |")
     return ratios
@@ -85,20 +89,24 @@ def main():
     env = json.loads((d / "torch_env.json").read_text())
     m = perception["machine"]
     peak = env["gemm_gflops"]
+    # The FMA peak of vcdn's SIMD path (registers only, every thread): the roof no kernel on
+    # that path can pass. The GEMM peak is one library's GEMM, which a kernel can beat.
+    fma_peak = m.get("fma_peak_gflops")
     print(f"CPU: {m['cpu']}; vcdn SIMD path: {m['simd']}; PyTorch {env['torch']} CPU "
           f"capability: {env['capability']}; threads: vcdn {m['threads']}, PyTorch "
           f"{env['threads']}; single-precision GEMM peak (torch.mm {env['gemm_n']}^3): "
-          f"{peak:.0f} GFLOP/s")
+          f"{peak:.0f} GFLOP/s; FMA peak of the {m['simd']} path: "
+          + (f"{fma_peak:.0f} GFLOP/s" if fma_peak else "not measured"))
     per_frame = next(r["gflop"] / r["batch"] for r in perception["results"]
                      if r["what"] == "keypoint detection" and r.get("gflop"))
     frames = int(e2e[0]["frames"])
     ratios = table("Perception (the Ball Transporter)",
                    perception["results"] + e2e, torch_perception + torch_keypoints,
                    lambda r: r.get("gflop") or (per_frame * frames if "end to end" in r["what"]
-                                                else None), peak)
+                                                else None), peak, fma_peak)
     ratios += table("Causal discovery (inference + dynamics at the shipped sizes)",
                     discovery["results"], torch_discovery,
-                    lambda r: None, peak)
+                    lambda r: None, peak, fma_peak)
     if ratios:
         print(f"\nslowest figure: {min(ratios):.2f}x PyTorch; fastest: {max(ratios):.2f}x")
 

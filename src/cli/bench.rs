@@ -127,17 +127,21 @@ fn report(
         return Ok(());
     }
     println!(
-        "CPU: {}, SIMD path: {} (VCDN_SIMD caps it), {} threads\n",
-        machine.cpu, machine.simd, machine.threads
+        "CPU: {}, SIMD path: {} (VCDN_SIMD caps it), {} threads, FMA peak {:.0} GFLOP/s\n",
+        machine.cpu, machine.simd, machine.threads, machine.fma_peak_gflops
     );
-    println!("| measurement | batch | ms per call | per second | conv GFLOP/s |");
-    println!("|---|---|---|---|---|");
+    println!("| measurement | batch | ms per call | per second | conv GFLOP/s | % of FMA peak |");
+    println!("|---|---|---|---|---|---|");
     for r in results {
-        let rate = r
-            .gflop
-            .map_or("-".to_string(), |g| format!("{:.0}", g * 1e3 / r.ms));
+        let (rate, roof) = r.gflop.map_or(("-".into(), "-".into()), |g| {
+            let rate = g * 1e3 / r.ms;
+            (
+                format!("{rate:.0}"),
+                format!("{:.0}%", 100.0 * rate / machine.fma_peak_gflops),
+            )
+        });
         println!(
-            "| {} | {} | {} | {:.1} {} | {rate} |",
+            "| {} | {} | {} | {:.1} {} | {rate} | {roof} |",
             r.what,
             r.batch,
             milliseconds(r.ms),

@@ -27,9 +27,11 @@ pub mod conv;
 mod direct;
 pub mod mlp;
 pub mod norm;
+pub mod peak;
 pub mod simd;
 
 pub use conv::{conv2d, conv_leaky_inference, conv_transpose2d};
 pub use mlp::FusedMlp;
 pub use norm::{batch_norm_leaky_eval, batch_norm_leaky_train};
+pub use peak::fma_peak_gflops;
 pub use simd::{isa, Isa};
