@@ -22,12 +22,7 @@ const ITERATIONS: usize = 1 << 20;
 /// timings of all threads started together.
 pub fn fma_peak_gflops(isa: Isa, threads: usize, tries: usize) -> f64 {
     let threads = threads.max(1);
-    let lanes = match isa {
-        Isa::Avx512 => 16,
-        Isa::Avx2 => 8,
-        Isa::Scalar => 1,
-    };
-    let flops = (2 * lanes * CHAINS * ITERATIONS * threads) as f64;
+    let flops = (2 * lanes(isa) * CHAINS * ITERATIONS * threads) as f64;
     let mut best = f64::INFINITY;
     for _ in 0..tries.max(1) {
         let start = Instant::now();
@@ -39,6 +34,15 @@ pub fn fma_peak_gflops(isa: Isa, threads: usize, tries: usize) -> f64 {
         best = best.min(start.elapsed().as_secs_f64());
     }
     flops / best / 1e9
+}
+
+/// f32 lanes of one of `fma_loop`'s accumulators on `isa`.
+fn lanes(isa: Isa) -> usize {
+    match isa {
+        Isa::Avx512 => 16,
+        Isa::Avx2 => 8,
+        Isa::Scalar => 1,
+    }
 }
 
 /// `ITERATIONS` rounds of `CHAINS` independent `acc = acc * a + b` on `isa`'s vectors; returns
@@ -138,12 +142,7 @@ mod tests {
         let expected = (CHAINS as f64 * one) as f32;
         for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
             if isa.supported() {
-                let lanes = match isa {
-                    Isa::Avx512 => 16.0,
-                    Isa::Avx2 => 8.0,
-                    Isa::Scalar => 1.0,
-                };
-                let got = fma_loop(isa, n) / lanes;
+                let got = fma_loop(isa, n) / lanes(isa) as f32;
                 assert!(
                     (got - expected).abs() < 1e-4 * expected,
                     "{isa:?}: {got} vs {expected}"
