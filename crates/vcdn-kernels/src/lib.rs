@@ -13,7 +13,9 @@
 //! - [`batch_norm_leaky_train`], [`batch_norm_leaky_eval`]: BatchNorm2d and LeakyReLU as one
 //!   op (see [`norm`]);
 //! - [`FusedMlp`]: a stack of linear layers with ReLU between them on plain f32 rows, for the
-//!   graph networks' inference (see [`mlp`]).
+//!   graph networks' inference (see [`mlp`]);
+//! - [`resample::resize_planar`]: the perception's antialiased input resize, bit for bit
+//!   `image`'s (see [`resample`]).
 //!
 //! The SIMD path is chosen once at run time from the CPU's features ([`isa`]): AVX-512
 //! (avx512f with AVX2 and FMA), AVX2 (with FMA), or portable scalar code; the environment
@@ -28,6 +30,7 @@ mod direct;
 pub mod mlp;
 pub mod norm;
 pub mod peak;
+pub mod resample;
 pub mod simd;
 
 pub use conv::{conv2d, conv_leaky_inference, conv_transpose2d};
