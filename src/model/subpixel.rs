@@ -308,9 +308,10 @@ impl Subpixel {
         spread: &[Vec<f32>],
         lost_spread: f32,
     ) -> (Vec<Vec<[f32; 2]>>, Vec<Vec<bool>>) {
+        // Each frame's centroids are independent of the others': in parallel.
         let mut centroids: Vec<Vec<Option<Centroid>>> = frames
-            .iter()
-            .zip(detected.iter().zip(spread))
+            .par_iter()
+            .zip(detected.par_iter().zip(spread))
             .map(|(frame, (kp, sp))| self.frame_centroids(frame, kp, sp, lost_spread))
             .collect();
         let mut recovered: Vec<Vec<bool>> = spread.iter().map(|f| vec![false; f.len()]).collect();
@@ -584,9 +585,11 @@ impl Subpixel {
                 })
                 .collect();
             let stride = alone.len().div_ceil(DISC_RADIUS_FRAMES).max(1);
-            let radii: Vec<f32> = alone
-                .iter()
-                .step_by(stride)
+            let sampled: Vec<usize> = alone.iter().copied().step_by(stride).collect();
+            // Independent fits, collected in frame order (the median does not see the order,
+            // but the same list keeps the result the same bit for bit).
+            let radii: Vec<f32> = sampled
+                .par_iter()
                 .filter_map(|&t| {
                     let p = found[t][k].expect("seen");
                     fit_disc(&frames[t], p, DISC_START_RADIUS * window, colour, &[], true)
