@@ -97,16 +97,21 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// been left out) is refused as an internal error, so that no command succeeds with an
 /// undefined number in its output.
 pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
-    let value = serde_json::to_value(value)
-        .map_err(|e| Error::internal(format!("cannot serialise {}: {e}", path.display())))?;
-    if let Some(at) = first_null(&value, "") {
-        return Err(Error::internal(format!(
-            "{}: the output would hold an undefined number at {at}",
-            path.display()
-        )));
+    let cannot =
+        |e: serde_json::Error| Error::internal(format!("cannot serialise {}: {e}", path.display()));
+    let bytes = serde_json::to_vec_pretty(value).map_err(cannot)?;
+    // serde_json writes a NaN or infinity as `null`. Only output that holds the word at all
+    // (a number or, harmlessly, a string) is walked as a tree to find where: building the
+    // tree for every file took as long as writing it.
+    if bytes.windows(4).any(|w| w == b"null") {
+        let tree = serde_json::to_value(value).map_err(cannot)?;
+        if let Some(at) = first_null(&tree, "") {
+            return Err(Error::internal(format!(
+                "{}: the output would hold an undefined number at {at}",
+                path.display()
+            )));
+        }
     }
-    let bytes = serde_json::to_vec_pretty(&value)
-        .map_err(|e| Error::internal(format!("cannot serialise {}: {e}", path.display())))?;
     write_atomic(path, &bytes)
 }
 
@@ -277,6 +282,32 @@ mod tests {
         assert!(!path.exists());
         let err = write_json(&path, &serde_json::json!({"a": {"b": null}})).unwrap_err();
         assert!(err.to_string().contains(".a.b"), "{err}");
+        // Serialised straight from a struct (no tree first): an infinity is found and named,
+        // and the word in a string is no undefined number.
+        #[derive(serde::Serialize)]
+        struct Row {
+            name: &'static str,
+            v: Vec<f32>,
+        }
+        let err = write_json(
+            &path,
+            &Row {
+                name: "x",
+                v: vec![1.0, f32::INFINITY],
+            },
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains(".v[1]"), "{err}");
+        assert!(!path.exists());
+        write_json(
+            &path,
+            &Row {
+                name: "null",
+                v: vec![1.0],
+            },
+        )
+        .unwrap();
+        assert!(std::fs::read_to_string(&path).unwrap().contains("\"null\""));
     }
 
     #[test]

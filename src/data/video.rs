@@ -238,7 +238,8 @@ pub fn load_image(path: &Path) -> Result<RgbImage> {
     let img = reader
         .decode()
         .map_err(|e| Error::format(path, format!("frame cannot be decoded: {e}")))?;
-    Ok(img.to_rgb8())
+    // `into_rgb8` hands over an RGB8 frame's buffer as it is (`to_rgb8` copied every frame).
+    Ok(img.into_rgb8())
 }
 
 /// The frame files of a folder, in playback order.

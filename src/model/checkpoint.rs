@@ -54,6 +54,40 @@ pub struct PerceptionSection {
     pub record: serde_json::Map<String, serde_json::Value>,
 }
 
+/// What loading the perception reads of `config.json`: its architecture and refinement, not
+/// the training record beside them. A shipped record holds half a megabyte of metrics, and
+/// [`PerceptionSection`]'s flattened record buffers all of it before it can be read, a third
+/// of a checkpoint's load time; serde skips the fields this view does not name (the file is
+/// still checked to be JSON as a whole).
+#[derive(Debug, Deserialize)]
+struct PerceptionSettings {
+    architecture: PerceptionConfig,
+    #[serde(default)]
+    subpixel: Option<Subpixel>,
+}
+
+impl PerceptionSettings {
+    /// The perception settings of `checkpoint`'s `config.json`; None without the file or
+    /// without a perception section.
+    fn read_from(checkpoint: &Checkpoint) -> Result<Option<Self>> {
+        #[derive(Deserialize)]
+        struct File {
+            #[serde(default)]
+            perception: Option<PerceptionSettings>,
+        }
+        let Some(bytes) = checkpoint.read(CONFIG_FILE)? else {
+            return Ok(None);
+        };
+        let file: File = serde_json::from_slice(&bytes).map_err(|e| {
+            Error::format(
+                checkpoint.path_of(CONFIG_FILE),
+                format!("malformed checkpoint config: {e}"),
+            )
+        })?;
+        Ok(file.perception)
+    }
+}
+
 /// Where a checkpoint's files are.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Checkpoint {
@@ -410,7 +444,7 @@ pub fn load_perception(checkpoint: &Checkpoint, device: &Device) -> Result<Loade
     check_weights(&tensors, &weights)?;
     let mut config = infer_config(&tensors, &metadata, &weights)?;
     let mut subpixel = None;
-    if let Some(section) = CheckpointConfig::read_from(checkpoint)?.perception {
+    if let Some(section) = PerceptionSettings::read_from(checkpoint)? {
         if let Some(s) = section.subpixel {
             s.validate().map_err(|m| {
                 Error::format(checkpoint.path_of(CONFIG_FILE), format!("perception: {m}"))
