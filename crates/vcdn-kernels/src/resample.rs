@@ -20,7 +20,9 @@
 //!   reads about `BAND * ratio + 2 * ratio` columns where the taps would be `BAND * 2 * ratio`
 //!   reads, so it is also less work than the taps one pixel at a time.
 //!
-//! On the Ball videos (110 x 110 to 64 x 64) this took a frame from 70 to about 15 us.
+//! On the Ball videos (110 x 110 to 64 x 64, one thread, AMD EPYC family 26 model 2) a frame
+//! took 70 us one output pixel at a time, 18.5 us in bands with AVX-512 and 22.4 us with AVX2
+//! (68 us on the scalar path).
 
 use crate::simd::{multiversion, Isa};
 
