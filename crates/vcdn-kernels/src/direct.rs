@@ -143,31 +143,17 @@ impl Padded {
         let stride = (left + w + right) as usize;
         let rows = (top + h + bottom) as usize;
         let plane = rows * stride;
-        // Written in order, each element once: zero rows above, then each row's left zeros,
-        // values and right zeros, then zero rows below.
-        let mut data = Vec::with_capacity(n_planes * plane);
-        let (top, left, right) = (top as usize, left as usize, right as usize);
-        let s = input.phases;
-        let (sh, sw) = (input.h * s, input.w * s);
-        for p in 0..n_planes {
-            let (c, a, b) = (p / (s * s), (p / s) % s, p % s);
-            data.resize(data.len() + top * stride, 0.0);
-            for y in 0..input.h {
-                data.resize(data.len() + left, 0.0);
-                let src = &input.data[(c * sh + y * s + a) * sw..][..sw];
-                match s {
-                    1 => data.extend_from_slice(src),
-                    2 => {
-                        let start = data.len();
-                        data.resize(start + input.w, 0.0);
-                        phase_row2(isa, &mut data[start..], src, b);
-                    }
-                    _ => data.extend(src[b..].iter().step_by(s)),
-                }
-                data.resize(data.len() + right, 0.0);
-            }
-            data.resize((p + 1) * plane, 0.0);
-        }
+        let (top, left) = (top as usize, left as usize);
+        let margins = Margins {
+            top,
+            left,
+            stride,
+            plane,
+        };
+        // fill_padded writes every element (see `filled`).
+        let data = filled(n_planes * plane, |buf| {
+            fill_padded(isa, buf, input, n_planes, margins)
+        });
         let mut padded = Padded {
             data,
             stride,
@@ -198,16 +184,64 @@ impl Padded {
     }
 }
 
+/// Where [`Padded`] puts an input plane's values: `top` zero rows above, `left` zero columns
+/// before each row of `stride` floats, planes of `plane` floats.
+#[derive(Clone, Copy)]
+struct Margins {
+    top: usize,
+    left: usize,
+    stride: usize,
+    plane: usize,
+}
+
 crate::simd::multiversion! {
-    /// `dst[v] = src[2v + b]` (`b` 0 or 1): one row of a stride-2 phase plane, pairs of
-    /// floats taken apart, which the compiler vectorises as interleaved loads and shuffles
-    /// at each level's width.
-    fn phase_row2(dst: &mut [f32], src: &[f32], b: usize) {
-        let pairs = src[..2 * dst.len()].chunks_exact(2);
-        if b == 0 {
-            dst.iter_mut().zip(pairs).for_each(|(d, p)| *d = p[0]);
-        } else {
-            dst.iter_mut().zip(pairs).for_each(|(d, p)| *d = p[1]);
+    /// The `n_planes` planes of `input` into `buf` with zero margins (`m`), each element written
+    /// once: per plane its zero rows and each row's zero margins, then the values. At stride 2
+    /// the two column phases (`b` = 0, 1) of a row are planes `p` and `p + 1` and are taken
+    /// apart in one pass over the row (pairs of floats into two rows, which the compiler
+    /// vectorises as interleaved loads and shuffles at each level's width).
+    fn fill_padded(buf: &mut [MaybeUninit<f32>], input: Planes, n_planes: usize, m: Margins) {
+        let zero = MaybeUninit::new(0.0f32);
+        let (h, w, s) = (input.h, input.w, input.phases);
+        let (sh, sw) = (h * s, w * s);
+        let values_end = m.left + w;
+        for q in 0..n_planes {
+            let plane = &mut buf[q * m.plane..][..m.plane];
+            plane[..m.top * m.stride].fill(zero);
+            plane[(m.top + h) * m.stride..].fill(zero);
+            for row in plane[m.top * m.stride..][..h * m.stride].chunks_exact_mut(m.stride) {
+                row[..m.left].fill(zero);
+                row[values_end..].fill(zero);
+            }
+        }
+        let mut p = 0;
+        while p < n_planes {
+            let (c, a, b) = (p / (s * s), (p / s) % s, p % s);
+            let pair = s == 2 && b == 0 && p + 1 < n_planes;
+            for y in 0..h {
+                let src = &input.data[(c * sh + y * s + a) * sw..][..sw];
+                let at = (m.top + y) * m.stride + m.left;
+                if pair {
+                    let (this, next) = buf.split_at_mut((p + 1) * m.plane);
+                    let even = &mut this[p * m.plane + at..][..w];
+                    let odd = &mut next[at..][..w];
+                    for ((e, o), px) in even.iter_mut().zip(odd).zip(src.chunks_exact(2)) {
+                        e.write(px[0]);
+                        o.write(px[1]);
+                    }
+                } else if s == 1 {
+                    // A plain copy (the strided loop below would stay scalar).
+                    for (d, &v) in buf[p * m.plane + at..][..w].iter_mut().zip(src) {
+                        d.write(v);
+                    }
+                } else {
+                    let dst = &mut buf[p * m.plane + at..][..w];
+                    for (d, &v) in dst.iter_mut().zip(src[b..].iter().step_by(s)) {
+                        d.write(v);
+                    }
+                }
+            }
+            p += if pair { 2 } else { 1 };
         }
     }
 }
@@ -1044,6 +1078,56 @@ mod tests {
             }
         }
         out
+    }
+
+    /// Every element of the padded planes, on every path, for strides 1, 2 and 3 and a plane
+    /// count that leaves a stride-2 column phase without its pair: the value the tap reads
+    /// (the phase plane's element, 0 outside the plane) at every offset the margins hold.
+    #[test]
+    fn padded_planes_hold_the_phase_planes_and_zeros() {
+        for (s, channels, n_planes) in [(1, 3, 3), (2, 2, 8), (2, 2, 7), (3, 1, 9)] {
+            let (h, w) = (5, 7);
+            let raw = data(channels * h * s * w * s, 3);
+            let input = Planes {
+                data: &raw,
+                h,
+                w,
+                phases: s,
+            };
+            let taps: Vec<Tap> = (0..n_planes)
+                .flat_map(|plane| [(-2, -1), (1, 3)].map(|(dy, dx)| Tap { plane, dy, dx }))
+                .collect();
+            let value = |p: usize, y: isize, x: isize| -> f32 {
+                if y < 0 || x < 0 || y >= h as isize || x >= w as isize {
+                    return 0.0;
+                }
+                let (c, a, b) = (p / (s * s), (p / s) % s, p % s);
+                raw[(c * h * s + y as usize * s + a) * w * s + x as usize * s + b]
+            };
+            for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
+                if !isa.supported() {
+                    continue;
+                }
+                let padded = Padded::new(isa, input, &taps, (h, w));
+                assert_eq!(padded.data.len(), n_planes * padded.plane);
+                let rows = padded.plane / padded.stride;
+                for p in 0..n_planes {
+                    for r in 0..rows {
+                        for col in 0..padded.stride {
+                            let (y, x) = (
+                                r as isize - padded.top as isize,
+                                col as isize - padded.left as isize,
+                            );
+                            assert_eq!(
+                                padded.data[p * padded.plane + r * padded.stride + col],
+                                value(p, y, x),
+                                "{isa:?} stride {s}, plane {p}, row {r}, column {col}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
     }
 
     fn as_uninit(v: &mut [f32]) -> &mut [MaybeUninit<f32>] {
