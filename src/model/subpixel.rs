@@ -586,8 +586,8 @@ impl Subpixel {
                 .collect();
             let stride = alone.len().div_ceil(DISC_RADIUS_FRAMES).max(1);
             let sampled: Vec<usize> = alone.iter().copied().step_by(stride).collect();
-            // Independent fits, collected in frame order (the median does not see the order,
-            // but the same list keeps the result the same bit for bit).
+            // Independent fits in parallel; the collect keeps frame order, so the median is
+            // taken over the same list as one thread would make.
             let radii: Vec<f32> = sampled
                 .par_iter()
                 .filter_map(|&t| {
