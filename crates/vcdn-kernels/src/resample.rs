@@ -16,9 +16,9 @@
 //!   that holds 0 where a column is not one of an output's taps. Each column is then one
 //!   broadcast times one vector of weights added to one vector of sums per channel. The
 //!   zeros leave the sums unchanged bit for bit: every value and weight is at least 0, so
-//!   every partial sum is at least +0, a zero-weight product is +0, and `s + 0 = s`. A band
-//!   reads about `BAND * ratio + 2 * ratio` columns where the taps would be `BAND * 2 * ratio`
-//!   reads, so it is also less work than the taps one pixel at a time.
+//!   every partial sum is at least +0, a zero-weight product is +0, and `s + 0 = s`. At the
+//!   Ball's ratio (110 to 64, 1.72) a band spans about 31 columns: 93 vector multiply-adds
+//!   for 16 pixels, against about 210 scalar ones one pixel at a time.
 //!
 //! On the Ball videos (110 x 110 to 64 x 64, one thread, AMD EPYC family 26 model 2) a frame
 //! took 70 us one output pixel at a time, 18.5 us in bands with AVX-512 and 22.4 us with AVX2
