@@ -67,14 +67,12 @@ mod tests {
                 }
             });
             let want = reference(&frame, size);
-            for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
-                if isa.supported() {
-                    assert_eq!(
-                        resize_on(isa, &frame, size),
-                        want,
-                        "{isa:?} {w}x{h} -> {size}"
-                    );
-                }
+            for isa in Isa::runnable() {
+                assert_eq!(
+                    resize_on(isa, &frame, size),
+                    want,
+                    "{isa:?} {w}x{h} -> {size}"
+                );
             }
         }
     }

@@ -1104,10 +1104,7 @@ mod tests {
                 let (c, a, b) = (p / (s * s), (p / s) % s, p % s);
                 raw[(c * h * s + y as usize * s + a) * w * s + x as usize * s + b]
             };
-            for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
-                if !isa.supported() {
-                    continue;
-                }
+            for isa in Isa::runnable() {
                 let padded = Padded::new(isa, input, &taps, (h, w));
                 assert_eq!(padded.data.len(), n_planes * padded.plane);
                 let rows = padded.plane / padded.stride;
@@ -1163,10 +1160,7 @@ mod tests {
             let bias = data(n_out, 3);
             let (oh, ow) = (h + 1, w - 2);
             let expect = reference_conv(input, &taps, &wts, n_out, oh, ow, &bias);
-            for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
-                if !isa.supported() {
-                    continue;
-                }
+            for isa in Isa::runnable() {
                 for parallel in [false, true] {
                     let mut out = vec![f32::NAN; n_out * oh * ow];
                     let ep = Epilogue {
@@ -1230,10 +1224,7 @@ mod tests {
             dy: 0,
             dx: 0,
         }];
-        for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
-            if !isa.supported() {
-                continue;
-            }
+        for isa in Isa::runnable() {
             let mut out = vec![0f32; 32];
             let ep = Epilogue {
                 bias: None,

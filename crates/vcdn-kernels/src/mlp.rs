@@ -617,10 +617,7 @@ mod tests {
             for rows in [1usize, 4, 7, 33] {
                 let x = values(rows * dims[0], rows as u64 + 7);
                 let want = reference(&layers, &x, rows);
-                for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
-                    if !isa.supported() {
-                        continue;
-                    }
+                for isa in Isa::runnable() {
                     let mut out = vec![0f32; rows * mlp.outputs()];
                     mlp.forward(isa, &x, rows, &mut out);
                     for (k, (&g, &w)) in out.iter().zip(&want).enumerate() {

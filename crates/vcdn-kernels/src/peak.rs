@@ -140,14 +140,12 @@ mod tests {
         let (a, b) = (0.999_999f64, 1e-7f64);
         let one = (0..n).fold(1.0f64, |v, _| v * a + b);
         let expected = (CHAINS as f64 * one) as f32;
-        for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
-            if isa.supported() {
-                let got = fma_loop(isa, n) / lanes(isa) as f32;
-                assert!(
-                    (got - expected).abs() < 1e-4 * expected,
-                    "{isa:?}: {got} vs {expected}"
-                );
-            }
+        for isa in Isa::runnable() {
+            let got = fma_loop(isa, n) / lanes(isa) as f32;
+            assert!(
+                (got - expected).abs() < 1e-4 * expected,
+                "{isa:?}: {got} vs {expected}"
+            );
         }
     }
 }

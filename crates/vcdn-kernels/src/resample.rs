@@ -241,14 +241,12 @@ mod tests {
                 })
                 .collect();
             let want = by_taps(&rgb, w, h, size);
-            for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
-                if isa.supported() {
-                    assert_eq!(
-                        resize_planar(isa, &rgb, w, h, size),
-                        want,
-                        "{isa:?} {w}x{h}"
-                    );
-                }
+            for isa in Isa::runnable() {
+                assert_eq!(
+                    resize_planar(isa, &rgb, w, h, size),
+                    want,
+                    "{isa:?} {w}x{h}"
+                );
             }
         }
     }

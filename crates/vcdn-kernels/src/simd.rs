@@ -49,6 +49,14 @@ impl Isa {
     pub fn supported(self) -> bool {
         self <= Isa::detected()
     }
+
+    /// Every path this CPU runs, the portable one first: what tests run on the same inputs to
+    /// compare the paths.
+    pub fn runnable() -> impl Iterator<Item = Isa> {
+        [Isa::Scalar, Isa::Avx2, Isa::Avx512]
+            .into_iter()
+            .filter(|isa| isa.supported())
+    }
 }
 
 /// The instruction set the kernels use: the detected one, capped by `VCDN_SIMD`.
