@@ -11,7 +11,7 @@
 //! - the vertical pass adds whole rows of interleaved bytes times one weight, a loop over
 //!   contiguous memory that LLVM vectorises at the width of the path ([`Isa`]);
 //! - the horizontal pass is where a plain loop cannot vectorise (each output pixel starts its
-//!   taps at its own column). It runs on *bands* instead: [`BAND`] consecutive output pixels
+//!   taps at its own column). It runs on *bands* instead: 16 consecutive output pixels
 //!   and the input columns any of them reads, with a dense `[column][output]` weight matrix
 //!   that holds 0 where a column is not one of an output's taps. Each column is then one
 //!   broadcast times one vector of weights added to one vector of sums per channel. The
