@@ -76,17 +76,22 @@ impl PerceptionSettings {
             #[serde(default)]
             perception: Option<PerceptionSettings>,
         }
-        let Some(bytes) = checkpoint.read(CONFIG_FILE)? else {
-            return Ok(None);
-        };
-        let file: File = serde_json::from_slice(&bytes).map_err(|e| {
-            Error::format(
-                checkpoint.path_of(CONFIG_FILE),
-                format!("malformed checkpoint config: {e}"),
-            )
-        })?;
-        Ok(file.perception)
+        Ok(read_config::<File>(checkpoint)?.and_then(|f| f.perception))
     }
+}
+
+/// `checkpoint`'s `config.json` read as `T` (None without the file), any malformation a
+/// format error naming the file.
+fn read_config<T: serde::de::DeserializeOwned>(checkpoint: &Checkpoint) -> Result<Option<T>> {
+    let Some(bytes) = checkpoint.read(CONFIG_FILE)? else {
+        return Ok(None);
+    };
+    serde_json::from_slice(&bytes).map(Some).map_err(|e| {
+        Error::format(
+            checkpoint.path_of(CONFIG_FILE),
+            format!("malformed checkpoint config: {e}"),
+        )
+    })
 }
 
 /// Where a checkpoint's files are.
@@ -230,15 +235,7 @@ impl CheckpointConfig {
 
     /// Reads the `config.json` of `checkpoint` (absent: an empty config).
     pub fn read_from(checkpoint: &Checkpoint) -> Result<Self> {
-        let Some(bytes) = checkpoint.read(CONFIG_FILE)? else {
-            return Ok(Self::default());
-        };
-        serde_json::from_slice(&bytes).map_err(|e| {
-            Error::format(
-                checkpoint.path_of(CONFIG_FILE),
-                format!("malformed checkpoint config: {e}"),
-            )
-        })
+        Ok(read_config(checkpoint)?.unwrap_or_default())
     }
 
     /// Writes `dir/config.json` atomically.

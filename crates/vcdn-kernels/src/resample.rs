@@ -114,8 +114,8 @@ impl Bands {
 
 /// `v.clamp(0, 255).round()` (half away from zero, as `f32::round`) as a byte, without libm:
 /// for `0 <= v <= 255` the cast to `i32` truncates (one `cvttss2si`, or `vcvttps2dq` for a
-/// vector of them; `f32::trunc` is a libm call on baseline x86-64), and `v - whole` is exact, so comparing it with 0.5 rounds ties
-/// up. NaN gives 0, as `f32::clamp` then a cast would.
+/// vector of them; `f32::trunc` is a libm call on baseline x86-64), and `v - whole` is exact,
+/// so comparing it with 0.5 rounds ties up. NaN gives 0, as `f32::clamp` then a cast would.
 #[inline(always)]
 pub fn round_byte(v: f32) -> u8 {
     // NaN fails the comparison and becomes 0.
