@@ -94,6 +94,15 @@ pub struct Subpixel {
     /// noise on its centroid does not. None: each centroid as found.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub temporal_fit: Option<u32>,
+    /// With [`Subpixel::temporal_fit`], each frame's half-width chosen (up to the
+    /// temporal fit's) by the intersection of confidence intervals of this many noise
+    /// deviations, the noise estimated from each track: a fit is widened while it stays
+    /// within the noise of the narrower ones (docs/training-notes.md). Where the keypoints
+    /// are clean (sharp frames, sub-pixel fits) or the motion bends (a collision, a rod
+    /// pulling taut) the centroid stays as found; where a video codec's noise dominates the
+    /// fit takes it out. None: one half-width everywhere.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temporal_fit_adaptive: Option<f32>,
     /// With [`Subpixel::colour_tracking`], every centroid of a keypoint on its object weighed
     /// by the object's colour over the video (the median) rather than by the colour of its
     /// frame's inkiest pixel under the keypoint: that one pixel carries a video codec's
@@ -184,6 +193,7 @@ impl Subpixel {
             colour_dead_zone: 0.0,
             colour_tracking: Some(20.0),
             temporal_fit: None,
+            temporal_fit_adaptive: None,
             steady_colour: false,
             cover_missed: false,
             disc_fit: false,
@@ -238,6 +248,15 @@ impl Subpixel {
                 !self.cover_missed || self.colour_tracking.is_some(),
                 "colour tracking to cover missed objects (a moved keypoint follows its new object's colour)"
                     .to_string(),
+            ),
+            (
+                self.temporal_fit_adaptive.is_none_or(|g| {
+                    self.temporal_fit.is_some() && g.is_finite() && g > 0.0 && g <= 10.0
+                }),
+                format!(
+                    "a temporal fit to adapt, and a threshold in (0, 10] noise deviations, got {:?}",
+                    self.temporal_fit_adaptive
+                ),
             ),
             (
                 self.image_to_keypoint.is_valid() && self.detector_to_keypoint.is_valid(),
@@ -342,7 +361,7 @@ impl Subpixel {
         }
         if let Some(half) = self.temporal_fit {
             for k in 0..detected.first().map_or(0, Vec::len) {
-                fit_in_time(&mut centroids, k, half as usize);
+                fit_in_time(&mut centroids, k, half as usize, self.temporal_fit_adaptive);
             }
         }
         let keypoints = detected
@@ -724,39 +743,118 @@ struct Centroid {
 /// `half` frames on either side (a frame without a centroid ends the run: the ball was
 /// lost or hidden there, and what is on the other side may be another object). Runs shorter
 /// than [`TEMPORAL_FIT_MIN_FRAMES`] are kept as found. The fit reads only found centroids.
-fn fit_in_time(centroids: &mut [Vec<Option<Centroid>>], k: usize, half: usize) {
+///
+/// With `adaptive` ([`Subpixel::temporal_fit_adaptive`], a threshold `g`) each frame and axis
+/// gets its own half-width, by the intersection of confidence intervals: the centroid itself
+/// with `g` times the track's noise `sigma` on either side, then the fits of half-width 2,
+/// 3, ... `half`, each with `g * sigma * sqrt(leverage)` (its own deviation under noise);
+/// the widest fit whose interval still meets all the narrower ones is kept. Where the motion
+/// bends faster than the noise can hide (a collision, a rod pulling taut, or any motion seen
+/// without noise) the intervals part at once and the centroid stays as found.
+fn fit_in_time(
+    centroids: &mut [Vec<Option<Centroid>>],
+    k: usize,
+    half: usize,
+    adaptive: Option<f32>,
+) {
     let found: Vec<Option<[f32; 2]>> = centroids.iter().map(|f| f[k].map(|c| c.at)).collect();
+    let noise = adaptive.map(|_| std::array::from_fn::<_, 2, _>(|a| track_noise(&found, a)));
+    let widths: Vec<usize> = match adaptive {
+        Some(_) => (2..=half).collect(),
+        None => vec![half],
+    };
     for t in 0..found.len() {
-        if found[t].is_none() {
+        let Some(at) = found[t] else {
             continue;
-        }
-        let mut lo = t;
-        while lo > 0 && found[lo - 1].is_some() && t - lo < half {
-            lo -= 1;
-        }
-        let mut hi = t;
-        while hi + 1 < found.len() && found[hi + 1].is_some() && hi - t < half {
-            hi += 1;
-        }
-        if hi + 1 - lo < TEMPORAL_FIT_MIN_FRAMES {
-            continue;
-        }
-        let run: Vec<(f64, [f32; 2])> = (lo..=hi)
-            .filter_map(|s| found[s].map(|p| (s as f64 - t as f64, p)))
+        };
+        let fits: Vec<[(f64, f64); 2]> = widths
+            .iter()
+            .filter_map(|&h| fit_around(&found, t, h))
             .collect();
+        let fitted: [f64; 2] = std::array::from_fn(|a| {
+            let raw = at[a] as f64;
+            match (adaptive, noise.and_then(|n| n[a])) {
+                (None, _) => fits.last().map_or(raw, |f| f[a].0),
+                (Some(_), None) => raw,
+                (Some(g), Some(sigma)) => {
+                    let g = g as f64 * sigma;
+                    let (mut lo, mut hi, mut best) = (raw - g, raw + g, raw);
+                    for f in &fits {
+                        let (v, leverage) = f[a];
+                        let r = g * leverage.max(0.0).sqrt();
+                        let (l, h) = (lo.max(v - r), hi.min(v + r));
+                        if l > h {
+                            break;
+                        }
+                        (lo, hi, best) = (l, h, v);
+                    }
+                    best
+                }
+            }
+        });
         if let Some(c) = centroids[t][k].as_mut() {
-            c.at = std::array::from_fn(|axis| {
-                let points: Vec<(f64, f64)> =
-                    run.iter().map(|(dt, p)| (*dt, p[axis] as f64)).collect();
-                quadratic_at_zero(&points).map_or(c.at[axis], |v| v as f32)
-            });
+            c.at = fitted.map(|v| v as f32);
         }
     }
 }
 
-/// The value at 0 of the least-squares quadratic through `points` (time, value); None when
-/// the times do not determine one (fewer than three distinct).
-fn quadratic_at_zero(points: &[(f64, f64)]) -> Option<f64> {
+/// The least-squares quadratics (value, leverage) at frame `t` per axis through the found
+/// centroids of the run of consecutive found frames around it, at most `half` on either side;
+/// None when the run is shorter than [`TEMPORAL_FIT_MIN_FRAMES`] or the fit is singular.
+fn fit_around(found: &[Option<[f32; 2]>], t: usize, half: usize) -> Option<[(f64, f64); 2]> {
+    let mut lo = t;
+    while lo > 0 && found[lo - 1].is_some() && t - lo < half {
+        lo -= 1;
+    }
+    let mut hi = t;
+    while hi + 1 < found.len() && found[hi + 1].is_some() && hi - t < half {
+        hi += 1;
+    }
+    if hi + 1 - lo < TEMPORAL_FIT_MIN_FRAMES {
+        return None;
+    }
+    let run: Vec<(f64, [f32; 2])> = (lo..=hi)
+        .filter_map(|s| found[s].map(|p| (s as f64 - t as f64, p)))
+        .collect();
+    let x = quadratic_at_zero(
+        &run.iter()
+            .map(|(dt, p)| (*dt, p[0] as f64))
+            .collect::<Vec<_>>(),
+    )?;
+    let y = quadratic_at_zero(
+        &run.iter()
+            .map(|(dt, p)| (*dt, p[1] as f64))
+            .collect::<Vec<_>>(),
+    )?;
+    Some([x, y])
+}
+
+/// A track's noise along `axis` (its deviation per frame): the median absolute fourth
+/// difference over runs of five consecutive found frames, divided by `sqrt(70)` (the fourth
+/// difference of independent noise of deviation `sigma` has deviation `sqrt(70) sigma`) and
+/// by 0.6745 (the median absolute value of a unit normal). A fourth difference of smooth
+/// motion is small, and the median passes over the few frames of a collision. None with
+/// fewer than [`TEMPORAL_FIT_MIN_FRAMES`] such runs.
+fn track_noise(found: &[Option<[f32; 2]>], axis: usize) -> Option<f64> {
+    let differences: Vec<f32> = found
+        .windows(5)
+        .filter_map(|w| {
+            let v: Vec<f64> = w
+                .iter()
+                .map(|p| p.map(|p| p[axis] as f64))
+                .collect::<Option<_>>()?;
+            Some((v[0] - 4.0 * v[1] + 6.0 * v[2] - 4.0 * v[3] + v[4]).abs() as f32)
+        })
+        .collect();
+    (differences.len() >= TEMPORAL_FIT_MIN_FRAMES)
+        .then(|| median(differences) as f64 / 70f64.sqrt() / 0.6745)
+}
+
+/// The value at 0 of the least-squares quadratic through `points` (time, value), and the
+/// fit's leverage there (how much of a point's own value at time 0 the fit carries: the
+/// first diagonal element of the inverse normal matrix); None when the times do not
+/// determine one (fewer than three distinct).
+fn quadratic_at_zero(points: &[(f64, f64)]) -> Option<(f64, f64)> {
     // Normal equations: sum over points of t^(i+j) times the coefficients (c0, c1, c2)
     // equals the sum of t^i y; c0 by Cramer's rule.
     let mut s = [0.0f64; 5];
@@ -780,7 +878,8 @@ fn quadratic_at_zero(points: &[(f64, f64)]) -> Option<f64> {
     for (row, ri) in a0.iter_mut().zip(r) {
         row[0] = ri;
     }
-    Some(det3(a0) / d)
+    let leverage = (s[2] * s[4] - s[3] * s[3]) / d;
+    Some((det3(a0) / d, leverage))
 }
 
 /// Image coordinate ([-1, 1] edge to edge) of pixel coordinate `px` (pixel centres at
@@ -1293,7 +1392,7 @@ mod tests {
     fn a_quadratic_is_its_own_fit_and_noise_is_averaged_out() {
         let q = |t: f64| 0.3 - 0.02 * t + 0.004 * t * t;
         let exact: Vec<(f64, f64)> = (-3..=2).map(|t| (t as f64, q(t as f64))).collect();
-        assert!((quadratic_at_zero(&exact).unwrap() - 0.3).abs() < 1e-12);
+        assert!((quadratic_at_zero(&exact).unwrap().0 - 0.3).abs() < 1e-12);
         // Alternating noise of 0.01 on 7 points: the fit at 0 is off by 5/21 of it.
         let noisy: Vec<(f64, f64)> = (-3..=3)
             .map(|t| {
@@ -1303,7 +1402,7 @@ mod tests {
                 )
             })
             .collect();
-        assert!((quadratic_at_zero(&noisy).unwrap() - 0.3).abs() < 0.003);
+        assert!((quadratic_at_zero(&noisy).unwrap().0 - 0.3).abs() < 0.003);
         // Two distinct times do not determine a quadratic.
         assert!(quadratic_at_zero(&[(0.0, 1.0), (1.0, 2.0), (1.0, 2.5)]).is_none());
     }
@@ -1328,7 +1427,7 @@ mod tests {
         frames.push(vec![None]);
         frames.extend((11..13).map(|t| vec![centroid(0.1 * t as f32)]));
         let before = frames.clone();
-        fit_in_time(&mut frames, 0, 3);
+        fit_in_time(&mut frames, 0, 3, None);
         for t in 0..6 {
             let x = frames[t][0].unwrap().at;
             let err = (x[0] - 0.1 * t as f32).abs();
@@ -1344,6 +1443,93 @@ mod tests {
                 before[t][0].map(|c| c.at),
                 "{t}"
             );
+        }
+    }
+
+    /// A track of one keypoint (x and y the same) from `x(t)` plus `noise` times a
+    /// deterministic stand-in for unit normal noise (a sum of 12 uniforms less 6).
+    fn noisy_track(
+        frames: usize,
+        x: impl Fn(f64) -> f64,
+        noise: f64,
+    ) -> Vec<Vec<Option<Centroid>>> {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut uniform = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        (0..frames)
+            .map(|t| {
+                let v =
+                    (x(t as f64) + noise * ((0..12).map(|_| uniform()).sum::<f64>() - 6.0)) as f32;
+                vec![Some(Centroid {
+                    at: [v, v],
+                    colour: [0.0; 3],
+                    ink: 1.0,
+                })]
+            })
+            .collect()
+    }
+
+    /// RMS of a track's x against `x(t)` over `frames`.
+    fn track_rms(
+        track: &[Vec<Option<Centroid>>],
+        x: impl Fn(f64) -> f64,
+        frames: std::ops::Range<usize>,
+    ) -> f64 {
+        let n = frames.len() as f64;
+        (frames
+            .map(|t| (track[t][0].unwrap().at[0] as f64 - x(t as f64)).powi(2))
+            .sum::<f64>()
+            / n)
+            .sqrt()
+    }
+
+    #[test]
+    fn a_tracks_noise_is_read_from_its_fourth_differences() {
+        // Smooth motion with noise of 0.05, and without: the motion itself adds little.
+        let x = |t: f64| 0.3 * t - 0.004 * t * t + 0.5 * (t / 9.0).sin();
+        for noise in [0.05, 0.01] {
+            let track = noisy_track(150, x, noise);
+            let found: Vec<Option<[f32; 2]>> = track.iter().map(|f| f[0].map(|c| c.at)).collect();
+            let sigma = track_noise(&found, 0).unwrap();
+            assert!((sigma / noise - 1.0).abs() < 0.25, "{sigma} for {noise}");
+        }
+        let found = vec![Some([0.0f32; 2]), None, Some([0.0; 2])];
+        assert_eq!(track_noise(&found, 0), None);
+    }
+
+    #[test]
+    fn an_adaptive_temporal_fit_takes_noise_out_and_keeps_a_bounce() {
+        // A ball falling onto a floor at frame 60 and bouncing back (a kink in its track).
+        let x = |t: f64| -> f64 { 20.0 - 0.4 * (t - 60.0).abs() - 0.002 * (t - 60.0).powi(2) };
+        let noisy = noisy_track(120, x, 0.05);
+        let mut adaptive = noisy.clone();
+        fit_in_time(&mut adaptive, 0, 8, Some(1.0));
+        let mut fixed = noisy.clone();
+        fit_in_time(&mut fixed, 0, 8, None);
+        let raw = track_rms(&noisy, x, 0..120);
+        let smooth = track_rms(&adaptive, x, 0..120);
+        assert!(smooth < 0.75 * raw, "{smooth} against {raw} as found");
+        // At the bounce the adaptive fit stays near the noise; the fixed one rounds it off.
+        let (at_bounce, fixed_bounce) = (
+            track_rms(&adaptive, x, 57..64),
+            track_rms(&fixed, x, 57..64),
+        );
+        assert!(
+            at_bounce < 1.5 * raw && fixed_bounce > 3.0 * raw,
+            "{at_bounce}, {fixed_bounce} against {raw}"
+        );
+        // Clean keypoints (noise of a thousandth) stay within a few noise deviations of
+        // where they were found, the bounce included.
+        let clean = noisy_track(120, x, 0.001);
+        let mut kept = clean.clone();
+        fit_in_time(&mut kept, 0, 8, Some(1.0));
+        for (a, b) in clean.iter().zip(&kept) {
+            let (a, b) = (a[0].unwrap().at[0], b[0].unwrap().at[0]);
+            assert!((a - b).abs() < 0.004, "{a} moved to {b}");
         }
     }
 
@@ -1564,6 +1750,16 @@ mod tests {
             Subpixel {
                 colour_tracking: None,
                 cover_missed: true,
+                ..good
+            },
+            Subpixel {
+                temporal_fit: None,
+                temporal_fit_adaptive: Some(1.0),
+                ..good
+            },
+            Subpixel {
+                temporal_fit: Some(8),
+                temporal_fit_adaptive: Some(0.0),
                 ..good
             },
             Subpixel {
