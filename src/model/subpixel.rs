@@ -777,11 +777,12 @@ fn fit_in_time(
                 (None, _) => fits.last().map_or(raw, |f| f[a].0),
                 (Some(_), None) => raw,
                 (Some(g), Some(sigma)) => {
-                    let g = g as f64 * sigma;
-                    let (mut lo, mut hi, mut best) = (raw - g, raw + g, raw);
+                    // The interval of the centroid itself (leverage 1), then each fit's.
+                    let band = g as f64 * sigma;
+                    let (mut lo, mut hi, mut best) = (raw - band, raw + band, raw);
                     for f in &fits {
                         let (v, leverage) = f[a];
-                        let r = g * leverage.max(0.0).sqrt();
+                        let r = band * leverage.max(0.0).sqrt();
                         let (l, h) = (lo.max(v - r), hi.min(v + r));
                         if l > h {
                             break;
@@ -816,16 +817,11 @@ fn fit_around(found: &[Option<[f32; 2]>], t: usize, half: usize) -> Option<[(f64
     let run: Vec<(f64, [f32; 2])> = (lo..=hi)
         .filter_map(|s| found[s].map(|p| (s as f64 - t as f64, p)))
         .collect();
-    let x = quadratic_at_zero(
-        &run.iter()
-            .map(|(dt, p)| (*dt, p[0] as f64))
-            .collect::<Vec<_>>(),
-    )?;
-    let y = quadratic_at_zero(
-        &run.iter()
-            .map(|(dt, p)| (*dt, p[1] as f64))
-            .collect::<Vec<_>>(),
-    )?;
+    let axis = |a: usize| {
+        let points: Vec<(f64, f64)> = run.iter().map(|(dt, p)| (*dt, p[a] as f64)).collect();
+        quadratic_at_zero(&points)
+    };
+    let (x, y) = (axis(0)?, axis(1)?);
     Some([x, y])
 }
 
