@@ -103,6 +103,13 @@ pub struct Subpixel {
     /// fit takes it out. None: one half-width everywhere.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub temporal_fit_adaptive: Option<f32>,
+    /// The degree of [`Subpixel::temporal_fit`]'s polynomials in time (2 to 4). None: 2, a
+    /// quadratic. A quartic follows a ball's motion (an acceleration that changes as a spring
+    /// stretches) over more frames before it bends away, so the adaptive fit keeps wider
+    /// windows where a codec's noise dominates (docs/training-notes.md). With the adaptive
+    /// fit, the narrowest window of degree `d` has `d / 2 + 1` frames on either side.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temporal_fit_degree: Option<u32>,
     /// With [`Subpixel::colour_tracking`], every centroid of a keypoint on its object weighed
     /// by the object's colour over the video (the median) rather than by the colour of its
     /// frame's inkiest pixel under the keypoint: that one pixel carries a video codec's
@@ -153,6 +160,11 @@ const MAX_TEMPORAL_FIT: u32 = 10;
 /// through them).
 const TEMPORAL_FIT_MIN_FRAMES: usize = 4;
 
+/// The degrees [`Subpixel::temporal_fit_degree`] may take: below a quadratic the fit cannot
+/// follow an accelerating ball, above a quartic it follows the noise.
+const MIN_TEMPORAL_FIT_DEGREE: u32 = 2;
+const MAX_TEMPORAL_FIT_DEGREE: u32 = 4;
+
 /// A keypoint's disc radius ([`Subpixel::disc_fit`]) is measured only in frames where no other
 /// keypoint lies within this many refinement radii: a neighbour's rim would widen it.
 const DISC_ISOLATION: f32 = 2.5;
@@ -194,6 +206,7 @@ impl Subpixel {
             colour_tracking: Some(20.0),
             temporal_fit: None,
             temporal_fit_adaptive: None,
+            temporal_fit_degree: None,
             steady_colour: false,
             cover_missed: false,
             disc_fit: false,
@@ -256,6 +269,18 @@ impl Subpixel {
                 format!(
                     "a temporal fit to adapt, and a threshold in (0, 10] noise deviations, got {:?}",
                     self.temporal_fit_adaptive
+                ),
+            ),
+            (
+                self.temporal_fit_degree.is_none_or(|d| {
+                    self.temporal_fit.is_some_and(|h| h > d / 2)
+                        && (MIN_TEMPORAL_FIT_DEGREE..=MAX_TEMPORAL_FIT_DEGREE).contains(&d)
+                }),
+                format!(
+                    "a temporal fit of at least degree / 2 + 1 frames on either side, and a \
+                     degree of {MIN_TEMPORAL_FIT_DEGREE} to {MAX_TEMPORAL_FIT_DEGREE}, got \
+                     degree {:?} over {:?}",
+                    self.temporal_fit_degree, self.temporal_fit
                 ),
             ),
             (
@@ -361,7 +386,13 @@ impl Subpixel {
         }
         if let Some(half) = self.temporal_fit {
             for k in 0..detected.first().map_or(0, Vec::len) {
-                fit_in_time(&mut centroids, k, half as usize, self.temporal_fit_adaptive);
+                let degree = self.temporal_fit_degree.unwrap_or(2) as usize;
+                let fit = TimeFit {
+                    half: half as usize,
+                    degree,
+                    adaptive: self.temporal_fit_adaptive,
+                };
+                fit_in_time(&mut centroids, k, fit);
             }
         }
         let keypoints = detected
@@ -738,30 +769,39 @@ struct Centroid {
     ink: f32,
 }
 
-/// Replaces keypoint `k`'s centroid in every frame by the value there of the least-squares
-/// quadratic in time through its centroids in the run of consecutive frames with one, at most
-/// `half` frames on either side (a frame without a centroid ends the run: the ball was
-/// lost or hidden there, and what is on the other side may be another object). Runs shorter
-/// than [`TEMPORAL_FIT_MIN_FRAMES`] are kept as found. The fit reads only found centroids.
-///
-/// With `adaptive` ([`Subpixel::temporal_fit_adaptive`], a threshold `g`) each frame and axis
-/// gets its own half-width, by the intersection of confidence intervals: the centroid itself
-/// with `g` times the track's noise `sigma` on either side, then the fits of half-width 2,
-/// 3, ... `half`, each with `g * sigma * sqrt(leverage)` (its own deviation under noise);
-/// the widest fit whose interval still meets all the narrower ones is kept. Where the motion
-/// bends faster than the noise can hide (a collision, a rod pulling taut, or any motion seen
-/// without noise) the intervals part at once and the centroid stays as found.
-fn fit_in_time(
-    centroids: &mut [Vec<Option<Centroid>>],
-    k: usize,
+/// How [`fit_in_time`] fits a track: polynomials of `degree` in time over at most `half`
+/// frames on either side, each frame's half-width chosen with `adaptive`
+/// ([`Subpixel::temporal_fit_adaptive`]) or `half` everywhere.
+#[derive(Debug, Clone, Copy)]
+struct TimeFit {
     half: usize,
+    degree: usize,
     adaptive: Option<f32>,
-) {
+}
+
+/// Replaces keypoint `k`'s centroid in every frame by the value there of the least-squares
+/// polynomial in time through its centroids in the run of consecutive frames with one, at
+/// most `fit.half` frames on either side (a frame without a centroid ends the run: the ball
+/// was lost or hidden there, and what is on the other side may be another object). Runs
+/// shorter than [`TEMPORAL_FIT_MIN_FRAMES`], or than the polynomial's coefficients and one
+/// more, are kept as found. The fit reads only found centroids.
+///
+/// With `fit.adaptive` (a threshold `g`) each frame and axis gets its own half-width, by the
+/// intersection of confidence intervals: the centroid itself with `g` times the track's
+/// noise `sigma` on either side, then the fits of the narrowest half-width
+/// (`degree / 2 + 1`) and wider up to `half`, each with `g * sigma * sqrt(leverage)` (its own
+/// deviation under noise); the widest fit whose interval still meets all the narrower ones
+/// is kept. Where the motion bends faster than the noise can hide (a collision, a rod
+/// pulling taut, or any motion seen without noise) the intervals part at once and the
+/// centroid stays as found.
+fn fit_in_time(centroids: &mut [Vec<Option<Centroid>>], k: usize, fit: TimeFit) {
     let found: Vec<Option<[f32; 2]>> = centroids.iter().map(|f| f[k].map(|c| c.at)).collect();
-    let noise = adaptive.map(|_| std::array::from_fn::<_, 2, _>(|a| track_noise(&found, a)));
-    let widths: Vec<usize> = match adaptive {
-        Some(_) => (2..=half).collect(),
-        None => vec![half],
+    let noise = fit
+        .adaptive
+        .map(|_| std::array::from_fn::<_, 2, _>(|a| track_noise(&found, a)));
+    let widths: Vec<usize> = match fit.adaptive {
+        Some(_) => (fit.degree / 2 + 1..=fit.half).collect(),
+        None => vec![fit.half],
     };
     for t in 0..found.len() {
         let Some(at) = found[t] else {
@@ -769,11 +809,11 @@ fn fit_in_time(
         };
         let fits: Vec<[(f64, f64); 2]> = widths
             .iter()
-            .filter_map(|&h| fit_around(&found, t, h))
+            .filter_map(|&h| fit_around(&found, t, h, fit.degree))
             .collect();
         let fitted: [f64; 2] = std::array::from_fn(|a| {
             let raw = at[a] as f64;
-            match (adaptive, noise.and_then(|n| n[a])) {
+            match (fit.adaptive, noise.and_then(|n| n[a])) {
                 (None, _) => fits.last().map_or(raw, |f| f[a].0),
                 (Some(_), None) => raw,
                 (Some(g), Some(sigma)) => {
@@ -799,10 +839,17 @@ fn fit_in_time(
     }
 }
 
-/// The least-squares quadratics (value, leverage) at frame `t` per axis through the found
-/// centroids of the run of consecutive found frames around it, at most `half` on either side;
-/// None when the run is shorter than [`TEMPORAL_FIT_MIN_FRAMES`] or the fit is singular.
-fn fit_around(found: &[Option<[f32; 2]>], t: usize, half: usize) -> Option<[(f64, f64); 2]> {
+/// The least-squares polynomials of `degree` (value, leverage) at frame `t` per axis through
+/// the found centroids of the run of consecutive found frames around it, at most `half` on
+/// either side; None when the run is shorter than [`TEMPORAL_FIT_MIN_FRAMES`] or than
+/// `degree + 2` frames (a fit through as many points as coefficients only passes through
+/// them), or the fit is singular.
+fn fit_around(
+    found: &[Option<[f32; 2]>],
+    t: usize,
+    half: usize,
+    degree: usize,
+) -> Option<[(f64, f64); 2]> {
     let mut lo = t;
     while lo > 0 && found[lo - 1].is_some() && t - lo < half {
         lo -= 1;
@@ -811,7 +858,7 @@ fn fit_around(found: &[Option<[f32; 2]>], t: usize, half: usize) -> Option<[(f64
     while hi + 1 < found.len() && found[hi + 1].is_some() && hi - t < half {
         hi += 1;
     }
-    if hi + 1 - lo < TEMPORAL_FIT_MIN_FRAMES {
+    if hi + 1 - lo < TEMPORAL_FIT_MIN_FRAMES.max(degree + 2) {
         return None;
     }
     let run: Vec<(f64, [f32; 2])> = (lo..=hi)
@@ -819,7 +866,7 @@ fn fit_around(found: &[Option<[f32; 2]>], t: usize, half: usize) -> Option<[(f64
         .collect();
     let axis = |a: usize| {
         let points: Vec<(f64, f64)> = run.iter().map(|(dt, p)| (*dt, p[a] as f64)).collect();
-        quadratic_at_zero(&points)
+        polynomial_at_zero(&points, degree)
     };
     let (x, y) = (axis(0)?, axis(1)?);
     Some([x, y])
@@ -846,36 +893,60 @@ fn track_noise(found: &[Option<[f32; 2]>], axis: usize) -> Option<f64> {
         .then(|| median(differences) as f64 / 70f64.sqrt() / 0.6745)
 }
 
-/// The value at 0 of the least-squares quadratic through `points` (time, value), and the
-/// fit's leverage there (how much of a point's own value at time 0 the fit carries: the
-/// first diagonal element of the inverse normal matrix); None when the times do not
-/// determine one (fewer than three distinct).
-fn quadratic_at_zero(points: &[(f64, f64)]) -> Option<(f64, f64)> {
-    // Normal equations: sum over points of t^(i+j) times the coefficients (c0, c1, c2)
-    // equals the sum of t^i y; c0 by Cramer's rule.
-    let mut s = [0.0f64; 5];
-    let mut r = [0.0f64; 3];
+/// The value at 0 of the least-squares polynomial of `degree` through `points` (time,
+/// value), and the fit's leverage there (how much of a point's own value at time 0 the fit
+/// carries: the first diagonal element of the inverse normal matrix); None when the times do
+/// not determine one (fewer than `degree + 1` distinct).
+fn polynomial_at_zero(points: &[(f64, f64)], degree: usize) -> Option<(f64, f64)> {
+    // Normal equations: sum over points of t^(i+j) times the coefficients equals the sum of
+    // t^i y. The value at 0 is the first coefficient; the leverage is the first element of
+    // the solution for the first unit vector. Times are frames (at most tens), so the powers
+    // stay well within f64.
+    let n = degree + 1;
+    let mut moments = vec![0.0f64; 2 * n - 1];
+    let mut rhs = vec![0.0f64; n];
     for &(t, y) in points {
         let mut p = 1.0;
-        for (i, si) in s.iter_mut().enumerate() {
-            *si += p;
-            if i < 3 {
-                r[i] += p * y;
+        for (i, m) in moments.iter_mut().enumerate() {
+            *m += p;
+            if i < n {
+                rhs[i] += p * y;
             }
             p *= t;
         }
     }
-    let a = [[s[0], s[1], s[2]], [s[1], s[2], s[3]], [s[2], s[3], s[4]]];
-    let d = det3(a);
-    if d.abs() <= 1e-9 * s[0].powi(3).max(1.0) {
-        return None;
+    let normal: Vec<Vec<f64>> = (0..n).map(|i| moments[i..i + n].to_vec()).collect();
+    let mut unit = vec![0.0; n];
+    unit[0] = 1.0;
+    let solution = solve_spd(normal, [rhs, unit])?;
+    Some((solution[0][0], solution[1][0]))
+}
+
+/// The solutions of `a x = b` for both right-hand sides by Cholesky's method (`a` symmetric
+/// positive definite, as normal equations are); None when `a` is singular or nearly so.
+fn solve_spd(mut a: Vec<Vec<f64>>, mut b: [Vec<f64>; 2]) -> Option<[Vec<f64>; 2]> {
+    let n = a.len();
+    let scale = a[0][0].abs().max(1.0);
+    for j in 0..n {
+        let d = a[j][j] - (0..j).map(|k| a[j][k] * a[j][k]).sum::<f64>();
+        if !(d.is_finite() && d > 1e-10 * scale) {
+            return None;
+        }
+        a[j][j] = d.sqrt();
+        for i in j + 1..n {
+            a[i][j] = (a[i][j] - (0..j).map(|k| a[i][k] * a[j][k]).sum::<f64>()) / a[j][j];
+        }
     }
-    let mut a0 = a;
-    for (row, ri) in a0.iter_mut().zip(r) {
-        row[0] = ri;
+    for x in b.iter_mut() {
+        // L y = b, then L^T x = y.
+        for i in 0..n {
+            x[i] = (x[i] - (0..i).map(|k| a[i][k] * x[k]).sum::<f64>()) / a[i][i];
+        }
+        for i in (0..n).rev() {
+            x[i] = (x[i] - (i + 1..n).map(|k| a[k][i] * x[k]).sum::<f64>()) / a[i][i];
+        }
     }
-    let leverage = (s[2] * s[4] - s[3] * s[3]) / d;
-    Some((det3(a0) / d, leverage))
+    Some(b)
 }
 
 /// Image coordinate ([-1, 1] edge to edge) of pixel coordinate `px` (pixel centres at
@@ -1388,7 +1459,7 @@ mod tests {
     fn a_quadratic_is_its_own_fit_and_noise_is_averaged_out() {
         let q = |t: f64| 0.3 - 0.02 * t + 0.004 * t * t;
         let exact: Vec<(f64, f64)> = (-3..=2).map(|t| (t as f64, q(t as f64))).collect();
-        assert!((quadratic_at_zero(&exact).unwrap().0 - 0.3).abs() < 1e-12);
+        assert!((polynomial_at_zero(&exact, 2).unwrap().0 - 0.3).abs() < 1e-12);
         // Alternating noise of 0.01 on 7 points: the fit at 0 is off by 5/21 of it.
         let noisy: Vec<(f64, f64)> = (-3..=3)
             .map(|t| {
@@ -1398,9 +1469,52 @@ mod tests {
                 )
             })
             .collect();
-        assert!((quadratic_at_zero(&noisy).unwrap().0 - 0.3).abs() < 0.003);
+        assert!((polynomial_at_zero(&noisy, 2).unwrap().0 - 0.3).abs() < 0.003);
         // Two distinct times do not determine a quadratic.
-        assert!(quadratic_at_zero(&[(0.0, 1.0), (1.0, 2.0), (1.0, 2.5)]).is_none());
+        assert!(polynomial_at_zero(&[(0.0, 1.0), (1.0, 2.0), (1.0, 2.5)], 2).is_none());
+    }
+
+    #[test]
+    fn a_quartic_is_its_own_fit_with_the_leverage_of_its_smoothing_weights() {
+        let q = |t: f64| 0.3 - 0.02 * t + 0.004 * t * t - 3e-4 * t.powi(3) + 2e-5 * t.powi(4);
+        let exact: Vec<(f64, f64)> = (-6..=4).map(|t| (t as f64, q(t as f64))).collect();
+        let (v, _) = polynomial_at_zero(&exact, 4).unwrap();
+        assert!((v - 0.3).abs() < 1e-10, "{v}");
+        // The centre weight of the 11-point quartic (Savitzky-Golay) is 143/429, that of the
+        // 7-point quadratic 7/21: both a third.
+        let around = |h: i32| -> Vec<(f64, f64)> { (-h..=h).map(|t| (t as f64, 0.0)).collect() };
+        let (_, quartic) = polynomial_at_zero(&around(5), 4).unwrap();
+        let (_, quadratic) = polynomial_at_zero(&around(3), 2).unwrap();
+        assert!((quartic - 1.0 / 3.0).abs() < 1e-9 && (quadratic - 1.0 / 3.0).abs() < 1e-9);
+        // Four distinct times do not determine a quartic.
+        let four: Vec<(f64, f64)> = [0.0, 1.0, 2.0, 3.0, 3.0, 0.0]
+            .iter()
+            .map(|&t| (t, t))
+            .collect();
+        assert!(polynomial_at_zero(&four, 4).is_none());
+    }
+
+    #[test]
+    fn an_adaptive_quartic_follows_a_swinging_ball_over_wider_windows() {
+        // A ball on a spring (a sine of period 40 frames) seen through noise of 0.05: a
+        // quadratic bends away from it over fewer frames than a quartic.
+        let x = |t: f64| 10.0 + 6.0 * (t * std::f64::consts::TAU / 40.0).sin();
+        let noisy = noisy_track(200, x, 0.05);
+        let fitted = |degree: usize| {
+            let mut track = noisy.clone();
+            let fit = TimeFit {
+                half: 10,
+                degree,
+                adaptive: Some(1.0),
+            };
+            fit_in_time(&mut track, 0, fit);
+            track_rms(&track, x, 10..190)
+        };
+        let (raw, quadratic, quartic) = (track_rms(&noisy, x, 10..190), fitted(2), fitted(4));
+        assert!(
+            quartic < 0.9 * quadratic && quadratic < raw,
+            "quartic {quartic}, quadratic {quadratic}, as found {raw}"
+        );
     }
 
     #[test]
@@ -1423,7 +1537,7 @@ mod tests {
         frames.push(vec![None]);
         frames.extend((11..13).map(|t| vec![centroid(0.1 * t as f32)]));
         let before = frames.clone();
-        fit_in_time(&mut frames, 0, 3, None);
+        fit_in_time(&mut frames, 0, quadratic(3, None));
         for t in 0..6 {
             let x = frames[t][0].unwrap().at;
             let err = (x[0] - 0.1 * t as f32).abs();
@@ -1439,6 +1553,15 @@ mod tests {
                 before[t][0].map(|c| c.at),
                 "{t}"
             );
+        }
+    }
+
+    /// The quadratic fit over `half` frames on either side.
+    fn quadratic(half: usize, adaptive: Option<f32>) -> TimeFit {
+        TimeFit {
+            half,
+            degree: 2,
+            adaptive,
         }
     }
 
@@ -1503,9 +1626,9 @@ mod tests {
         let x = |t: f64| -> f64 { 20.0 - 0.4 * (t - 60.0).abs() - 0.002 * (t - 60.0).powi(2) };
         let noisy = noisy_track(120, x, 0.05);
         let mut adaptive = noisy.clone();
-        fit_in_time(&mut adaptive, 0, 8, Some(1.0));
+        fit_in_time(&mut adaptive, 0, quadratic(8, Some(1.0)));
         let mut fixed = noisy.clone();
-        fit_in_time(&mut fixed, 0, 8, None);
+        fit_in_time(&mut fixed, 0, quadratic(8, None));
         let raw = track_rms(&noisy, x, 0..120);
         let smooth = track_rms(&adaptive, x, 0..120);
         assert!(smooth < 0.75 * raw, "{smooth} against {raw} as found");
@@ -1522,7 +1645,7 @@ mod tests {
         // where they were found, the bounce included.
         let clean = noisy_track(120, x, 0.001);
         let mut kept = clean.clone();
-        fit_in_time(&mut kept, 0, 8, Some(1.0));
+        fit_in_time(&mut kept, 0, quadratic(8, Some(1.0)));
         for (a, b) in clean.iter().zip(&kept) {
             let (a, b) = (a[0].unwrap().at[0], b[0].unwrap().at[0]);
             assert!((a - b).abs() < 0.004, "{a} moved to {b}");
@@ -1764,6 +1887,26 @@ mod tests {
             },
             Subpixel {
                 temporal_fit: Some(MAX_TEMPORAL_FIT + 1),
+                ..good
+            },
+            Subpixel {
+                temporal_fit: None,
+                temporal_fit_degree: Some(4),
+                ..good
+            },
+            Subpixel {
+                temporal_fit: Some(8),
+                temporal_fit_degree: Some(MAX_TEMPORAL_FIT_DEGREE + 1),
+                ..good
+            },
+            Subpixel {
+                temporal_fit: Some(8),
+                temporal_fit_degree: Some(1),
+                ..good
+            },
+            Subpixel {
+                temporal_fit: Some(2),
+                temporal_fit_degree: Some(4),
                 ..good
             },
             Subpixel {
