@@ -21,6 +21,7 @@ reports how far each ball's next velocity is from the recorded one.
 """
 
 import argparse
+import itertools
 import json
 import os
 import sys
@@ -137,22 +138,24 @@ def episode(rng, n_ball, frames):
 
 
 def write_json(path, states, actions, relations):
-    json.dump(
-        {
-            "source": "Pymunk simulation, matplotlib rendering (examples/reference_engine.py)",
-            "dt_secs": DT,
-            "num_balls": states.shape[1],
-            "radius": RADIUS,
-            "frames": f"fig_{{t}}.png, t = 0..{len(states) - 1}",
-            "states_doc": "per frame, per ball: x, y, vx, vy in world units (y up); vx, vy are finite differences",
-            "states": np.round(states, 6).tolist(),
-            "actions_doc": "per frame, per ball: random force fx, fy applied that step",
-            "actions": np.round(actions, 6).tolist(),
-            "relations_doc": "one entry per unordered pair (i, j), i > j: type 0 = none, 1 = spring (param = rest length), 2 = rod (param = length)",
-            "relations": relations,
-        },
-        open(path, "w"),
-    )
+    """The episode's ground truth, written to a temporary file and renamed: an interrupted run
+    leaves no truncated file behind."""
+    record = {
+        "source": "Pymunk simulation, matplotlib rendering (examples/reference_engine.py)",
+        "dt_secs": DT,
+        "num_balls": states.shape[1],
+        "radius": RADIUS,
+        "frames": f"fig_{{t}}.png, t = 0..{len(states) - 1}",
+        "states_doc": "per frame, per ball: x, y, vx, vy in world units (y up); vx, vy are finite differences",
+        "states": np.round(states, 6).tolist(),
+        "actions_doc": "per frame, per ball: random force fx, fy applied that step",
+        "actions": np.round(actions, 6).tolist(),
+        "relations_doc": "one entry per unordered pair (i, j), i > j: type 0 = none, 1 = spring (param = rest length), 2 = rod (param = length)",
+        "relations": relations,
+    }
+    with open(path + ".tmp", "w") as f:
+        json.dump(record, f)
+    os.replace(path + ".tmp", path)
 
 
 def generate(args):
@@ -178,7 +181,7 @@ def check(args):
 
     levels = []
     worst = {False: 0.0, True: 0.0}
-    for n in range(5):
+    for n in itertools.count():
         path = os.path.join(args.demo, f"{n}.json")
         if not os.path.exists(path):
             break

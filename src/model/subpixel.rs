@@ -385,13 +385,12 @@ impl Subpixel {
             self.fit_discs(frames, &mut centroids);
         }
         if let Some(half) = self.temporal_fit {
+            let fit = TimeFit {
+                half: half as usize,
+                degree: self.temporal_fit_degree.unwrap_or(2) as usize,
+                adaptive: self.temporal_fit_adaptive,
+            };
             for k in 0..detected.first().map_or(0, Vec::len) {
-                let degree = self.temporal_fit_degree.unwrap_or(2) as usize;
-                let fit = TimeFit {
-                    half: half as usize,
-                    degree,
-                    adaptive: self.temporal_fit_adaptive,
-                };
                 fit_in_time(&mut centroids, k, fit);
             }
         }
