@@ -338,8 +338,9 @@ impl Subpixel {
     /// refined onto the other one, but its object is mostly still there. The object's colour
     /// over the video is the median colour of the keypoint's refined frames; in a frame where
     /// the keypoint is lost, or its centroid's colour is further than the tolerance from that
-    /// colour, it is searched for by that colour from where it was in the frame before (or,
-    /// without one, from the line between the nearest frames where it was on its colour), and
+    /// colour, it is searched for by that colour from where it was in the frame before, then
+    /// from there moved on at its last velocity (or, without a frame before, from the line
+    /// between the nearest frames where it was on its colour), and
     /// the search is kept when its centroid is within the radius of the start and carries at
     /// least half the ink the keypoint carried where it was refined. With
     /// [`Subpixel::temporal_fit`], each centroid (refined or found again) is then replaced by
@@ -563,17 +564,19 @@ impl Subpixel {
                 continue;
             }
             let previous = t.checked_sub(1).and_then(|p| centroids[p][k]);
+            let before = t.checked_sub(2).and_then(|p| centroids[p][k]);
+            // From where it was in the frame before, then from where it would be had it kept
+            // its velocity: a ball that moves a radius in a frame outruns the first search.
             // Without a previous frame: the line between the nearest refined frames.
-            let Some(start) = previous
-                .map(|c| c.at)
-                .or_else(|| between(&seen, t).map(|c| c.at))
-            else {
-                continue;
+            let starts = match previous {
+                Some(p) => [Some(p.at), before.map(|b| extrapolated(b.at, p.at))],
+                None => [between(&seen, t).map(|c| c.at), None],
             };
-            let Some(found) = self.centroid_near(&frames[t], start, colour) else {
-                continue;
-            };
-            if found.ink >= min_ink {
+            let found = starts.into_iter().flatten().find_map(|start| {
+                self.centroid_near(&frames[t], start, colour)
+                    .filter(|found| found.ink >= min_ink)
+            });
+            if let Some(found) = found {
                 centroids[t][k] = Some(found);
                 recovered[t][k] = lost;
             }
@@ -1123,6 +1126,12 @@ fn hold_between(
     }
 }
 
+/// Where a point at `before` and then `last`, a frame apart, is a frame later at the same
+/// velocity.
+fn extrapolated(before: [f32; 2], last: [f32; 2]) -> [f32; 2] {
+    [2.0 * last[0] - before[0], 2.0 * last[1] - before[1]]
+}
+
 /// The centroid at frame `t` on the line between the nearest frames of `found` (frame,
 /// centroid; in order of frames) before and after it, held at the first or last of them, with
 /// the other fields of the one before (or after, at the start). None when `found` is empty.
@@ -1400,6 +1409,30 @@ mod tests {
         assert!(recovered.iter().flatten().all(|r| !r));
         assert_eq!(kp[9][0], detected[9][0]);
         assert!(px_error(kp[15][0], image_of(view, still)) < 0.5);
+    }
+
+    #[test]
+    fn a_lost_keypoint_is_found_again_on_a_ball_faster_than_its_radius() {
+        // Ball 0 crosses the picture at 10 world units (7.1 px) a frame, further than the
+        // 6 px search radius; the detector loses it in frames 6-8 (its heatmap on ball 1).
+        let view = View::new(110);
+        let s = Subpixel::ball(AxisMap::IDENTITY, AxisMap::IDENTITY);
+        let path = |t: usize| -> [f64; 2] { [-70.0 + 10.0 * t as f64, 20.0] };
+        let still = [0.0, -30.0];
+        let (mut frames, mut detected, mut spread) = (Vec::new(), Vec::new(), Vec::new());
+        for t in 0..15 {
+            frames.push(render_frame(&[path(t), still], 6.0, view));
+            let lost = matches!(t, 6..=8);
+            let k0 = image_of(view, if lost { still } else { path(t) });
+            detected.push(vec![k0, image_of(view, still)]);
+            spread.push(vec![if lost { 0.9 } else { 0.2 }, 0.2]);
+        }
+        let (kp, recovered) = s.refine_video(&frames, &detected, &spread, 0.45);
+        for t in 0..15 {
+            let err = px_error(kp[t][0], image_of(view, path(t)));
+            assert!(err < 0.2, "frame {t}: {err} px off");
+            assert_eq!(recovered[t][0], matches!(t, 6..=8), "frame {t}");
+        }
     }
 
     #[test]

@@ -611,7 +611,7 @@ pub fn load_tracks_selecting(
 }
 
 /// Bumped when what the cache holds changes meaning.
-const CACHE_FORMAT: &str = "keypoints v4";
+const CACHE_FORMAT: &str = "keypoints v5";
 
 /// A fingerprint of what detection reads of an episode: its ground-truth file's bytes and its
 /// frames (names, sizes and modification times of the frame files or of the video file).
