@@ -340,9 +340,9 @@ impl Subpixel {
     /// the keypoint is lost, or its centroid's colour is further than the tolerance from that
     /// colour, it is searched for by that colour from where it was in the frame before, then
     /// from there moved on at its last velocity (or, without a frame before, from the line
-    /// between the nearest frames where it was on its colour), and
-    /// the search is kept when its centroid is within the radius of the start and carries at
-    /// least half the ink the keypoint carried where it was refined. With
+    /// between the nearest frames where it was on its colour), and the search is kept when its
+    /// centroid is within the radius of the start and carries at least half the ink the
+    /// keypoint carried where it was refined. With
     /// [`Subpixel::temporal_fit`], each centroid (refined or found again) is then replaced by
     /// its local fit in time. Returns the keypoints and `recovered[t][k]`: whether keypoint
     /// `k` lost its object in frame `t` and was found again there.
