@@ -33,6 +33,8 @@ def decode(path, width, height):
         capture_output=True,
         check=True,
     ).stdout
+    if not raw or len(raw) % (width * height * 3):
+        raise ValueError(f"{path} has no frames of {width} x {height} pixels, as its clean frames")
     return np.frombuffer(raw, np.uint8).reshape(-1, height, width, 3).astype(np.float64)
 
 
